@@ -1,0 +1,90 @@
+"""Checkpoints are plain dicts of tensors and plain values: torch.load(weights_only=True) reads
+them, so loading a checkpoint never runs code."""
+from __future__ import annotations
+
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+from models.preprocess import PreprocessSpec
+from models.registry import create_model
+
+CHECKPOINT_FORMAT = "laksnet-drive-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """The file is missing, unreadable, unsafe or not a checkpoint of this project."""
+
+
+@dataclass
+class LoadedCheckpoint:
+    model: nn.Module          # in eval mode, on the requested device
+    arch: str
+    arch_args: dict
+    preprocess: PreprocessSpec
+    provenance: dict
+    path: Path
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, arch: str, arch_args: dict,
+                    preprocess: PreprocessSpec, provenance: dict) -> Path:
+    """Write a checkpoint atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "arch": arch,
+        "arch_args": dict(arch_args),
+        "state_dict": state,
+        "preprocess": preprocess.to_dict(),
+        "provenance": provenance,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint_dict(path: str | Path) -> dict:
+    """Load and validate the raw checkpoint dict (weights_only=True: data, never code)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(
+            f"{path} is not a safe checkpoint (it would need to run code to load; refused): "
+            f"{str(exc).splitlines()[0]}") from None
+    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError) as exc:
+        raise CheckpointError(f"{path} is not a readable checkpoint: {str(exc).splitlines()[0]}") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} file")
+    if payload.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has format version {payload.get('format_version')}, "
+                              f"this program reads version {CHECKPOINT_VERSION}")
+    for key in ("arch", "arch_args", "state_dict", "preprocess", "provenance"):
+        if key not in payload:
+            raise CheckpointError(f"{path} lacks the {key!r} entry")
+    return payload
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> LoadedCheckpoint:
+    """Load a checkpoint into its architecture, in eval mode. Raises CheckpointError."""
+    payload = read_checkpoint_dict(path)
+    try:
+        preprocess = PreprocessSpec.from_dict(payload["preprocess"])
+        model = create_model(payload["arch"], **payload["arch_args"])
+        model.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: cannot build its model: {str(exc).splitlines()[0]}") from None
+    model.to(device).eval()
+    return LoadedCheckpoint(model=model, arch=payload["arch"], arch_args=payload["arch_args"],
+                            preprocess=preprocess, provenance=payload["provenance"], path=Path(path))

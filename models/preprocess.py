@@ -1,0 +1,132 @@
+"""One place for image decoding and model-input preprocessing.
+
+Training (models.dataset) and serving (drive_server.pilot) both call these functions, and the
+PreprocessSpec travels inside every checkpoint, so the crop, resize, color order and
+normalization a model was trained with are exactly the ones it drives with.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+FRAME_HEIGHT = 160
+FRAME_WIDTH = 320
+COLOR_SPACES = ("rgb", "yuv")
+
+
+class ImageDecodeError(ValueError):
+    """Raised when bytes are not a decodable 320x160 RGB JPEG (or other image)."""
+
+
+@dataclass(frozen=True)
+class PreprocessSpec:
+    """How a 160x320 RGB camera frame becomes a model input.
+
+    crop rows [crop_top, crop_bottom) and columns [crop_left, crop_right) of the frame, resize
+    the crop to (resize_height, resize_width) with INTER_AREA (None: keep the crop size),
+    convert to `color_space`, then input = (pixel - mean) / std per channel.
+    """
+
+    crop_top: int = 65
+    crop_bottom: int = 135
+    crop_left: int = 0
+    crop_right: int = FRAME_WIDTH
+    resize_height: int | None = None
+    resize_width: int | None = None
+    color_space: str = "rgb"
+    mean: tuple[float, float, float] = (127.5, 127.5, 127.5)
+    std: tuple[float, float, float] = (127.5, 127.5, 127.5)
+
+    def __post_init__(self) -> None:
+        if self.color_space not in COLOR_SPACES:
+            raise ValueError(f"color_space must be one of {COLOR_SPACES}, got {self.color_space!r}")
+        if not (0 <= self.crop_top < self.crop_bottom <= FRAME_HEIGHT):
+            raise ValueError(f"bad vertical crop [{self.crop_top}, {self.crop_bottom})")
+        if not (0 <= self.crop_left < self.crop_right <= FRAME_WIDTH):
+            raise ValueError(f"bad horizontal crop [{self.crop_left}, {self.crop_right})")
+        if (self.resize_height is None) != (self.resize_width is None):
+            raise ValueError("resize_height and resize_width must both be set or both be None")
+
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        """(height, width) of the model input."""
+        if self.resize_height is not None:
+            return (self.resize_height, self.resize_width)
+        return (self.crop_bottom - self.crop_top, self.crop_right - self.crop_left)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["mean"] = list(self.mean)
+        d["std"] = list(self.std)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PreprocessSpec":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown preprocessing fields: {sorted(unknown)}")
+        d = dict(d)
+        for key in ("mean", "std"):
+            if key in d:
+                d[key] = tuple(float(v) for v in d[key])
+        return cls(**d)
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """Decode image bytes (a simulator JPEG) to a HxWx3 uint8 RGB array.
+
+    The only image decoder of the project: recordings read from disk and frames received over
+    the socket both go through here, so they give identical arrays.
+    """
+    if not data:
+        raise ImageDecodeError("empty image")
+    buf = np.frombuffer(data, dtype=np.uint8)
+    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ImageDecodeError(f"not a decodable image ({len(data)} bytes)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file and decode it with decode_jpeg (RGB uint8)."""
+    return decode_jpeg(Path(path).read_bytes())
+
+
+def check_frame(rgb: np.ndarray) -> None:
+    """Raise ImageDecodeError unless rgb is a 160x320x3 uint8 frame."""
+    if rgb.dtype != np.uint8 or rgb.shape != (FRAME_HEIGHT, FRAME_WIDTH, 3):
+        raise ImageDecodeError(
+            f"expected a {FRAME_WIDTH}x{FRAME_HEIGHT} RGB frame, got shape {rgb.shape} {rgb.dtype}")
+
+
+def crop_resize(rgb: np.ndarray, spec: PreprocessSpec) -> np.ndarray:
+    """Crop, resize and color-convert one 160x320x3 RGB frame: uint8 (h, w, 3) model image."""
+    check_frame(rgb)
+    img = rgb[spec.crop_top:spec.crop_bottom, spec.crop_left:spec.crop_right]
+    if spec.resize_height is not None:
+        img = cv2.resize(img, (spec.resize_width, spec.resize_height), interpolation=cv2.INTER_AREA)
+    if spec.color_space == "yuv":
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2YUV)
+    return np.ascontiguousarray(img)
+
+
+def to_input_tensor(images: np.ndarray | torch.Tensor, spec: PreprocessSpec) -> torch.Tensor:
+    """uint8 (N, h, w, 3) or (h, w, 3) images from crop_resize -> normalized float32 (N, 3, h, w)."""
+    t = torch.as_tensor(images)
+    if t.ndim == 3:
+        t = t.unsqueeze(0)
+    t = t.permute(0, 3, 1, 2).float()
+    mean = torch.tensor(spec.mean, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(spec.std, dtype=torch.float32).view(1, 3, 1, 1)
+    return (t - mean) / std
+
+
+def jpeg_to_input(data: bytes, spec: PreprocessSpec) -> torch.Tensor:
+    """The whole chain for one frame: JPEG bytes -> (1, 3, h, w) model input."""
+    return to_input_tensor(crop_resize(decode_jpeg(data), spec), spec)
