@@ -1,0 +1,171 @@
+"""Command line: python -m drive_server --model checkpoints/laksnet.pt
+
+Start-up errors (missing or unsafe checkpoint, port in use, bad option) are one line on
+stderr and exit status 2. Once listening, one line on stdout gives the real address
+("drive server listening on http://127.0.0.1:4567"), useful with --port 0.
+"""
+from __future__ import annotations
+
+import argparse
+import errno
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+log = logging.getLogger("drive_server")
+
+EXIT_STARTUP_ERROR = 2
+
+
+class StartupError(Exception):
+    """An error before the server runs: reported as one line."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m drive_server",
+                                description="Drive the Udacity simulator (autonomous mode) with a trained model.")
+    p.add_argument("--model", required=True, help="checkpoint file (e.g. checkpoints/laksnet.pt)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=4567, help="port (default 4567, the simulator's; 0 = any free port)")
+    p.add_argument("--speed", type=float, default=10.0, metavar="MPH", help="target speed in mph (default 10)")
+    p.add_argument("--log-dir", default="runs", help="where run folders go (default runs/)")
+    p.add_argument("--record-frames", action="store_true", help="also keep every received JPEG in the run folder")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
+    p.add_argument("--runtime", default="auto", choices=("auto", "torch", "onnx"),
+                   help="inference runtime (auto: ONNX Runtime on CPU, torch on CUDA)")
+    p.add_argument("--threads", type=int, default=None, help="inference threads (default 1 on <= 2 cores, else 2)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--max-message-kib", type=int, default=1024,
+                   help="largest WebSocket message accepted, KiB (default 1024; a frame is ~30)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="a browser origin allowed besides this machine (repeatable)")
+    p.add_argument("--no-fast-unmask", action="store_true", help=argparse.SUPPRESS)  # benchmarks only
+    sim = p.add_argument_group("built-in simulator")
+    sim.add_argument("--simulator", choices=("builtin",), default=None,
+                     help="drive the built-in headless simulator instead of waiting for Unity")
+    sim.add_argument("--duration", type=float, default=150.0, metavar="S", help="simulated seconds (default 150)")
+    sim.add_argument("--track", default=None, help="built-in track name")
+    sim.add_argument("--seed", type=int, default=None, help="built-in simulator seed")
+    sim.add_argument("--realtime", action="store_true",
+                     help="run the built-in simulator in real time (default: lockstep, fixed dt)")
+    sim.add_argument("--sim-out", default=None, help="folder for the simulator's top-down PNG (default: the run folder)")
+    return p
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    # The Socket.IO/Engine.IO/eventlet libraries are chatty at INFO (one line per packet).
+    for name in ("socketio", "engineio", "drive_server.wsgi", "onnx_ir", "onnxscript", "torch.onnx"):
+        logging.getLogger(name).setLevel(max(logging.WARNING, getattr(logging, level)))
+
+
+def _build(args):
+    # Imported here so that --help and argument errors stay fast.
+    from drive_server import wsfast
+    from drive_server.pilot import Pilot, PilotError
+    from drive_server.server import DriveServer
+    from models.checkpoint import CheckpointError
+
+    if args.speed <= 0 or args.speed > 30:
+        raise StartupError(f"--speed {args.speed}: must be in (0, 30] mph (the car's top speed is 30)")
+    if not 0 <= args.port <= 65535:
+        raise StartupError(f"--port {args.port}: must be 0..65535")
+    log_dir = Path(args.log_dir)
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise StartupError(f"cannot create --log-dir {log_dir}: {exc.strerror or exc}") from None
+    fixed_dt_s = None
+    session_fn = None
+    if args.simulator == "builtin":
+        try:
+            from drive_server.sim import LOCKSTEP_DT_S
+            from drive_server.sim.session import drive_session
+        except ImportError as exc:
+            raise StartupError(f"the built-in simulator is not available: {exc}") from None
+        session_fn = drive_session
+        fixed_dt_s = None if args.realtime else LOCKSTEP_DT_S
+    try:
+        pilot = Pilot(args.model, device=args.device, runtime=args.runtime, threads=args.threads)
+    except (CheckpointError, PilotError) as exc:
+        raise StartupError(str(exc)) from None
+    server = DriveServer(pilot, target_speed_mph=args.speed, log_dir=log_dir, record_frames=args.record_frames,
+                         fixed_dt_s=fixed_dt_s, max_message_bytes=args.max_message_kib * 1024,
+                         fast_unmask=not args.no_fast_unmask, allowed_origins=tuple(args.allow_origin))
+    if args.no_fast_unmask:
+        wsfast.uninstall()
+    host = "127.0.0.1" if args.simulator == "builtin" else args.host
+    port = 0 if args.simulator == "builtin" else args.port
+    try:
+        sock = server.listen(host, port)
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            raise StartupError(f"port {port} on {host} is in use (another drive server or program?); "
+                               "stop it or choose --port") from None
+        raise StartupError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    return server, sock, session_fn
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.log_level)
+    try:
+        server, sock, session_fn = _build(args)
+    except StartupError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_STARTUP_ERROR
+
+    def on_signal(signum, _frame):
+        server.request_stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    url_host = f"[{server.bound_host}]" if ":" in server.bound_host else server.bound_host
+    print(f"drive server listening on http://{url_host}:{server.bound_port} "
+          f"(model {server.pilot.arch} from {args.model}, runtime {server.pilot.runtime} on {server.pilot.device}, "
+          f"target {args.speed:g} mph, logs in {args.log_dir})", flush=True)
+    if server.bound_host not in ("127.0.0.1", "::1", "localhost"):
+        log.warning("listening on %s: other machines can connect", server.bound_host)
+
+    if session_fn is None:
+        reason = server.serve(sock)
+        log.info("stopped: %s", reason)
+        return 0
+    return _run_builtin(args, server, sock, session_fn)
+
+
+def _run_builtin(args, server, sock, session_fn) -> int:
+    from drive_server.runlog import merge_summary
+
+    result: dict = {}
+
+    def target():
+        try:
+            result["metrics"] = session_fn(server.bound_host, server.bound_port, duration_s=args.duration,
+                                           track=args.track, seed=args.seed, realtime=args.realtime,
+                                           out_dir=args.sim_out)
+        except Exception as exc:  # noqa: BLE001 - reported below, the server must still close its logs
+            log.exception("built-in simulator failed")
+            result["error"] = f"{type(exc).__name__}: {exc}"
+
+    thread = threading.Thread(target=target, name="builtin-sim", daemon=True)
+    thread.start()
+    server.serve(sock, until=lambda: not thread.is_alive() and not server.sessions)
+    thread.join(timeout=5.0)
+    if "error" in result:
+        print(f"error: built-in simulator failed: {result['error']}", file=sys.stderr)
+        return 1
+    metrics = result.get("metrics") or {}
+    if not server.closed_runs:
+        print(json.dumps(metrics, indent=2))
+        return 0
+    run_dir = server.closed_runs[-1]
+    summary = merge_summary(run_dir, metrics)
+    if args.sim_out is None and metrics.get("png"):
+        log.info("top-down view: %s", metrics["png"])
+    print(json.dumps(summary, indent=2))
+    return 0

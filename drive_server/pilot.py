@@ -1,0 +1,151 @@
+"""The pilot: checkpoint -> steering for one camera frame.
+
+Preprocessing is the checkpoint's own PreprocessSpec applied by models.preprocess (the same
+functions training uses); the pilot has no crop, resize or color order of its own.
+Two runtimes give the same steering (tests check it): plain torch, and ONNX Runtime on a graph
+exported in memory from the checkpoint (models.export), which is several times faster on a CPU.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.checkpoint import load_checkpoint
+from models.preprocess import PreprocessSpec, crop_resize, decode_jpeg, to_input_tensor
+
+log = logging.getLogger(__name__)
+
+RUNTIMES = ("auto", "torch", "onnx")
+
+
+class PilotError(RuntimeError):
+    """The pilot cannot be built (runtime or device not available)."""
+
+
+@dataclass
+class Prediction:
+    steering: float          # clamped to [-1, 1]
+    raw_steering: float      # model output before clamping
+    decode_ms: float
+    preprocess_ms: float
+    inference_ms: float
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise PilotError(f"--device {device}: CUDA is not available on this machine")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise PilotError(f"unknown device {device!r} (use auto, cpu, cuda, cuda:N)")
+    return device
+
+
+def default_threads() -> int:
+    """1 thread on machines with <= 2 cores (the simulator needs a core too; two inference
+    threads on a busy 2-core machine raised p99 several-fold here), else 2."""
+    return 1 if (os.cpu_count() or 1) <= 2 else 2
+
+
+class Pilot:
+    """Load a checkpoint and predict steering from JPEG bytes or RGB frames."""
+
+    def __init__(self, checkpoint: str | Path, device: str = "auto", runtime: str = "auto",
+                 threads: int | None = None):
+        if runtime not in RUNTIMES:
+            raise PilotError(f"unknown runtime {runtime!r} (use {', '.join(RUNTIMES)})")
+        self.device = resolve_device(device)
+        self.threads = threads or default_threads()
+        if self.device == "cpu":
+            # One torch thread for preprocessing; more only if torch runs the model (below).
+            torch.set_num_threads(1)
+        self.checkpoint = load_checkpoint(checkpoint, device=self.device)   # CheckpointError
+        self.spec: PreprocessSpec = self.checkpoint.preprocess
+        self.arch = self.checkpoint.arch
+        self.model = self.checkpoint.model
+        self._session = None
+        self._input_name = None
+        if runtime == "onnx" or (runtime == "auto" and self.device == "cpu"):
+            try:
+                self._build_onnx()
+            except Exception as exc:  # noqa: BLE001 - any exporter/runtime failure
+                if runtime == "onnx":
+                    raise PilotError(f"ONNX runtime unavailable: {exc}") from exc
+                log.warning("ONNX Runtime path unavailable (%s); using torch", exc)
+        self.runtime = "onnx" if self._session is not None else "torch"
+        if self.runtime == "torch" and self.device == "cpu":
+            torch.set_num_threads(self.threads)
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.warm_up()
+        log.info("pilot: %s from %s, runtime %s on %s, %d thread(s), input %s", self.arch,
+                 self.checkpoint.path, self.runtime, self.device, self.threads, self.spec.input_hw)
+
+    def _build_onnx(self) -> None:
+        import onnxruntime as ort
+
+        from models.export import export_checkpoint
+
+        started = time.perf_counter()
+        onnx_bytes = export_checkpoint(self.checkpoint)
+        if self.device != "cpu":
+            self.checkpoint.model.to(self.device)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = self.threads
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        providers = ["CPUExecutionProvider"]
+        if self.device.startswith("cuda") and "CUDAExecutionProvider" in ort.get_available_providers():
+            providers.insert(0, "CUDAExecutionProvider")
+        self._session = ort.InferenceSession(onnx_bytes, sess_options=opts, providers=providers)
+        self._input_name = self._session.get_inputs()[0].name
+        log.debug("ONNX export + session in %.2f s", time.perf_counter() - started)
+
+    def warm_up(self, iterations: int = 3) -> None:
+        h, w = self.spec.input_hw
+        x = np.zeros((1, 3, h, w), dtype=np.float32)
+        for _ in range(iterations):
+            self.infer(x)
+
+    def infer(self, x: np.ndarray | torch.Tensor) -> float:
+        """Raw model output for one normalized (1, 3, h, w) input."""
+        if self._session is not None:
+            arr = x.numpy() if isinstance(x, torch.Tensor) else x
+            out = self._session.run(None, {self._input_name: np.ascontiguousarray(arr, dtype=np.float32)})[0]
+            return float(out.reshape(-1)[0])
+        t = torch.as_tensor(x).to(self.device)
+        if self.device == "cpu":
+            t = t.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            return float(self.model(t).reshape(-1)[0])
+
+    def predict_rgb(self, rgb: np.ndarray) -> float:
+        """Clamped steering for one 160x320 RGB frame."""
+        return clamp_steering(self.infer(to_input_tensor(crop_resize(rgb, self.spec), self.spec)))
+
+    def predict_jpeg(self, jpeg: bytes) -> Prediction:
+        """Decode, preprocess and predict one frame, with the time of each stage.
+
+        Raises models.preprocess.ImageDecodeError for bytes that are not a 320x160 image.
+        """
+        t0 = time.perf_counter()
+        rgb = decode_jpeg(jpeg)
+        t1 = time.perf_counter()
+        x = to_input_tensor(crop_resize(rgb, self.spec), self.spec)
+        t2 = time.perf_counter()
+        raw = self.infer(x)
+        t3 = time.perf_counter()
+        if not math.isfinite(raw):
+            raise FloatingPointError(f"model output is not finite: {raw!r}")
+        return Prediction(steering=clamp_steering(raw), raw_steering=raw, decode_ms=(t1 - t0) * 1e3,
+                          preprocess_ms=(t2 - t1) * 1e3, inference_ms=(t3 - t2) * 1e3)
+
+
+def clamp_steering(value: float) -> float:
+    return -1.0 if value < -1.0 else 1.0 if value > 1.0 else float(value)

@@ -1,0 +1,109 @@
+"""The car: a kinematic bicycle with the Unity car's units and limits.
+
+Inputs as the Unity CarController takes them: steering -1..1 (+ = right) maps to a wheel angle
+of +-25 degrees; throttle 0..1 is acceleration; a negative throttle is the foot brake.
+Speed in mph, top speed 30 mph. The wheel angle follows the command with a first-order lag
+(plus a rate limit), and the drive force follows the throttle with a first-order lag, so the
+car responds like a car, not like a cursor. Integrated with a fixed step (PHYSICS_DT_S).
+
+State pose: (x, y) of the car's reference point (midway between the axles), heading
+counter-clockwise from +x, in the world frame of drive_server.sim.track.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from drive_server.sim import PHYSICS_DT_S
+
+MAX_STEER_ANGLE_DEG = 25.0
+MAX_SPEED_MPH = 30.0
+MPS_PER_MPH = 0.44704
+WHEELBASE_M = 2.6
+STEER_TAU_S = 0.08            # wheel angle lag
+STEER_RATE_DEG_S = 250.0      # steering rack limit
+DRIVE_TAU_S = 0.25            # engine response lag
+MAX_ACCEL_MPS2 = 5.0          # full throttle at standstill
+MAX_BRAKE_MPS2 = 9.0          # full foot brake
+ROLLING_DRAG_MPS2 = 0.3       # coasting: rolling resistance ...
+AIR_DRAG_PER_M = 0.005        # ... plus air drag k*v^2 (0.4 m/s^2 in all at 10 mph)
+MAX_LATERAL_ACCEL_MPS2 = 9.0  # tyre grip: the yaw rate cannot exceed a_lat / v
+
+
+@dataclass
+class CarState:
+    x_m: float = 0.0
+    y_m: float = 0.0
+    heading_rad: float = 0.0
+    speed_mps: float = 0.0
+    wheel_angle_deg: float = 0.0    # current wheel angle (+ = right), what telemetry reports
+    drive_accel_mps2: float = 0.0   # lagged drive force
+    throttle: float = 0.0           # last throttle command, clamped to [0, 1] (telemetry value)
+    brake: float = 0.0              # last brake command, 0..1
+
+    @property
+    def speed_mph(self) -> float:
+        return self.speed_mps / MPS_PER_MPH
+
+    @property
+    def steering_norm(self) -> float:
+        return self.wheel_angle_deg / MAX_STEER_ANGLE_DEG
+
+
+class Car:
+    """Kinematic bicycle with lagged steering and drive; step() advances one physics step."""
+
+    def __init__(self, state: CarState | None = None, dt_s: float = PHYSICS_DT_S):
+        self.state = state or CarState()
+        self.dt_s = float(dt_s)
+        self.steering_cmd = 0.0
+        self.throttle_cmd = 0.0
+
+    def reset(self, x_m: float, y_m: float, heading_rad: float, speed_mph: float = 0.0) -> None:
+        self.state = CarState(x_m, y_m, heading_rad, speed_mph * MPS_PER_MPH)
+        self.steering_cmd = 0.0
+        self.throttle_cmd = 0.0
+
+    def command(self, steering: float, throttle: float) -> None:
+        """Set the command as the simulator applies it: steering clamped to [-1, 1], throttle to
+        [-1, 1] (negative: foot brake)."""
+        if not (math.isfinite(steering) and math.isfinite(throttle)):
+            raise ValueError(f"non-finite command steering={steering} throttle={throttle}")
+        self.steering_cmd = min(1.0, max(-1.0, float(steering)))
+        self.throttle_cmd = min(1.0, max(-1.0, float(throttle)))
+
+    def step(self) -> None:
+        st = self.state
+        dt = self.dt_s
+        # steering: first-order lag toward the commanded angle, rate-limited
+        target_deg = self.steering_cmd * MAX_STEER_ANGLE_DEG
+        d_deg = (target_deg - st.wheel_angle_deg) * min(1.0, dt / STEER_TAU_S)
+        max_d = STEER_RATE_DEG_S * dt
+        st.wheel_angle_deg += max(-max_d, min(max_d, d_deg))
+        # drive: throttle 0..1 is acceleration, negative brakes; top speed is a hard limit (Unity)
+        st.throttle = max(0.0, self.throttle_cmd)
+        st.brake = max(0.0, -self.throttle_cmd)
+        v_top = MAX_SPEED_MPH * MPS_PER_MPH
+        target_acc = MAX_ACCEL_MPS2 * st.throttle
+        st.drive_accel_mps2 += (target_acc - st.drive_accel_mps2) * min(1.0, dt / DRIVE_TAU_S)
+        drag = (ROLLING_DRAG_MPS2 + AIR_DRAG_PER_M * st.speed_mps ** 2) if st.speed_mps > 0 else 0.0
+        acc = st.drive_accel_mps2 - drag - MAX_BRAKE_MPS2 * st.brake
+        st.speed_mps = min(v_top, max(0.0, st.speed_mps + acc * dt))
+        # kinematic bicycle about the mid-axle point (slip angle beta), + wheel angle = right
+        delta = math.radians(st.wheel_angle_deg)
+        beta = math.atan(0.5 * math.tan(delta))
+        yaw_rate = -st.speed_mps * math.cos(beta) * math.tan(delta) / WHEELBASE_M
+        if st.speed_mps > 0.5:
+            lim = MAX_LATERAL_ACCEL_MPS2 / st.speed_mps
+            yaw_rate = max(-lim, min(lim, yaw_rate))
+        move = st.heading_rad - beta
+        st.x_m += st.speed_mps * math.cos(move) * dt
+        st.y_m += st.speed_mps * math.sin(move) * dt
+        st.heading_rad = (st.heading_rad + yaw_rate * dt + math.pi) % (2 * math.pi) - math.pi
+
+    def advance(self, duration_s: float) -> int:
+        """Run whole physics steps covering duration_s; returns the number of steps."""
+        n = max(0, int(round(duration_s / self.dt_s)))
+        for _ in range(n):
+            self.step()
+        return n

@@ -1,0 +1,112 @@
+"""The expert driver that produces training data: pure pursuit on the center line.
+
+To teach a model to come back to the center (the classic weakness of imitation data that only
+ever shows a perfect driver), the expert
+- weaves gently: its pursuit target slides sideways by a slow random offset (up to ~0.7 m);
+- recovers: every few seconds the car is displaced (cross-track up to +-2.2 m, heading up to
+  +-10 degrees) and the expert's corrections back to the center are what gets recorded;
+- varies its target speed around ~10 mph (default 8-13 mph, new value every few seconds).
+Everything is drawn from one seeded generator, so a recording is reproducible.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drive_server.sim.car import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, WHEELBASE_M
+from drive_server.sim.world import World
+
+
+def pure_pursuit_steering(world: World, lookahead_m: float, lateral_offset_m: float = 0.0) -> float:
+    """Normalized steering (-1..1, + = right) that steers toward the center line point
+    lookahead_m ahead (shifted lateral_offset_m to the right)."""
+    st = world.car.state
+    x, y, _ = world.track.pose_at(world.s_m + lookahead_m, lateral_offset_m)
+    dx, dy = x - st.x_m, y - st.y_m
+    c, s = math.cos(st.heading_rad), math.sin(st.heading_rad)
+    fwd = c * dx + s * dy
+    left = -s * dx + c * dy
+    ld = math.hypot(fwd, left)
+    alpha = math.atan2(left, fwd)
+    kappa = 2.0 * math.sin(alpha) / max(ld, 1e-3)
+    delta_left_deg = math.degrees(math.atan(kappa * WHEELBASE_M))
+    return max(-1.0, min(1.0, -delta_left_deg / MAX_STEER_ANGLE_DEG))
+
+
+@dataclass
+class ExpertConfig:
+    speed_min_mph: float = 8.0
+    speed_max_mph: float = 13.0
+    speed_change_s: float = 6.0
+    weave_amp_m: float = 0.7
+    weave_period_s: float = 7.0
+    perturb_every_s: tuple[float, float] = (3.0, 7.0)
+    perturb_cte_m: float = 2.2
+    perturb_heading_deg: float = 10.0
+    recover_s: float = 2.5          # after a perturbation: no weaving while it recovers
+
+
+class ExpertDriver:
+    """Call act(world, dt_s) every control tick; returns (steering, throttle)."""
+
+    def __init__(self, seed: int = 0, config: ExpertConfig | None = None, perturb: bool = True):
+        self.cfg = config or ExpertConfig()
+        self.rng = np.random.default_rng(seed)
+        self.perturb = perturb
+        self.t_s = 0.0
+        self.target_mph = self._draw_speed()
+        self.next_speed_s = self.cfg.speed_change_s
+        self.next_perturb_s = self._draw_perturb_gap()
+        self.recovering_until_s = 0.0
+        self.weave_phase = float(self.rng.uniform(0, 2 * math.pi))
+        self.weave_amp_m = float(self.rng.uniform(0.0, self.cfg.weave_amp_m))
+
+    def _draw_speed(self) -> float:
+        return float(self.rng.uniform(self.cfg.speed_min_mph, self.cfg.speed_max_mph))
+
+    def _draw_perturb_gap(self) -> float:
+        lo, hi = self.cfg.perturb_every_s
+        return self.t_s + float(self.rng.uniform(lo, hi))
+
+    def maybe_perturb(self, world: World) -> bool:
+        """Displace the car now and then (a recovery scenario). True when it did."""
+        if not self.perturb or self.t_s < self.next_perturb_s:
+            return False
+        self.next_perturb_s = self._draw_perturb_gap()
+        cte = float(self.rng.uniform(-self.cfg.perturb_cte_m, self.cfg.perturb_cte_m))
+        # mostly heading away from the center (the dangerous case), sometimes toward it
+        sign = -1.0 if cte > 0 else 1.0
+        if self.rng.random() < 0.3:
+            sign = -sign
+        herr = math.radians(float(self.rng.uniform(0.0, self.cfg.perturb_heading_deg))) * sign
+        speed = world.car.state.speed_mph
+        wheel = world.car.state.wheel_angle_deg
+        x, y, h = world.track.pose_at(world.s_m, cte, herr)
+        st = world.car.state
+        st.x_m, st.y_m, st.heading_rad = x, y, h
+        st.wheel_angle_deg = wheel
+        st.speed_mps = speed * MPS_PER_MPH
+        tp = world.track.locate(x, y)
+        world.cte_m, world.index, world.s_m = tp.cte_m, tp.index, tp.s_m
+        self.recovering_until_s = self.t_s + self.cfg.recover_s
+        return True
+
+    def act(self, world: World, dt_s: float) -> tuple[float, float]:
+        self.t_s += dt_s
+        if self.t_s >= self.next_speed_s:
+            self.target_mph = self._draw_speed()
+            self.next_speed_s = self.t_s + self.cfg.speed_change_s
+            self.weave_amp_m = float(self.rng.uniform(0.0, self.cfg.weave_amp_m))
+        st = world.car.state
+        v = st.speed_mps
+        lookahead = max(5.0, 0.9 * v + 3.0)
+        offset = 0.0
+        if self.t_s >= self.recovering_until_s:
+            offset = self.weave_amp_m * math.sin(2 * math.pi * self.t_s / self.cfg.weave_period_s
+                                                 + self.weave_phase)
+        steering = pure_pursuit_steering(world, lookahead, offset)
+        err = self.target_mph - st.speed_mph
+        throttle = max(-1.0, min(1.0, 0.08 * self.target_mph / 10.0 + 0.25 * err))
+        return steering, throttle

@@ -1,0 +1,305 @@
+"""Closed-loop roads for the built-in simulator, modelled on the Udacity lake track.
+
+World frame: x east, y north, metres; heading angles counter-clockwise from +x (radians).
+A track is a closed center line sampled every ``SAMPLE_SPACING_M`` along its arc length,
+driven in the direction of increasing arc length s. The asphalt is ``ROAD_WIDTH_M`` wide.
+
+Sign convention (used everywhere in the simulator): the cross-track error is **positive when
+the car is right of the center line** (looking along the driving direction), and a positive
+heading error means the car points left of the road direction (counter-clockwise).
+
+Named tracks: ``lake`` (the fixed default) and tracks generated from fixed seeds. Training and
+held-out sets are listed in TRAIN_TRACKS / HELDOUT_TRACKS so that a model can be tested on
+roads it has never seen. ``make_track(seed=N)`` builds any other procedural track.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+ROAD_WIDTH_M = 8.0
+HALF_WIDTH_M = ROAD_WIDTH_M / 2.0
+SAMPLE_SPACING_M = 0.5
+MIN_RADIUS_M = 14.0          # tightest bend a generated track may have
+MIN_SEPARATION_M = 28.0      # distance between non-neighbouring parts of the road (center lines)
+CURB_RADIUS_M = 80.0         # bends tighter than this get red-and-white curbs
+
+# Wheel contact points in the car frame (forward, left), metres: the car is 1.8 m wide overall,
+# wheel centers 0.8 m either side, axles 1.3 m ahead of / behind the car's reference point.
+WHEEL_POINTS_M = ((1.3, 0.8), (1.3, -0.8), (-1.3, 0.8), (-1.3, -0.8))
+
+
+HINT_WINDOW = 120            # samples searched either side of a hint (60 m)
+_HINT_OFFSETS = np.arange(-HINT_WINDOW, HINT_WINDOW + 1)
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Wrap an angle to [-pi, pi)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class TrackPoint:
+    """Where a point lies relative to the track."""
+
+    s_m: float            # arc length of the nearest center-line point, [0, length)
+    cte_m: float          # signed cross-track error: + = right of center
+    road_heading_rad: float
+    index: int            # index of the nearest center-line sample
+    curvature_1pm: float  # signed curvature at that point (+ = left turn)
+
+
+class Track:
+    """A closed center line with its geometry queries."""
+
+    def __init__(self, name: str, points_m: np.ndarray, seed: int | None = None,
+                 half_width_m: float = HALF_WIDTH_M):
+        pts = np.asarray(points_m, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 16:
+            raise ValueError("points_m must be an (N>=16, 2) array of a closed curve")
+        self.name = name
+        self.seed = seed
+        self.half_width_m = float(half_width_m)
+        self.points = _resample_closed(pts, SAMPLE_SPACING_M)
+        n = len(self.points)
+        nxt = np.roll(self.points, -1, axis=0)
+        seg = nxt - self.points
+        self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        self.length_m = float(self.seg_len.sum())
+        self.s = np.concatenate([[0.0], np.cumsum(self.seg_len)[:-1]])
+        # central-difference tangents
+        d = np.roll(self.points, -1, axis=0) - np.roll(self.points, 1, axis=0)
+        self.heading = np.arctan2(d[:, 1], d[:, 0])
+        self.tangent = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
+        self.right = np.stack([self.tangent[:, 1], -self.tangent[:, 0]], axis=1)
+        dh = wrap_angle(np.roll(self.heading, -1) - np.roll(self.heading, 1))
+        self.curvature = dh / (2 * SAMPLE_SPACING_M)
+        self.n = n
+        self._seg_unit = seg / self.seg_len[:, None]
+
+    # ------------------------------------------------------------------ geometry
+    def locate(self, x_m: float, y_m: float) -> TrackPoint:
+        """Nearest center-line point, signed cross-track error and road heading at (x, y)."""
+        s, cte, idx = self.locate_many(np.array([[x_m, y_m]]))
+        i = int(idx[0])
+        return TrackPoint(float(s[0]), float(cte[0]), float(self.heading[i]), i,
+                          float(self.curvature[i]))
+
+    def locate_many(self, xy_m: np.ndarray, hint: int | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vectorized locate: (s_m, cte_m, index) arrays for an (M, 2) array of points.
+
+        hint: index of a sample known to be near (the car's last one): only +-HINT_WINDOW
+        samples around it are searched, which is exact for points on or near the road because
+        other parts of the road are at least MIN_SEPARATION_M away.
+        """
+        q = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        if hint is None:
+            d2 = ((q[:, None, :] - self.points[None, :, :]) ** 2).sum(axis=2)
+            i = d2.argmin(axis=1)
+        else:
+            cand = (int(hint) + _HINT_OFFSETS) % self.n
+            pc = self.points[cand]
+            d2 = ((q[:, None, :] - pc[None, :, :]) ** 2).sum(axis=2)
+            i = cand[d2.argmin(axis=1)]
+        # refine on the two segments touching the nearest vertex
+        best_s = np.empty(len(q))
+        best_cte = np.empty(len(q))
+        best_d = np.full(len(q), np.inf)
+        for j in (i - 1) % self.n, i:
+            a = self.points[j]
+            u = self._seg_unit[j]
+            rel = q - a
+            t = np.clip((rel * u).sum(axis=1), 0.0, self.seg_len[j])
+            foot = a + u * t[:, None]
+            off = q - foot
+            dist = np.hypot(off[:, 0], off[:, 1])
+            better = dist < best_d
+            right = np.stack([u[:, 1], -u[:, 0]], axis=1)
+            cte = (off * right).sum(axis=1)
+            best_d = np.where(better, dist, best_d)
+            best_cte = np.where(better, cte, best_cte)
+            best_s = np.where(better, (self.s[j] + t) % self.length_m, best_s)
+        return best_s, best_cte, i
+
+    def heading_error(self, heading_rad: float, index: int) -> float:
+        """Car heading minus road heading, wrapped to [-pi, pi) (+ = pointing left of the road)."""
+        return float(wrap_angle(heading_rad - self.heading[index]))
+
+    def wheel_ctes(self, x_m: float, y_m: float, heading_rad: float, hint: int | None = None
+                   ) -> np.ndarray:
+        """Signed cross-track errors of the four wheel contact points."""
+        c, s = math.cos(heading_rad), math.sin(heading_rad)
+        pts = np.array([[x_m + c * f - s * l, y_m + s * f + c * l] for f, l in WHEEL_POINTS_M])
+        return self.locate_many(pts, hint)[1]
+
+    def is_off_track(self, x_m: float, y_m: float, heading_rad: float, hint: int | None = None
+                     ) -> bool:
+        """True when a wheel's contact point has left the asphalt."""
+        return bool(np.abs(self.wheel_ctes(x_m, y_m, heading_rad, hint)).max() > self.half_width_m)
+
+    def pose_at(self, s_m: float, cte_m: float = 0.0, heading_error_rad: float = 0.0
+                ) -> tuple[float, float, float]:
+        """World pose (x, y, heading) at arc length s, offset cte_m to the right."""
+        s_m = s_m % self.length_m
+        i = int(np.searchsorted(self.s, s_m, side="right") - 1) % self.n
+        t = s_m - self.s[i]
+        p = self.points[i] + self._seg_unit[i] * t
+        r = np.array([self._seg_unit[i][1], -self._seg_unit[i][0]])
+        p = p + r * cte_m
+        return float(p[0]), float(p[1]), float(self.heading[i] + heading_error_rad)
+
+    def point_at(self, s_m: float) -> np.ndarray:
+        x, y, _ = self.pose_at(s_m)
+        return np.array([x, y])
+
+    def curvature_at(self, s_m: float) -> float:
+        i = int(np.searchsorted(self.s, s_m % self.length_m, side="right") - 1) % self.n
+        return float(self.curvature[i])
+
+    def progress_delta(self, s_prev_m: float, s_now_m: float) -> float:
+        """Signed distance travelled along the track between two arc lengths (handles wrap)."""
+        d = (s_now_m - s_prev_m) % self.length_m
+        return d - self.length_m if d > self.length_m / 2 else d
+
+    @property
+    def bounds_m(self) -> tuple[float, float, float, float]:
+        (x0, y0), (x1, y1) = self.points.min(axis=0), self.points.max(axis=0)
+        return float(x0), float(y0), float(x1), float(y1)
+
+    @property
+    def min_radius_m(self) -> float:
+        return float(1.0 / max(np.abs(self.curvature).max(), 1e-9))
+
+    def describe(self) -> dict:
+        return {"name": self.name, "seed": self.seed, "length_m": round(self.length_m, 1),
+                "min_radius_m": round(self.min_radius_m, 1),
+                "direction": "counter-clockwise" if self.signed_area() > 0 else "clockwise"}
+
+    def signed_area(self) -> float:
+        x, y = self.points[:, 0], self.points[:, 1]
+        return float(0.5 * (x * np.roll(y, -1) - np.roll(x, -1) * y).sum())
+
+    def self_check(self) -> None:
+        """Raise ValueError unless the road is smooth enough and never comes near itself."""
+        if self.min_radius_m < MIN_RADIUS_M:
+            raise ValueError(f"{self.name}: bend radius {self.min_radius_m:.1f} m < {MIN_RADIUS_M} m")
+        sep = min_separation_m(self.points, self.s, self.length_m)
+        if sep < MIN_SEPARATION_M:
+            raise ValueError(f"{self.name}: road comes within {sep:.1f} m of itself")
+
+
+def min_separation_m(points: np.ndarray, s: np.ndarray, length_m: float,
+                     neighbour_arc_m: float = 60.0) -> float:
+    """Smallest distance between center-line points more than neighbour_arc_m apart in arc length."""
+    best = np.inf
+    step = 4   # every 2 m is plenty for the check
+    p = points[::step]
+    ss = s[::step]
+    for k in range(0, len(p), 256):
+        blk = p[k:k + 256]
+        d = np.hypot(blk[:, None, 0] - p[None, :, 0], blk[:, None, 1] - p[None, :, 1])
+        ds = np.abs(ss[k:k + 256, None] - ss[None, :])
+        ds = np.minimum(ds, length_m - ds)
+        d[ds < neighbour_arc_m] = np.inf
+        best = min(best, float(d.min()))
+    return best
+
+
+def _resample_closed(pts: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Resample a closed polyline at (almost) equal arc-length spacing."""
+    closed = np.vstack([pts, pts[:1]])
+    seg = np.hypot(*np.diff(closed, axis=0).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    n = max(16, int(round(total / spacing_m)))
+    t = np.arange(n) * (total / n)
+    return np.stack([np.interp(t, cum, closed[:, 0]), np.interp(t, cum, closed[:, 1])], axis=1)
+
+
+def polar_track(name: str, radius_m: float, harmonics: list[tuple[int, float, float]],
+                seed: int | None = None, clockwise: bool = False, samples: int = 4096) -> Track:
+    """r(theta) = radius * (1 + sum a_k cos(k theta + phi_k)): a star-shaped curve (never crosses
+    itself while r > 0), squashed/rotated by the harmonics into bends of varying radius."""
+    theta = np.linspace(0.0, 2 * math.pi, samples, endpoint=False)
+    r = np.ones_like(theta)
+    for k, a, phi in harmonics:
+        r += a * np.cos(k * theta + phi)
+    if r.min() <= 0.2:
+        raise ValueError(f"{name}: polar radius not positive")
+    r *= radius_m
+    pts = np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+    if clockwise:
+        pts = pts[::-1].copy()
+    return Track(name, pts, seed=seed)
+
+
+# The default track: a lake-track-like loop (about 1.0 km, tightest bend 27 m) with sweepers,
+# tight bends and S-sections. Counter-clockwise, like the lake track's usual direction.
+LAKE_HARMONICS = [(2, 0.2215, 4.693), (3, 0.1644, 4.594), (4, 0.1230, 5.620), (5, 0.0924, 2.655)]
+LAKE_RADIUS_M = 137.0
+
+
+def generate_track(seed: int, name: str | None = None, max_tries: int = 200) -> Track:
+    """A procedural closed track from a seed: same seed, same track. Bends of varying radius,
+    no bend tighter than MIN_RADIUS_M, no part of the road near another; either direction."""
+    rng = np.random.default_rng(seed)
+    for _ in range(max_tries):
+        radius = rng.uniform(110.0, 170.0)
+        harmonics = []
+        for k in range(2, 7):
+            amp = rng.uniform(0.0, 0.32 / (k - 1) ** 0.9)
+            harmonics.append((k, float(amp), float(rng.uniform(0, 2 * math.pi))))
+        clockwise = bool(rng.integers(0, 2))
+        try:
+            track = polar_track(name or f"seed{seed}", radius, harmonics, seed=seed,
+                                clockwise=clockwise)
+            track.self_check()
+        except ValueError:
+            continue
+        if track.min_radius_m > 60.0:   # want at least one real bend
+            continue
+        return track
+    raise RuntimeError(f"no valid track for seed {seed} in {max_tries} tries")
+
+
+#: name -> seed of the named procedural tracks (None: the fixed lake track).
+NAMED_TRACKS: dict[str, int | None] = {
+    "lake": None,
+    "meadow": 11, "dunes": 23, "ridge": 37, "pines": 41,       # training tracks
+    "canyon": 101, "valley": 113, "coast": 127,                # held out
+}
+DEFAULT_TRACK = "lake"
+TRAIN_TRACKS = ("lake", "meadow", "dunes", "ridge", "pines")
+HELDOUT_TRACKS = ("canyon", "valley", "coast")
+
+
+@lru_cache(maxsize=16)
+def get_track(name: str | None = None, seed: int | None = None) -> Track:
+    """A named track (default: 'lake') or, with seed, the procedural track of that seed."""
+    if seed is not None and name is None:
+        return generate_track(int(seed))
+    name = name or DEFAULT_TRACK
+    if name not in NAMED_TRACKS:
+        if name.startswith("seed") and name[4:].isdigit():
+            return generate_track(int(name[4:]))
+        raise KeyError(f"unknown track {name!r}; known: {', '.join(NAMED_TRACKS)} or seedN")
+    s = NAMED_TRACKS[name]
+    if s is None:
+        track = polar_track("lake", LAKE_RADIUS_M, LAKE_HARMONICS)
+        track.self_check()
+        return track
+    return generate_track(s, name=name)
+
+
+def list_tracks() -> list[dict]:
+    """Describe every named track, with its role (train / held-out)."""
+    out = []
+    for name in NAMED_TRACKS:
+        d = get_track(name).describe()
+        d["role"] = "train" if name in TRAIN_TRACKS else "held-out"
+        out.append(d)
+    return out

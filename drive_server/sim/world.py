@@ -1,0 +1,112 @@
+"""One simulated world: a track, a car on it, its cameras and the run's metrics."""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from drive_server.sim import PHYSICS_DT_S
+from drive_server.sim.car import Car
+from drive_server.sim.metrics import INTERVENTION_CTE_M, RunMetrics
+from drive_server.sim.render import Renderer, encode_jpeg
+from drive_server.sim.track import Track, get_track
+
+log = logging.getLogger(__name__)
+
+# a wheel contact point is at most this far from the car's reference point
+_WHEEL_REACH_M = 1.6
+
+
+def resolve_track(track: str | Track | None = None, seed: int | None = None) -> Track:
+    """A Track object from a name, a seed (procedural track) or nothing (the default track)."""
+    if isinstance(track, Track):
+        return track
+    if track is None and seed is not None:
+        return get_track(None, int(seed))
+    return get_track(track)
+
+
+class World:
+    """Track + car + cameras. advance() runs physics and keeps the metrics and the end state."""
+
+    def __init__(self, track: str | Track | None = None, seed: int | None = None,
+                 start_s_m: float = 0.0, start_speed_mph: float = 0.0, mode: str = "time-on-track"):
+        self.track = resolve_track(track, seed)
+        self.renderer = Renderer(self.track)
+        self.car = Car()
+        self.mode = mode
+        self.seed = seed
+        self.reset(start_s_m, start_speed_mph)
+
+    def reset(self, start_s_m: float = 0.0, start_speed_mph: float = 0.0, cte_m: float = 0.0,
+              heading_error_rad: float = 0.0) -> None:
+        x, y, h = self.track.pose_at(start_s_m, cte_m, heading_error_rad)
+        self.car.reset(x, y, h, start_speed_mph)
+        tp = self.track.locate(x, y)
+        self.s_m = tp.s_m
+        self.cte_m = tp.cte_m
+        self.index = tp.index
+        self.off_track = False
+        self.time_s = 0.0
+        self.metrics = RunMetrics(self.track.name, self.track.seed if self.seed is None else self.seed,
+                                  mode=self.mode)
+
+    # ------------------------------------------------------------------ physics
+    def step_physics(self) -> None:
+        """One physics step; updates cross-track error, progress, off-track and metrics."""
+        self.car.step()
+        st = self.car.state
+        s, cte, idx = self.track.locate_many(np.array([[st.x_m, st.y_m]]), self.index)
+        s_new, self.cte_m, self.index = float(s[0]), float(cte[0]), int(idx[0])
+        progress = self.track.progress_delta(self.s_m, s_new)
+        self.s_m = s_new
+        self.time_s += self.car.dt_s
+        self.metrics.add_sample(self.car.dt_s, progress, self.cte_m, st.speed_mph, st.x_m, st.y_m,
+                                self.track.length_m)
+        if self.mode == "autonomy":
+            if abs(self.cte_m) > INTERVENTION_CTE_M:
+                self.metrics.intervention()
+                x, y, h = self.track.pose_at(self.s_m)
+                st.x_m, st.y_m, st.heading_rad = x, y, h
+                self.cte_m = 0.0
+            return
+        if abs(self.cte_m) > self.track.half_width_m - _WHEEL_REACH_M:
+            if self.track.is_off_track(st.x_m, st.y_m, st.heading_rad, self.index):
+                self.off_track = True
+                self.metrics.off_track = True
+
+    def advance(self, duration_s: float, stop_when_off: bool = True) -> int:
+        """Run whole physics steps for duration_s (stops early once off track); returns steps."""
+        n = max(0, int(round(duration_s / self.car.dt_s)))
+        for i in range(n):
+            self.step_physics()
+            if stop_when_off and self.off_track:
+                return i + 1
+        return n
+
+    # ------------------------------------------------------------------ sensors
+    def heading_error_rad(self) -> float:
+        return self.track.heading_error(self.car.state.heading_rad, self.index)
+
+    def lap(self) -> int:
+        return self.metrics.laps
+
+    def frame_bgr(self, camera: str = "center") -> np.ndarray:
+        st = self.car.state
+        return self.renderer.render(st.x_m, st.y_m, st.heading_rad, camera)
+
+    def frame_rgb(self, camera: str = "center") -> np.ndarray:
+        return self.frame_bgr(camera)[:, :, ::-1].copy()
+
+    def frame_jpeg(self, camera: str = "center") -> bytes:
+        return encode_jpeg(self.frame_bgr(camera))
+
+    def info(self) -> dict:
+        st = self.car.state
+        return {"speed_mph": st.speed_mph, "cte_m": self.cte_m, "lap": self.lap(),
+                "off_track": self.off_track, "s_m": self.s_m, "time_s": self.time_s,
+                "heading_error_rad": self.heading_error_rad(),
+                "wheel_angle_deg": st.wheel_angle_deg, "distance_m": self.metrics.distance_m}
+
+
+__all__ = ["World", "resolve_track", "PHYSICS_DT_S"]

@@ -1,0 +1,147 @@
+"""Training samples from recordings: camera choice, split by time, decode-once cache, augmentation.
+
+- Each JPEG is decoded ONCE with models.preprocess.read_image and cropped/resized with
+  crop_resize into one uint8 array (N, h, w, 3) (about 40 KB per LaksNet image); batches become
+  float only at the end, through to_input_tensor. `cache=False` decodes per sample instead
+  (benchmarks/bench_train_cache.py compares the two).
+- Side cameras: the left image is labelled steering + correction, the right one steering -
+  correction (seen from the left camera, the car must steer right to get back to the center).
+- Split by time: neighbouring frames at 15 Hz are near-duplicates, so a random split leaks.
+  split_by_time cuts each recording into contiguous blocks of `block_rows` rows, sends every
+  k-th block (k = round(1 / val_fraction)) to validation and drops `guard_rows` training rows
+  on each side of every validation block.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from models.augment import AugmentConfig, augment
+from models.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
+from models.recordings import RecordingRow
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Sample:
+    path: Path
+    steering: float
+    camera: str
+    recording: str
+    row_index: int
+
+
+def split_by_time(rows: list[RecordingRow], val_fraction: float, block_rows: int = 100,
+                  guard_rows: int = 5) -> tuple[list[RecordingRow], list[RecordingRow]]:
+    """Split ONE recording's rows (in time order) into contiguous train/val blocks."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    if val_fraction == 0.0 or not rows:
+        return list(rows), []
+    n = len(rows)
+    k = max(2, round(1.0 / val_fraction))
+    block_rows = max(1, min(block_rows, n // k if n >= k else 1))
+    n_blocks = (n + block_rows - 1) // block_rows
+    is_val = np.zeros(n, bool)
+    # Blocks k//2, k//2 + k, ...: validation comes from the middle of the recording too, not only its end.
+    for b in range(k // 2, n_blocks, k):
+        is_val[b * block_rows:(b + 1) * block_rows] = True
+    if not is_val.any():
+        is_val[n - max(1, int(n * val_fraction)):] = True
+    near_val = is_val.copy()
+    for g in range(1, guard_rows + 1):
+        near_val[g:] |= is_val[:-g]
+        near_val[:-g] |= is_val[g:]
+    train = [r for r, v, nv in zip(rows, is_val, near_val) if not nv]
+    val = [r for r, v in zip(rows, is_val) if v]
+    return train, val
+
+
+def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
+                 side_cameras: bool = True, keep_zero_fraction: float = 1.0,
+                 seed: int = 0) -> list[Sample]:
+    """Samples for rows: the center image, plus left/right with +-correction when asked.
+
+    keep_zero_fraction < 1 drops that share of rows whose recorded steering is exactly 0
+    (65-77 % of keyboard-driven rows), chosen reproducibly from `seed`.
+    """
+    rng = np.random.default_rng(seed)
+    out: list[Sample] = []
+    for r in rows:
+        if r.steering == 0.0 and keep_zero_fraction < 1.0 and rng.random() >= keep_zero_fraction:
+            continue
+        out.append(Sample(r.center, r.steering, "center", r.recording, r.row_index))
+        if side_cameras:
+            if r.left is not None:
+                out.append(Sample(r.left, float(np.clip(r.steering + steering_correction, -1, 1)),
+                                  "left", r.recording, r.row_index))
+            if r.right is not None:
+                out.append(Sample(r.right, float(np.clip(r.steering - steering_correction, -1, 1)),
+                                  "right", r.recording, r.row_index))
+    return out
+
+
+def load_model_image(path: Path, spec: PreprocessSpec) -> np.ndarray:
+    """One image file -> uint8 (h, w, 3) model image, through the project's only decoder."""
+    return crop_resize(read_image(path), spec)
+
+
+def build_cache(paths: list[Path], spec: PreprocessSpec, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Decode and preprocess every image once -> (uint8 (N, h, w, 3), bool ok mask)."""
+    h, w = spec.input_hw
+    cache = np.zeros((len(paths), h, w, 3), np.uint8)
+    ok = np.ones(len(paths), bool)
+    for i, p in enumerate(tqdm(paths, desc="decoding frames", unit="img", disable=not progress)):
+        try:
+            cache[i] = load_model_image(p, spec)
+        except (ImageDecodeError, OSError) as exc:
+            ok[i] = False
+            log.warning("skipping %s: %s", p, exc)
+    return cache, ok
+
+
+class SteeringDataset(Dataset):
+    """(uint8 (h, w, 3) image tensor, float32 steering) pairs; augmentation is per sample.
+
+    Augmentation randomness comes from (seed, epoch, index), so it is reproducible and the
+    same whatever the number of DataLoader workers or DDP processes.
+    """
+
+    def __init__(self, samples: list[Sample], spec: PreprocessSpec, augment_cfg: AugmentConfig | None = None,
+                 seed: int = 0, cache: bool = True, progress: bool = False):
+        self.spec = spec
+        self.augment_cfg = augment_cfg if augment_cfg is not None else AugmentConfig.none()
+        self.seed = seed
+        self.epoch = 0
+        self.cached = cache
+        self.frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
+        if cache:
+            images, ok = build_cache([s.path for s in samples], spec, progress=progress)
+            self.images = images[ok]
+            samples = [s for s, good in zip(samples, ok) if good]
+        else:
+            self.images = None
+        self.samples = samples
+        self.steering = np.array([s.steering for s in samples], np.float32)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        img = self.images[i] if self.cached else load_model_image(self.samples[i].path, self.spec)
+        steering = float(self.steering[i])
+        if self.augment_cfg.enabled:
+            rng = np.random.default_rng((self.seed, self.epoch, i))
+            img, steering = augment(img, steering, self.augment_cfg, rng, self.frame_to_model_x,
+                                    self.spec.color_space)
+        return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor(steering, dtype=torch.float32)

@@ -1,0 +1,410 @@
+"""Train a steering model on simulator recordings.
+
+    python -m models.train --data REC [REC ...] --arch laksnet --epochs 10 --out checkpoints/x.pt
+    torchrun --nproc_per_node=2 -m models.train --data REC ... (DistributedDataParallel)
+
+or from Python: `train(TrainConfig(data=["rec1", "rec2"], arch="laksnet", out="x.pt")) -> Path`.
+
+MSE loss, Adam. The checkpoint written to --out holds the weights of the epoch with the lowest
+validation loss (the last epoch when there is no validation set) and the full provenance; a loss
+plot `<out stem>_loss.png` is written beside it. Any recording in the simulator's format works
+(Unity or the built-in simulator).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import datetime
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader, DistributedSampler, Subset
+from tqdm import tqdm
+
+from models.augment import AugmentConfig
+from models.checkpoint import save_checkpoint
+from models.dataset import SteeringDataset, make_samples, split_by_time
+from models.distributed import DistContext, all_reduce_sum, barrier, cleanup, init_distributed
+from models.preprocess import to_input_tensor
+from models.recordings import read_recordings
+from models.registry import create_model, get_preprocess
+
+log = logging.getLogger("models.train")
+
+DEFAULT_LR = 1e-3   # the paper's 0.1 diverges with Adam: see docs/models.md (lr study)
+
+
+@dataclass
+class TrainConfig:
+    data: list[str]
+    arch: str = "laksnet"
+    arch_args: dict = field(default_factory=dict)
+    weights_path: str | None = None          # local ImageNet weights for a backbone (init only)
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = DEFAULT_LR
+    lr_schedule: str = "constant"            # or "cosine"
+    weight_decay: float = 0.0
+    out: str = "checkpoints/model.pt"
+    seed: int = 0
+    val_data: list[str] = field(default_factory=list)
+    val_fraction: float = 0.2
+    block_rows: int = 100
+    guard_rows: int = 5
+    device: str = "auto"
+    steering_correction: float = 0.2
+    side_cameras: bool = True
+    keep_zero_fraction: float = 1.0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    workers: int = 0
+    threads: int | None = None
+    cache: bool = True
+    progress: bool = True
+    time_limit_min: float | None = None      # stop after the epoch that crosses this wall time
+    plot: bool = True
+
+
+def resolve_device(name: str, ctx_local_rank: int = 0) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda asked for, but CUDA is not available")
+        return torch.device("cuda", ctx_local_rank)
+    return torch.device(name)
+
+
+def _recording_info(recs) -> list[dict]:
+    return [{"path": str(r.root), "rows": len(r.rows), "report": r.report.to_dict()} for r in recs]
+
+
+def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device) -> torch.Tensor:
+    return to_input_tensor(images_u8, spec).to(device, non_blocking=True)
+
+
+def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False) -> tuple[float, int]:
+    """One pass; returns (sum of squared errors, sample count) of this process."""
+    training = optimizer is not None
+    model.train(training)
+    sse, n = 0.0, 0
+    bar = tqdm(loader, desc=desc, unit="batch", leave=False, disable=not show)
+    with torch.set_grad_enabled(training):
+        for images, target in bar:
+            x = _batch_to_input(images, spec, device)
+            y = target.to(device).view(-1, 1)
+            pred = model(x)
+            loss = loss_fn(pred, y)
+            if training:
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+            batch_n = y.shape[0]
+            sse += float(loss.detach()) * batch_n
+            n += batch_n
+            if show:
+                bar.set_postfix(loss=f"{sse / max(n, 1):.4f}")
+    return sse, n
+
+
+def _plot(history: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.plot(epochs, [h["train_loss"] for h in history], "o-", label="train MSE (augmented, all cameras)")
+    val = [h["val_loss"] for h in history]
+    if any(v is not None for v in val):
+        ax.plot(epochs, [np.nan if v is None else v for v in val], "s-", label="val MSE (center camera)")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (steering units^2)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def loss_plot_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.stem + "_loss.png")
+
+
+def train(config: TrainConfig) -> Path:
+    """Train as configured; return the checkpoint path (written by rank 0)."""
+    t_start = time.monotonic()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    requested = config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    ctx: DistContext = init_distributed(torch.device(requested).type)
+    try:
+        return _train(config, ctx, t_start)
+    finally:
+        cleanup(ctx)
+
+
+def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
+    device = resolve_device(config.device, ctx.local_rank)
+    show = config.progress and ctx.is_main
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    spec = get_preprocess(config.arch)
+    out = Path(config.out)
+
+    # ---- data
+    recs = read_recordings(config.data)
+    val_recs = read_recordings(config.val_data) if config.val_data else []
+    train_rows, val_rows = [], []
+    if val_recs:
+        for r in recs:
+            train_rows += r.rows
+        for r in val_recs:
+            val_rows += r.rows
+        split = {"method": "val-data", "val_data": _recording_info(val_recs)}
+    else:
+        for r in recs:
+            tr, va = split_by_time(r.rows, config.val_fraction, config.block_rows, config.guard_rows)
+            train_rows += tr
+            val_rows += va
+        split = {"method": "time-blocks", "val_fraction": config.val_fraction,
+                 "block_rows": config.block_rows, "guard_rows": config.guard_rows}
+    train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
+                                 config.keep_zero_fraction, config.seed)
+    val_samples = make_samples(val_rows, side_cameras=False)
+    if not train_samples:
+        raise ValueError("no training samples (check --data and --val-fraction)")
+    if ctx.is_main:
+        log.info("%d training rows -> %d samples (side cameras %s, correction %.3f); %d validation frames",
+                 len(train_rows), len(train_samples), config.side_cameras, config.steering_correction,
+                 len(val_samples))
+    train_ds = SteeringDataset(train_samples, spec, config.augment, seed=config.seed, cache=config.cache,
+                               progress=show)
+    val_ds = SteeringDataset(val_samples, spec, None, cache=config.cache, progress=show) if val_samples else None
+
+    sampler = DistributedSampler(train_ds, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True,
+                                 seed=config.seed) if ctx.enabled else None
+    gen = torch.Generator().manual_seed(config.seed)
+    train_loader = DataLoader(train_ds, batch_size=config.batch_size, shuffle=sampler is None, sampler=sampler,
+                              num_workers=config.workers, generator=gen, drop_last=False)
+    val_loader = None
+    if val_ds is not None:
+        shard = Subset(val_ds, list(range(ctx.rank, len(val_ds), ctx.world_size)))
+        val_loader = DataLoader(shard, batch_size=max(64, config.batch_size), shuffle=False,
+                                num_workers=config.workers)
+
+    # ---- model
+    arch_args = dict(config.arch_args)
+    build_args = dict(arch_args)
+    if config.weights_path:
+        build_args["weights_path"] = config.weights_path
+    model = create_model(config.arch, **build_args).to(device)
+    n_params = sum(p.numel() for p in model.parameters())
+    net = model
+    if ctx.enabled:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = None
+    if config.lr_schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config.epochs))
+    elif config.lr_schedule != "constant":
+        raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {config.lr_schedule!r}")
+    loss_fn = nn.MSELoss()
+
+    val_zero_mse = float(np.mean(val_ds.steering.astype(np.float64) ** 2)) if val_ds is not None else None
+    if ctx.is_main and val_zero_mse is not None:
+        log.info("validation zero-predictor MSE %.5f (the baseline to beat)", val_zero_mse)
+    if ctx.is_main:
+        log.info("arch %s (%d parameters) on %s, world size %d, lr %g, batch %d, %d epochs",
+                 config.arch, n_params, device, ctx.world_size, config.lr, config.batch_size, config.epochs)
+
+    provenance = {
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join(["python -m models.train"] + sys.argv[1:]) if sys.argv else "",
+        "data": _recording_info(recs),
+        "split": split,
+        "train_rows": len(train_rows), "train_samples": len(train_ds),
+        "val_frames": len(val_ds) if val_ds is not None else 0, "val_zero_mse": val_zero_mse,
+        "epochs": config.epochs, "batch_size": config.batch_size, "seed": config.seed,
+        "optimizer": "Adam", "loss": "MSE", "lr": config.lr, "lr_schedule": config.lr_schedule,
+        "weight_decay": config.weight_decay,
+        "steering_correction": config.steering_correction, "side_cameras": config.side_cameras,
+        "keep_zero_fraction": config.keep_zero_fraction, "augment": config.augment.to_dict(),
+        "init_weights": config.weights_path, "parameters": n_params,
+        "world_size": ctx.world_size, "device": str(device), "torch_version": str(torch.__version__),
+    }
+
+    history: list[dict] = []
+    best_val, best_epoch, best_state = math.inf, None, None
+    diverged = False
+    stopped_early = False
+    for epoch in range(1, config.epochs + 1):
+        t0 = time.monotonic()
+        train_ds.set_epoch(epoch)
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        sse, n = _run_epoch(net, train_loader, spec, device, optimizer, loss_fn,
+                            desc=f"epoch {epoch}/{config.epochs}", show=show)
+        sse, n = all_reduce_sum([sse, n], ctx, device)
+        train_loss = sse / max(n, 1)
+        val_loss = None
+        if val_loader is not None:
+            vsse, vn = _run_epoch(model, val_loader, spec, device, loss_fn=loss_fn)
+            vsse, vn = all_reduce_sum([vsse, vn], ctx, device)
+            val_loss = vsse / max(vn, 1)
+        if scheduler is not None:
+            scheduler.step()
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                        "seconds": round(time.monotonic() - t0, 2)})
+        if ctx.is_main:
+            log.info("epoch %d/%d  train MSE %.5f  val MSE %s  (%.1f s)", epoch, config.epochs, train_loss,
+                     "-" if val_loss is None else f"{val_loss:.5f}", history[-1]["seconds"])
+        if not math.isfinite(train_loss) or (val_loss is not None and not math.isfinite(val_loss)):
+            diverged = True
+            if ctx.is_main:
+                log.error("loss is not finite at epoch %d (lr %g too high?): stopping", epoch, config.lr)
+            break
+        score = val_loss if val_loss is not None else train_loss
+        if score < best_val or val_loss is None:
+            best_val, best_epoch = score, epoch
+            best_state = copy.deepcopy(model.state_dict())
+            if ctx.is_main:
+                _save(out, model, best_state, config, spec, arch_args, provenance, history, best_epoch,
+                      best_val if val_loss is not None else None, diverged, stopped_early)
+        if config.time_limit_min is not None and time.monotonic() - t_start > config.time_limit_min * 60:
+            stopped_early = epoch < config.epochs
+            if ctx.is_main and stopped_early:
+                log.warning("time limit of %.1f min reached after epoch %d: stopping", config.time_limit_min, epoch)
+            break
+
+    if ctx.is_main:
+        if best_state is None:  # diverged in the first epoch: keep what there is, flagged
+            best_state = copy.deepcopy(model.state_dict())
+        _save(out, model, best_state, config, spec, arch_args, provenance, history, best_epoch,
+              best_val if val_loader is not None and best_epoch is not None else None, diverged, stopped_early)
+        if config.plot:
+            _plot(history, loss_plot_path(out), f"{config.arch}  lr {config.lr:g}  data "
+                  + ", ".join(Path(d).name for d in config.data))
+        log.info("wrote %s (best epoch %s, val MSE %s) in %.1f s", out, best_epoch,
+                 "-" if best_val == math.inf else f"{best_val:.5f}", time.monotonic() - t_start)
+    barrier(ctx)
+    return out
+
+
+def _save(out, model, state, config, spec, arch_args, provenance, history, best_epoch, best_val,
+          diverged, stopped_early) -> None:
+    prov = dict(provenance)
+    prov.update({
+        "history": history, "epochs_run": len(history), "best_epoch": best_epoch, "best_val_loss": best_val,
+        "final_val_loss": history[-1]["val_loss"] if history else None,
+        "final_train_loss": history[-1]["train_loss"] if history else None,
+        "diverged": diverged, "stopped_early": stopped_early,
+    })
+    # Plain JSON types only, so that torch.load(weights_only=True) reads it back (no str subclasses).
+    prov = json.loads(json.dumps(prov, default=str))
+    current = copy.deepcopy(model.state_dict())
+    model.load_state_dict(state)
+    try:
+        save_checkpoint(out, model, config.arch, arch_args, spec, prov)
+    finally:
+        model.load_state_dict(current)
+
+
+# ---------------------------------------------------------------- CLI
+def _parse_arch_arg(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--arch-arg wants KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = TrainConfig(data=[])
+    a = AugmentConfig()
+    p = argparse.ArgumentParser(prog="python -m models.train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", nargs="+", required=True, help="recording folders (driving_log.csv + IMG/)")
+    p.add_argument("--arch", default=d.arch, help="registered model name (see models.list_models())")
+    p.add_argument("--arch-arg", action="append", default=[], type=_parse_arch_arg, metavar="KEY=VALUE",
+                   help="architecture argument, e.g. dropout=0.3 (repeatable)")
+    p.add_argument("--weights-path", default=None, help="local ImageNet weights for a backbone (never downloaded)")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (the paper's 0.1 diverges)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=d.lr_schedule)
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--out", default=d.out, help="checkpoint path (best epoch); a _loss.png goes beside it")
+    p.add_argument("--seed", type=int, default=d.seed)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--val-data", nargs="+", default=[], help="validation recordings (instead of a split)")
+    g.add_argument("--val-fraction", type=float, default=d.val_fraction,
+                   help="share of each recording held out, in contiguous time blocks")
+    p.add_argument("--block-rows", type=int, default=d.block_rows, help="rows per time block of the split")
+    p.add_argument("--guard-rows", type=int, default=d.guard_rows,
+                   help="training rows dropped on each side of a validation block")
+    p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
+    p.add_argument("--steering-correction", type=float, default=d.steering_correction,
+                   help="added to the steering of left-camera images, subtracted for right-camera ones")
+    p.add_argument("--no-side-cameras", action="store_true", help="train on the center camera only")
+    p.add_argument("--keep-zero-fraction", type=float, default=d.keep_zero_fraction,
+                   help="share of zero-steering rows kept for training")
+    p.add_argument("--flip-prob", type=float, default=a.flip_prob)
+    p.add_argument("--rotation-deg", type=float, default=a.rotation_deg)
+    p.add_argument("--shift-px", type=float, default=a.shift_px, help="max horizontal shift, frame pixels")
+    p.add_argument("--steering-per-shift-px", type=float, default=a.steering_per_shift_px)
+    p.add_argument("--brightness", type=float, default=a.brightness)
+    p.add_argument("--shadow-prob", type=float, default=a.shadow_prob)
+    p.add_argument("--no-augment", action="store_true", help="turn every augmentation off")
+    p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    p.add_argument("--no-cache", action="store_true", help="decode JPEGs per sample instead of once")
+    p.add_argument("--time-limit-min", type=float, default=None, help="stop after the epoch that passes this")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    aug = AugmentConfig.none() if args.no_augment else AugmentConfig(
+        flip_prob=args.flip_prob, rotation_deg=args.rotation_deg, shift_px=args.shift_px,
+        steering_per_shift_px=args.steering_per_shift_px, brightness=args.brightness,
+        shadow_prob=args.shadow_prob)
+    return TrainConfig(
+        data=args.data, arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
+        weight_decay=args.weight_decay, out=args.out, seed=args.seed, val_data=args.val_data,
+        val_fraction=0.0 if args.val_data else args.val_fraction, block_rows=args.block_rows,
+        guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
+        side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction, augment=aug,
+        workers=args.workers, threads=args.threads, cache=not args.no_cache,
+        progress=not args.no_progress, time_limit_min=args.time_limit_min)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        path = train(config_from_args(args))
+    except (ValueError, KeyError) as exc:
+        log.error("%s", exc)
+        return 2
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

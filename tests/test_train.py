@@ -1,0 +1,91 @@
+"""Training end to end on real frames: the loss falls, checkpoints round-trip, DDP with 2 processes."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.augment import AugmentConfig
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.dataset import load_model_image
+from models.preprocess import to_input_tensor
+from models.registry import create_model, get_preprocess
+from models.train import TrainConfig, loss_plot_path, main, train
+
+FIX = Path(__file__).parent / "fixtures"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_tiny_training_run_loss_falls_and_checkpoint_has_provenance(tmp_path):
+    torch.set_num_threads(1)
+    out = tmp_path / "tiny.pt"
+    cfg = TrainConfig(data=[str(FIX / "lake_a_40"), str(FIX / "jungle_a_20")], arch="laksnet",
+                      arch_args={"dropout": 0.0}, epochs=14, batch_size=16, lr=1e-3, out=str(out), seed=0,
+                      val_fraction=0.25, block_rows=5, guard_rows=1, steering_correction=0.3,
+                      augment=AugmentConfig.none(), progress=False)
+    assert train(cfg) == out
+    ck = load_checkpoint(out)
+    p = ck.provenance
+    hist = [h["train_loss"] for h in p["history"]]
+    print("train MSE per epoch", hist)
+    assert len(hist) == 14 and hist[-1] < 0.5 * hist[0], hist
+    assert p["best_val_loss"] == min(h["val_loss"] for h in p["history"])
+    assert p["final_val_loss"] == p["history"][-1]["val_loss"]
+    assert p["best_epoch"] == 1 + [h["val_loss"] for h in p["history"]].index(p["best_val_loss"])
+    assert [(Path(d["path"]).name, d["rows"]) for d in p["data"]] == [("lake_a_40", 40), ("jungle_a_20", 20)]
+    assert (p["epochs"], p["seed"], p["lr"], p["steering_correction"]) == (14, 0, 1e-3, 0.3)
+    assert p["augment"]["flip_prob"] == 0.0 and p["split"]["method"] == "time-blocks"
+    assert p["val_zero_mse"] > 0 and p["train_samples"] == 3 * p["train_rows"]
+    assert ck.arch == "laksnet" and ck.arch_args == {"dropout": 0.0}
+    assert ck.preprocess == get_preprocess("laksnet")
+    png = loss_plot_path(out)
+    assert png.name == "tiny_loss.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_checkpoint_round_trip_keeps_weights_and_preprocessing(tmp_path):
+    torch.manual_seed(0)
+    model = create_model("nvidia").eval()
+    spec = get_preprocess("nvidia")
+    path = save_checkpoint(tmp_path / "n.pt", model, "nvidia", {"dropout": 0.5}, spec,
+                           {"data": [{"path": "x", "rows": 1}], "epochs": 1})
+    raw = torch.load(path, weights_only=True)                 # plain data, no code
+    assert raw["preprocess"]["crop_top"] == 65 and raw["arch"] == "nvidia"
+    ck = load_checkpoint(path)
+    frame = FIX / "jungle_a_20" / "IMG" / "center_2024_01_31_22_09_29_198.jpg"
+    x = to_input_tensor(load_model_image(frame, ck.preprocess), ck.preprocess)
+    with torch.no_grad():
+        assert torch.equal(ck.model(x), model(x))
+    assert ck.preprocess == spec and not ck.model.training
+
+
+def test_cli_validates_on_other_recordings_and_reports_bad_data(tmp_path, caplog):
+    torch.set_num_threads(1)
+    out = tmp_path / "cli.pt"
+    rc = main(["--data", str(FIX / "jungle_a_20"), "--val-data", str(FIX / "lake_w_10"), "--epochs", "1",
+               "--out", str(out), "--no-progress", "--threads", "1", "--arch", "nvidia", "--no-side-cameras"])
+    assert rc == 0 and out.is_file() and loss_plot_path(out).is_file()
+    p = load_checkpoint(out).provenance
+    assert p["split"]["method"] == "val-data" and p["val_frames"] == 10 and p["train_samples"] == 20
+    assert p["side_cameras"] is False
+    assert main(["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "recording not found" in caplog.text
+
+
+def test_torchrun_two_cpu_processes(tmp_path):
+    out = tmp_path / "ddp.pt"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "models.train",
+           "--data", str(FIX / "lake_a_40"), "--epochs", "2", "--out", str(out), "--val-fraction", "0.25",
+           "--block-rows", "5", "--guard-rows", "1", "--threads", "1", "--no-progress", "--device", "cpu"]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "DDP rank 1/2" in proc.stderr and "backend gloo" in proc.stderr
+    p = load_checkpoint(out).provenance
+    assert p["world_size"] == 2 and p["epochs_run"] == 2
+    assert np.isfinite(p["best_val_loss"]) and p["val_frames"] == 10
