@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.checkpoint import load_checkpoint
+from models.checkpoint import CheckpointError, load_checkpoint
 from models.preprocess import PreprocessSpec, crop_resize, decode_jpeg, to_input_tensor
 
 log = logging.getLogger(__name__)
@@ -66,7 +66,7 @@ class Pilot:
         if self.device == "cpu":
             # One torch thread for preprocessing; more only if torch runs the model (below).
             torch.set_num_threads(1)
-        self.checkpoint = load_checkpoint(checkpoint, device=self.device)   # CheckpointError
+        self.checkpoint = load_checkpoint_clearly(checkpoint, self.device)
         self.spec: PreprocessSpec = self.checkpoint.preprocess
         self.arch = self.checkpoint.arch
         self.model = self.checkpoint.model
@@ -145,6 +145,18 @@ class Pilot:
             raise FloatingPointError(f"model output is not finite: {raw!r}")
         return Prediction(steering=clamp_steering(raw), raw_steering=raw, decode_ms=(t1 - t0) * 1e3,
                           preprocess_ms=(t2 - t1) * 1e3, inference_ms=(t3 - t2) * 1e3)
+
+
+def load_checkpoint_clearly(path: str | Path, device: str = "cpu"):
+    """models.checkpoint.load_checkpoint, with any failure reported as one CheckpointError
+    (torch.load raises struct.error, for instance, on a tiny junk file)."""
+    try:
+        return load_checkpoint(path, device=device)
+    except CheckpointError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - whatever torch.load trips on, it is not a checkpoint
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointError(f"{path} is not a readable checkpoint: {first}") from None
 
 
 def clamp_steering(value: float) -> float:

@@ -131,10 +131,13 @@ def load_frames(path: str | Path) -> list[ReplayFrame]:
 
 
 def replay(frames: list[ReplayFrame], host: str = "127.0.0.1", port: int = 4567, *, timeout_s: float = 10.0,
-           chains: int = 1, decimal_comma: bool = False, loops: int = 1, warmup: int = 0) -> ReplayResult:
+           chains: int = 1, decimal_comma: bool = False, loops: int = 1, warmup: int = 0,
+           settle_s: float = 0.0, skip_events: int = 0) -> ReplayResult:
     """Send every frame and wait for its reply (lockstep). Raises TimeoutError if a reply is missing.
 
-    warmup: frames sent first whose round trips are not counted.
+    warmup: frames sent first whose round trips are not counted. settle_s: after connecting,
+    read and drop events for this long first; skip_events: first wait for and drop this many
+    events (a drive.py that sends a `steer` on connect).
     """
     result = ReplayResult()
     order = [frames[i % len(frames)] for i in range(warmup)] + list(frames) * loops
@@ -145,6 +148,14 @@ def replay(frames: list[ReplayFrame], host: str = "127.0.0.1", port: int = 4567,
                                           f.throttle, f.speed_mph, f.jpeg, decimal_comma=decimal_comma)
                 for f in order]
     with SimulatorClient(host, port, timeout_s=timeout_s) as sim:
+        settle_until = time.monotonic() + settle_s
+        while settle_s > 0 and time.monotonic() < settle_until:
+            try:
+                sim.receive_command(timeout_s=max(0.01, settle_until - time.monotonic()))
+            except TimeoutError:
+                break
+        for _ in range(skip_events):
+            sim.receive_command(timeout_s=timeout_s)
         started = time.perf_counter()
         in_flight: list[tuple[int, float]] = []
         next_i = 0

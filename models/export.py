@@ -114,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ExportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 - e.g. struct.error from torch.load on a junk file
+        print(f"error: {args.checkpoint} is not a readable checkpoint: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.onnx)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")

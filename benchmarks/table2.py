@@ -1,0 +1,179 @@
+"""The paper's Table 2 on the built-in simulator: time on track at 10 mph, tracks not trained on.
+
+    .venv/bin/python benchmarks/table2.py --data data/sim/table_* --out benchmarks/results/table2 \
+        [--archs laksnet nvidia ablation_...] [--epochs 3] [--time-limit-min 2.5] \
+        [--tracks canyon valley coast] [--starts 2] [--max-time-s 300]
+
+For every architecture: train with `python -m models.train` on the same recordings with the same
+budget (epochs, wall-time limit, seed), then start `python -m drive_server --model CKPT --port 0`
+and drive the built-in simulator against it (drive_session, lockstep, target 10 mph) on each
+held-out track from `--starts` start positions (evenly spaced along the track), each run capped at
+--max-time-s of simulated time. Reports per-run time on track and the median per model.
+The paper's numbers (Unity lake track, by hand): LaksNet 150 s, NVIDIA 120 s.
+Writes OUT.json and OUT.md; checkpoints go to OUT_ckpt/ (reused with --reuse).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import re
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drive_server.sim.session import drive_session  # noqa: E402
+from drive_server.sim.track import HELDOUT_TRACKS, get_track  # noqa: E402
+
+log = logging.getLogger("table2")
+LISTEN_RE = re.compile(r"listening on http://([^\s:]+|\[[^\]]+\]):(\d+)")
+DEFAULT_ARCHS = ["laksnet", "nvidia", "ablation_7conv_3x3", "ablation_5conv_5x5",
+                 "ablation_5conv_3x7x7_2x5x5", "ablation_3conv_7x7", "ablation_3conv_3x3"]
+
+
+def train(arch: str, data: list[str], out: Path, args) -> float:
+    cmd = ["nice", "-n", "10", sys.executable, "-m", "models.train", "--data", *data, "--arch", arch,
+           "--epochs", str(args.epochs), "--out", str(out), "--seed", str(args.train_seed),
+           "--val-fraction", "0.1", "--threads", str(args.threads), "--no-progress",
+           "--log-level", "WARNING"]
+    if args.time_limit_min:
+        cmd += ["--time-limit-min", str(args.time_limit_min)]
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                          timeout=max(600, 120 + 60 * 3 * (args.time_limit_min or 10)))
+    if proc.returncode != 0:
+        raise RuntimeError(f"training {arch} failed: {proc.stderr[-2000:]}")
+    return time.monotonic() - t0
+
+
+class Server:
+    def __init__(self, model: Path, log_dir: Path, speed_mph: float):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0", "--speed",
+             str(speed_mph), "--log-dir", str(log_dir), "--log-level", "WARNING"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        self.port = None
+        deadline = time.monotonic() + 120
+        seen = []
+        while self.port is None and time.monotonic() < deadline:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            seen.append(line)
+            m = LISTEN_RE.search(line)
+            if m:
+                self.port = int(m.group(2))
+        if self.port is None:
+            self.stop()
+            raise RuntimeError("server did not start: " + "".join(seen[-10:]))
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+
+def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log_dir: Path,
+             speed_mph: float) -> list[dict]:
+    srv = Server(model, log_dir, speed_mph)
+    runs = []
+    try:
+        for name in tracks:
+            length = get_track(name).length_m
+            for k in range(starts):
+                start = k * length / starts
+                r = drive_session("127.0.0.1", srv.port, duration_s=max_time_s, track=name,
+                                  start_s_m=start)
+                runs.append({"track": name, "start_s_m": round(start, 1), "run_time_s": r["run_time_s"],
+                             "end_reason": r["end_reason"], "mean_abs_cte_m": r["mean_abs_cte_m"],
+                             "mean_speed_mph": r["mean_speed_mph"], "distance_m": r["distance_m"],
+                             "wall_time_s": r["wall_time_s"]})
+                log.info("%s %s start %.0f: %.1f s (%s)", model.stem, name, start, r["run_time_s"],
+                         r["end_reason"])
+    finally:
+        srv.stop()
+    return runs
+
+
+def markdown(rows: list[dict], cfg: dict) -> str:
+    out = ["| model | params | median time on track (s) | runs (s) | completed | mean abs cte (m) | val MSE | train wall (s) |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        times = ", ".join(f"{x['run_time_s']:.0f}" for x in r["runs"])
+        done = sum(x["end_reason"] == "duration" for x in r["runs"])
+        cte = statistics.median(x["mean_abs_cte_m"] for x in r["runs"])
+        val = r.get("val_mse")
+        out.append(f"| {r['arch']} | {r.get('params', '?')} | {r['median_time_s']:.1f} | {times} | "
+                   f"{done}/{len(r['runs'])} | {cte:.2f} | {val if val is None else f'{val:.4f}'} | "
+                   f"{r.get('train_wall_s', 0):.0f} |")
+    out.append("")
+    out.append(f"Config: {json.dumps(cfg)}")
+    return "\n".join(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--archs", nargs="+", default=DEFAULT_ARCHS)
+    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--time-limit-min", type=float, default=2.5)
+    ap.add_argument("--train-seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--tracks", nargs="+", default=list(HELDOUT_TRACKS))
+    ap.add_argument("--starts", type=int, default=2, help="start positions per track")
+    ap.add_argument("--max-time-s", type=float, default=300.0)
+    ap.add_argument("--speed", type=float, default=10.0)
+    ap.add_argument("--out", default="benchmarks/results/table2")
+    ap.add_argument("--reuse", action="store_true", help="reuse checkpoints already in OUT_ckpt/")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("drive_server").setLevel(logging.WARNING)
+    out = ROOT / args.out
+    ckpt_dir = out.parent / (out.name + "_ckpt")
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    cfg = {k: v for k, v in vars(args).items() if k != "reuse"}
+    rows = []
+    t_start = time.monotonic()
+    for arch in args.archs:
+        ckpt = ckpt_dir / f"{arch}.pt"
+        train_wall = 0.0
+        if not (args.reuse and ckpt.exists()):
+            log.info("training %s", arch)
+            train_wall = train(arch, args.data, ckpt, args)
+        import torch
+        d = torch.load(ckpt, map_location="cpu", weights_only=True)
+        prov = d.get("provenance", {})
+        params = sum(v.numel() for v in d["state_dict"].values())
+        val = prov.get("best_val_loss")
+        runs = evaluate(ckpt, args.tracks, args.starts, args.max_time_s, out.parent / "table2_runs",
+                        args.speed)
+        rows.append({"arch": arch, "params": params, "train_wall_s": round(train_wall, 1), "val_mse": val,
+                     "epochs_run": prov.get("epochs_run"),
+                     "median_time_s": statistics.median(r["run_time_s"] for r in runs), "runs": runs})
+        out.with_suffix(".json").write_text(json.dumps({"config": cfg, "rows": rows}, indent=2))
+        out.with_suffix(".md").write_text(markdown(rows, cfg) + "\n")
+    log.info("table 2 done in %.0f s", time.monotonic() - t_start)
+    print(markdown(rows, cfg))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

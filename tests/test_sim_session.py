@@ -1,0 +1,146 @@
+"""Built-in simulator as a client of OUR real drive server (subprocess, real Socket.IO stack)."""
+import csv
+import json
+import os
+import queue
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from drive_server.sim import LOCKSTEP_DT_S
+from drive_server.sim.session import drive_session
+
+ROOT = Path(__file__).resolve().parents[1]
+LISTEN_RE = re.compile(r"listening on http://([^\s:]+|\[[^\]]+\]):(\d+)")
+
+
+def _random_checkpoint(path: Path) -> Path:
+    from models.checkpoint import save_checkpoint
+    from models.registry import create_model, get_preprocess
+    torch.manual_seed(0)
+    model = create_model("laksnet")
+    save_checkpoint(path, model, "laksnet", {}, get_preprocess("laksnet"), {"note": "random init (test)"})
+    return path
+
+
+class ServerProcess:
+    def __init__(self, model: Path, log_dir: Path):
+        self.log_dir = log_dir
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0",
+             "--log-dir", str(log_dir), "--log-level", "WARNING"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(l) for l in self.proc.stdout], daemon=True).start()
+        deadline = time.monotonic() + 60
+        self.port = None
+        seen = []
+        while time.monotonic() < deadline and self.port is None:
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            seen.append(line)
+            m = LISTEN_RE.search(line)
+            if m:
+                self.port = int(m.group(2))
+        if self.port is None:
+            self.stop()
+            raise RuntimeError("drive server did not start: " + "".join(seen[-20:]))
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("simserver")
+    srv = ServerProcess(_random_checkpoint(tmp / "random.pt"), tmp / "runs")
+    yield srv
+    srv.stop()
+
+
+def _latest_run(log_dir: Path, after: set) -> Path:
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        runs = [p for p in log_dir.glob("*") if p.is_dir() and p not in after and (p / "summary.json").exists()]
+        if runs:
+            return sorted(runs)[-1]
+        time.sleep(0.1)
+    raise AssertionError("the server wrote no finished run folder")
+
+
+def test_drives_our_server_like_unity(server, tmp_path):
+    before = set(server.log_dir.glob("*")) if server.log_dir.exists() else set()
+    result = drive_session("127.0.0.1", server.port, duration_s=4.0, out_dir=tmp_path)
+    assert result["end_reason"] in ("duration", "off_track")
+    # two chains from the connect; every reply but the last one triggers one telemetry
+    assert result["frames"] == result["replies"] + 1
+    assert result["replies"] == pytest.approx(result["run_time_s"] / LOCKSTEP_DT_S, abs=1)
+    assert (tmp_path / "sim_track.png").stat().st_size > 10_000
+    run = _latest_run(server.log_dir, before)
+    with (run / "telemetry.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    # the server answered every telemetry we sent (the last one may be cut off by our close)
+    assert result["frames"] - 1 <= len(rows) <= result["frames"]
+    assert all(r["event"] == "steer" and not r["error"] for r in rows)
+    # telemetry steering is the wheel angle in DEGREES: 25x the normalized command it follows
+    sent = [float(r["sent_steering"]) for r in rows]
+    wheel_deg = [float(r["telemetry_steering_deg"]) for r in rows]
+    steady = [(w, s) for w, s, s_prev in zip(wheel_deg[6:], sent[5:], sent[4:]) if abs(s) > 0.01]
+    assert steady, "the model never steered"
+    ratios = sorted(w / s for w, s in steady)
+    assert 15 < ratios[len(ratios) // 2] < 30
+    speeds = [float(r["speed_mph"]) for r in rows]
+    assert max(speeds) > 2.0          # the PI controller's throttle moved the car
+
+
+def _builtin_run(model: Path, log_dir: Path, *extra: str) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-m", "drive_server", "--model", str(model), "--simulator", "builtin",
+         "--log-dir", str(log_dir), "--log-level", "WARNING", *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    text = proc.stdout
+    return json.loads(text[text.index("\n{") + 1:])
+
+
+def test_lockstep_is_deterministic(tmp_path):
+    """Same seed, same checkpoint, lockstep through `python -m drive_server --simulator builtin`
+    (the server uses the fixed LOCKSTEP_DT_S for its PI controller) -> same summary."""
+    model = _random_checkpoint(tmp_path / "random.pt")
+    a = _builtin_run(model, tmp_path / "a", "--duration", "3", "--seed", "7")
+    b = _builtin_run(model, tmp_path / "b", "--duration", "3", "--seed", "7")
+    keys = ("run_time_s", "distance_m", "mean_abs_cte_m", "max_abs_cte_m", "mean_speed_mph",
+            "frames", "end_reason", "laps", "off_track", "track")
+    assert all(k in a for k in keys), sorted(a)
+    assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
+    assert a["track"] == "seed7"
+
+
+def test_realtime_clock_moves_while_the_server_thinks(server):
+    r = drive_session("127.0.0.1", server.port, duration_s=1.5, realtime=True)
+    assert r["clock"] == "realtime"
+    # the world followed the wall clock (not one LOCKSTEP_DT_S per reply)
+    assert r["wall_time_s"] == pytest.approx(r["run_time_s"], rel=0.3, abs=0.3)
+    assert r["replies"] <= r["run_time_s"] * 61 + 2
+
+
+def test_unreachable_server_fails_clearly():
+    with pytest.raises(ConnectionError):
+        drive_session("127.0.0.1", 1, duration_s=1.0, connect_timeout_s=1.0)
