@@ -23,7 +23,7 @@ from drive_server.sim.track import get_track
 
 
 def run(frames: int, repeats: int, track_name: str, threads: int | None) -> dict:
-    if threads is not None:
+    if threads:
         cv2.setNumThreads(threads)
     track = get_track(track_name)
     fast = Renderer(track)
@@ -58,7 +58,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--track", default="lake")
-    ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="cv2.setNumThreads (default 1, as drive_session uses; 0 = OpenCV's default)")
     args = ap.parse_args()
     print(json.dumps(run(args.frames, args.repeats, args.track, args.threads), indent=2))
 

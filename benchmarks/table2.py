@@ -10,7 +10,8 @@ and drive the built-in simulator against it (drive_session, lockstep, target 10 
 held-out track from `--starts` start positions (evenly spaced along the track), each run capped at
 --max-time-s of simulated time. Reports per-run time on track and the median per model.
 The paper's numbers (Unity lake track, by hand): LaksNet 150 s, NVIDIA 120 s.
-Writes OUT.json and OUT.md; checkpoints go to OUT_ckpt/ (reused with --reuse).
+Writes OUT.json and OUT.md; checkpoints go to data/<OUT name>_ckpt/ (reused with --reuse), the
+drive server's run logs to runs/<OUT name>/ (both git-ignored).
 """
 from __future__ import annotations
 
@@ -131,7 +132,9 @@ def markdown(rows: list[dict], cfg: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--data", nargs="+", default=[], help="training recordings (not with --eval)")
+    ap.add_argument("--eval", nargs="+", default=None, metavar="CKPT",
+                    help="only evaluate these checkpoints (no training), e.g. the shipped ones")
     ap.add_argument("--archs", nargs="+", default=DEFAULT_ARCHS)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--time-limit-min", type=float, default=2.5)
@@ -147,15 +150,19 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("drive_server").setLevel(logging.WARNING)
     out = ROOT / args.out
-    ckpt_dir = out.parent / (out.name + "_ckpt")
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_dir = ROOT / "data" / (out.name + "_ckpt")       # data/ and runs/ are git-ignored
+    run_dir = ROOT / "runs" / out.name
     cfg = {k: v for k, v in vars(args).items() if k != "reuse"}
     rows = []
     t_start = time.monotonic()
-    for arch in args.archs:
-        ckpt = ckpt_dir / f"{arch}.pt"
+    if args.eval is None and not args.data:
+        ap.error("--data is required unless --eval is given")
+    jobs = [(Path(c).stem, Path(c)) for c in args.eval] if args.eval else \
+        [(arch, ckpt_dir / f"{arch}.pt") for arch in args.archs]
+    for arch, ckpt in jobs:
         train_wall = 0.0
-        if not (args.reuse and ckpt.exists()):
+        if args.eval is None and not (args.reuse and ckpt.exists()):
+            ckpt_dir.mkdir(parents=True, exist_ok=True)
             log.info("training %s", arch)
             train_wall = train(arch, args.data, ckpt, args)
         import torch
@@ -163,8 +170,7 @@ def main() -> int:
         prov = d.get("provenance", {})
         params = sum(v.numel() for v in d["state_dict"].values())
         val = prov.get("best_val_loss")
-        runs = evaluate(ckpt, args.tracks, args.starts, args.max_time_s, out.parent / "table2_runs",
-                        args.speed)
+        runs = evaluate(ckpt, args.tracks, args.starts, args.max_time_s, run_dir, args.speed)
         rows.append({"arch": arch, "params": params, "train_wall_s": round(train_wall, 1), "val_mse": val,
                      "epochs_run": prov.get("epochs_run"),
                      "median_time_s": statistics.median(r["run_time_s"] for r in runs), "runs": runs})

@@ -15,6 +15,7 @@ What the simulator's client needs from it (../shared/docs/simulator-protocol.md)
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import socket
@@ -50,6 +51,7 @@ class Session:
     started_s: float = field(default_factory=time.perf_counter)
     last_frame_s: float | None = None
     decimal_comma: bool = False
+    frames_seen: int = 0
 
 
 class _SimServer(socketio.Server):
@@ -216,12 +218,13 @@ class DriveServer:
         if session is None:
             self.on_connect(sid, self.sio.environ.get(sid, {}))
             session = self.sessions[sid]
+        time_s = self._frame_time_s(session, t0)
         try:
-            event, payload, rec = self._process(session, args, t0)
+            event, payload, rec = self._process(session, args, t0, time_s)
         except Exception as exc:  # noqa: BLE001 - the simulator's chain must not stall
             log.exception("%s: unexpected error on a frame; sending a safe command", sid)
             event, payload = "steer", protocol.format_steer(0.0, 0.0, session.decimal_comma)
-            rec = FrameRecord(time_s=t0 - session.started_s, event="steer", sent_steering=0.0,
+            rec = FrameRecord(time_s=time_s, event="steer", sent_steering=0.0,
                               sent_throttle=0.0, error=f"internal: {type(exc).__name__}: {exc}")
         self._reply(sid, event, payload)
         rec.latency_ms = (time.perf_counter() - t0) * 1e3
@@ -233,7 +236,7 @@ class DriveServer:
         decimal_comma = session.decimal_comma if session else False
         self._reply(sid, "steer", protocol.format_steer(0.0, 0.0, decimal_comma))
         if session is not None:
-            rec = FrameRecord(time_s=t0 - session.started_s, event="steer", sent_steering=0.0,
+            rec = FrameRecord(time_s=self._frame_time_s(session, t0), event="steer", sent_steering=0.0,
                               sent_throttle=0.0, error=error, latency_ms=(time.perf_counter() - t0) * 1e3)
             self._account(session, rec)
 
@@ -267,6 +270,14 @@ class DriveServer:
                 log.error("run log %s: write failed (%s); logging stops for this run", session.runlog.dir, exc)
                 session.runlog = None
 
+    def _frame_time_s(self, session: Session, now_s: float) -> float:
+        """Run-log time of this frame: simulated time in lockstep mode (fixed dt per reply),
+        wall time since the connection otherwise."""
+        session.frames_seen += 1
+        if self.fixed_dt_s is not None:
+            return (session.frames_seen - 1) * self.fixed_dt_s
+        return now_s - session.started_s
+
     def _dt_s(self, session: Session, now_s: float) -> float:
         if self.fixed_dt_s is not None:
             return self.fixed_dt_s
@@ -274,8 +285,7 @@ class DriveServer:
         session.last_frame_s = now_s
         return dt_s
 
-    def _process(self, session: Session, args: tuple, t0: float) -> tuple[str, dict, FrameRecord]:
-        time_s = t0 - session.started_s
+    def _process(self, session: Session, args: tuple, t0: float, time_s: float) -> tuple[str, dict, FrameRecord]:
         if len(args) != 1:
             return self._safe(session, time_s, None, f"protocol: telemetry with {len(args)} payloads, expected 1")
         data = args[0]
@@ -337,6 +347,10 @@ class DriveServer:
     def serve(self, sock, until=None, poll_s: float = 0.05) -> str:
         """Serve until request_stop() or until() returns True; close every run log; return why."""
         wsgi_log = logging.getLogger("drive_server.wsgi")
+        # Everything loaded so far (torch, the model, the libraries) lives for the whole run:
+        # keep it out of the garbage collector's scans, which otherwise add pauses to frames.
+        gc.collect()
+        gc.freeze()
         pool = eventlet.GreenPool(64)
         server_gt = eventlet.spawn(eventlet.wsgi.server, sock, self.origin_guard, log=wsgi_log,
                                    log_output=False, custom_pool=pool, socket_timeout=None, debug=False)

@@ -19,6 +19,9 @@ from drive_server import protocol
 log = logging.getLogger(__name__)
 
 SOCKETIO_PATH = "/socket.io/?EIO=4&transport=websocket"
+#: The Unity client's ping thread period. engineio 3.x closes a session that has not pinged for
+#: pingInterval + 5 s (30 s), so a client that only pinged at connect would be dropped.
+DEFAULT_PING_INTERVAL_S = 25.0
 
 
 class SimulatorClient:
@@ -38,6 +41,9 @@ class SimulatorClient:
         self.open_packet: dict | None = None
         self.pongs_received = 0
         self.pings_answered = 0
+        self.pings_sent = 0
+        self.ping_interval_s = DEFAULT_PING_INTERVAL_S
+        self._last_ping_s = time.monotonic()
 
     @property
     def url(self) -> str:
@@ -65,11 +71,15 @@ class SimulatorClient:
             if text.startswith(protocol.EIO_OPEN):
                 self.open_packet = json.loads(text[1:])
                 self.sid = self.open_packet.get("sid")
-        self.ws.send(protocol.EIO_PING)
+                interval_ms = self.open_packet.get("pingInterval")
+                if isinstance(interval_ms, (int, float)) and interval_ms > 0:
+                    self.ping_interval_s = min(DEFAULT_PING_INTERVAL_S, interval_ms / 1000.0)
+        self.send_ping()
         return self
 
     def send_telemetry(self, fields: dict[str, str]) -> None:
         """Send 42["telemetry",{...}] (fields as the simulator writes them: strings)."""
+        self._ping_if_due()
         self.send_raw(protocol.encode_event("telemetry", fields))
 
     def send_raw(self, text: str | bytes) -> None:
@@ -82,8 +92,15 @@ class SimulatorClient:
             self.ws.send(text)
 
     def send_ping(self) -> None:
-        """Engine.IO PING, as the simulator's ping thread sends every 25 s."""
+        """Engine.IO PING, as the simulator's ping thread sends at connect and every 25 s
+        (sent automatically by send_telemetry and receive_command when due)."""
         self.send_raw(protocol.EIO_PING)
+        self.pings_sent += 1
+        self._last_ping_s = time.monotonic()
+
+    def _ping_if_due(self) -> None:
+        if self.open_packet is not None and time.monotonic() - self._last_ping_s >= self.ping_interval_s:
+            self.send_ping()
 
     def receive_command(self, timeout_s: float | None = None) -> tuple[str, dict]:
         """Next event from the server: ('steer', {...}) or ('manual', {...}) or any other event.
@@ -114,14 +131,19 @@ class SimulatorClient:
         if self.ws is None:
             raise ConnectionError("not connected")
         while True:
-            remaining_s = deadline - time.monotonic()
+            now = time.monotonic()
+            remaining_s = deadline - now
             if remaining_s <= 0:
                 raise TimeoutError(f"no message from {self.url} in time")
-            self.ws.settimeout(remaining_s)
+            wait_s = remaining_s
+            if self.open_packet is not None:   # wake up to keep pinging while waiting
+                wait_s = max(0.001, min(wait_s, self._last_ping_s + self.ping_interval_s - now))
+            self.ws.settimeout(wait_s)
             try:
                 opcode, data = self.ws.recv_data()
             except websocket.WebSocketTimeoutException:
-                raise TimeoutError(f"no message from {self.url} in time") from None
+                self._ping_if_due()
+                continue
             except (websocket.WebSocketConnectionClosedException, ConnectionError) as exc:
                 raise ConnectionError(f"connection to {self.url} closed: {exc}") from None
             except OSError as exc:

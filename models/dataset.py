@@ -13,6 +13,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,35 @@ from models.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, rea
 from models.recordings import RecordingRow
 
 log = logging.getLogger(__name__)
+
+DEFAULT_SMOOTH_WINDOW = 5
+
+
+def smooth_steering(values, window_rows: int = DEFAULT_SMOOTH_WINDOW) -> np.ndarray:
+    """Centered moving average over window_rows rows (odd; edges use the rows available)."""
+    values = np.asarray(values, np.float64)
+    if window_rows <= 1 or values.size == 0:
+        return values.copy()
+    if window_rows % 2 == 0:
+        raise ValueError(f"smooth window must be odd, got {window_rows}")
+    half = window_rows // 2
+    csum = np.concatenate([[0.0], np.cumsum(values)])
+    idx = np.arange(values.size)
+    lo = np.maximum(idx - half, 0)
+    hi = np.minimum(idx + half + 1, values.size)
+    return (csum[hi] - csum[lo]) / (hi - lo)
+
+
+def smooth_rows(rows: list[RecordingRow], window_rows: int) -> list[RecordingRow]:
+    """The rows of ONE recording with steering replaced by its centered moving average.
+
+    Keyboard driving records steering as short spikes between zeros; the local mean is a
+    better label for "what steering does this view call for" (optional training label).
+    """
+    if window_rows <= 1:
+        return list(rows)
+    smoothed = smooth_steering([r.steering for r in rows], window_rows)
+    return [dataclasses.replace(r, steering=float(s)) for r, s in zip(rows, smoothed)]
 
 
 @dataclass(frozen=True)

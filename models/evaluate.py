@@ -8,6 +8,8 @@ checkpoint's own preprocessing, and the prediction is compared with
 - a smoothed recorded steering: a centered moving average over `smooth_window` rows (default 5;
   near the ends, the mean of the rows that exist). Keyboard driving records steering as short
   spikes between zeros; the smoothed signal is closer to the intended steering;
+- `--min-speed-mph`: frames slower than this (standing at the start, say) are left out of the
+  averages (the smoothing still runs over the whole sequence);
 - the zero predictor (always 0; MSE = mean of target squared), the baseline to beat on data
   where most rows are 0. `mse_vs_zero` = MSE / zero-predictor MSE (< 1: better than zero).
 """
@@ -24,28 +26,12 @@ import numpy as np
 import torch
 
 from models.checkpoint import CheckpointError, load_checkpoint
-from models.dataset import load_model_image
+from models.dataset import DEFAULT_SMOOTH_WINDOW, load_model_image, smooth_steering  # noqa: F401
 from models.preprocess import to_input_tensor
 from models.recordings import RecordingError, read_recording
 
 log = logging.getLogger("models.evaluate")
 
-DEFAULT_SMOOTH_WINDOW = 5
-
-
-def smooth_steering(values: np.ndarray, window_rows: int = DEFAULT_SMOOTH_WINDOW) -> np.ndarray:
-    """Centered moving average over window_rows rows (odd; edges use the rows available)."""
-    values = np.asarray(values, np.float64)
-    if window_rows <= 1 or values.size == 0:
-        return values.copy()
-    if window_rows % 2 == 0:
-        raise ValueError(f"smooth window must be odd, got {window_rows}")
-    half = window_rows // 2
-    csum = np.concatenate([[0.0], np.cumsum(values)])
-    idx = np.arange(values.size)
-    lo = np.maximum(idx - half, 0)
-    hi = np.minimum(idx + half + 1, values.size)
-    return (csum[hi] - csum[lo]) / (hi - lo)
 
 
 def pearson(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -57,10 +43,18 @@ def pearson(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(a, b)[0, 1])
 
 
-def steering_metrics(pred: np.ndarray, target: np.ndarray, smooth_window: int = DEFAULT_SMOOTH_WINDOW) -> dict:
+def steering_metrics(pred: np.ndarray, target: np.ndarray, smooth_window: int = DEFAULT_SMOOTH_WINDOW,
+                     mask: np.ndarray | None = None) -> dict:
+    """Metrics of pred vs target. The smoothing runs over the whole sequence; `mask` then picks
+    the frames that count (e.g. the car moving)."""
     pred = np.asarray(pred, np.float64)
     target = np.asarray(target, np.float64)
     smoothed = smooth_steering(target, smooth_window)
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+        pred, target, smoothed = pred[mask], target[mask], smoothed[mask]
+    if target.size == 0:
+        raise ValueError("no frames to evaluate (all filtered out?)")
     mse = float(np.mean((pred - target) ** 2))
     mse_s = float(np.mean((pred - smoothed) ** 2))
     zero = float(np.mean(target ** 2))
@@ -88,7 +82,9 @@ def predict_paths(model: torch.nn.Module, spec, paths, batch_size: int = 64) -> 
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def evaluate(checkpoints, recordings, smooth_window: int = DEFAULT_SMOOTH_WINDOW, device: str = "cpu") -> dict:
+def evaluate(checkpoints, recordings, smooth_window: int = DEFAULT_SMOOTH_WINDOW, device: str = "cpu",
+             min_speed_mph: float = 0.0) -> dict:
+    """Metrics for every (checkpoint, recording); frames slower than min_speed_mph do not count."""
     recs = [read_recording(r) for r in recordings]
     results = []
     for ck_path in checkpoints:
@@ -98,12 +94,13 @@ def evaluate(checkpoints, recordings, smooth_window: int = DEFAULT_SMOOTH_WINDOW
                 raise RecordingError(f"no usable rows in {rec.root}: {rec.report.summary()}")
             pred = predict_paths(ck.model, ck.preprocess, [r.center for r in rec.rows])
             target = np.array([r.steering for r in rec.rows])
-            m = steering_metrics(pred, target, smooth_window)
+            mask = np.array([r.speed_mph >= min_speed_mph for r in rec.rows])
+            m = steering_metrics(pred, target, smooth_window, mask)
             m.update({"checkpoint": str(ck_path), "arch": ck.arch, "recording": str(rec.root),
                       "recording_report": rec.report.to_dict()})
             results.append(m)
     return {"smoothing": f"centered moving average over {smooth_window} rows (edges: rows available)",
-            "smooth_window_rows": smooth_window, "results": results}
+            "smooth_window_rows": smooth_window, "min_speed_mph": min_speed_mph, "results": results}
 
 
 def _fmt(v) -> str:
@@ -124,6 +121,8 @@ def format_table(report: dict) -> str:
     lines.append("  ".join("-" * w for w in widths))
     lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
     lines.append(f"smoothed target: {report['smoothing']}")
+    if report.get("min_speed_mph"):
+        lines.append(f"frames counted: speed >= {report['min_speed_mph']:g} mph")
     return "\n".join(lines)
 
 
@@ -133,6 +132,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", nargs="+", required=True, help="recording folders")
     p.add_argument("--json", default=None, help="write the results as JSON here")
     p.add_argument("--smooth-window", type=int, default=DEFAULT_SMOOTH_WINDOW, help="rows, odd")
+    p.add_argument("--min-speed-mph", type=float, default=0.0,
+                   help="count only frames at least this fast (0: all; standing-still frames are not driving)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--log-level", default="WARNING")
@@ -141,7 +142,7 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        report = evaluate(args.checkpoints, args.data, args.smooth_window, args.device)
+        report = evaluate(args.checkpoints, args.data, args.smooth_window, args.device, args.min_speed_mph)
     except (CheckpointError, RecordingError, ValueError) as exc:
         log.error("%s", exc)
         return 2

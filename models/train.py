@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from models.augment import AugmentConfig
 from models.checkpoint import save_checkpoint
-from models.dataset import SteeringDataset, make_samples, split_by_time
+from models.dataset import SteeringDataset, make_samples, smooth_rows, split_by_time
 from models.distributed import DistContext, all_reduce_sum, barrier, cleanup, init_distributed
 from models.preprocess import to_input_tensor
 from models.recordings import read_recordings
@@ -63,6 +63,7 @@ class TrainConfig:
     steering_correction: float = 0.2
     side_cameras: bool = True
     keep_zero_fraction: float = 1.0
+    label_smooth_window: int = 1             # rows; >1: train on the moving average of the steering
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     workers: int = 0
     threads: int | None = None
@@ -165,16 +166,18 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
     recs = read_recordings(config.data)
     val_recs = read_recordings(config.val_data) if config.val_data else []
     train_rows, val_rows = [], []
+    # Optional label smoothing is per recording, before the split; validation keeps recorded steering.
     if val_recs:
         for r in recs:
-            train_rows += r.rows
+            train_rows += smooth_rows(r.rows, config.label_smooth_window)
         for r in val_recs:
             val_rows += r.rows
         split = {"method": "val-data", "val_data": _recording_info(val_recs)}
     else:
         for r in recs:
             tr, va = split_by_time(r.rows, config.val_fraction, config.block_rows, config.guard_rows)
-            train_rows += tr
+            smoothed = {row.row_index: row for row in smooth_rows(r.rows, config.label_smooth_window)}
+            train_rows += [smoothed[row.row_index] for row in tr]
             val_rows += va
         split = {"method": "time-blocks", "val_fraction": config.val_fraction,
                  "block_rows": config.block_rows, "guard_rows": config.guard_rows}
@@ -239,7 +242,8 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         "optimizer": "Adam", "loss": "MSE", "lr": config.lr, "lr_schedule": config.lr_schedule,
         "weight_decay": config.weight_decay,
         "steering_correction": config.steering_correction, "side_cameras": config.side_cameras,
-        "keep_zero_fraction": config.keep_zero_fraction, "augment": config.augment.to_dict(),
+        "keep_zero_fraction": config.keep_zero_fraction, "label_smooth_window_rows": config.label_smooth_window,
+        "augment": config.augment.to_dict(),
         "init_weights": config.weights_path, "parameters": n_params,
         "world_size": ctx.world_size, "device": str(device), "torch_version": str(torch.__version__),
     }
@@ -361,6 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-side-cameras", action="store_true", help="train on the center camera only")
     p.add_argument("--keep-zero-fraction", type=float, default=d.keep_zero_fraction,
                    help="share of zero-steering rows kept for training")
+    p.add_argument("--label-smooth-window", type=int, default=d.label_smooth_window,
+                   help="train on a centered moving average of the steering over this many rows (odd; 1: off)")
     p.add_argument("--flip-prob", type=float, default=a.flip_prob)
     p.add_argument("--rotation-deg", type=float, default=a.rotation_deg)
     p.add_argument("--shift-px", type=float, default=a.shift_px, help="max horizontal shift, frame pixels")
@@ -388,7 +394,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         weight_decay=args.weight_decay, out=args.out, seed=args.seed, val_data=args.val_data,
         val_fraction=0.0 if args.val_data else args.val_fraction, block_rows=args.block_rows,
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
-        side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction, augment=aug,
+        side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
+        label_smooth_window=args.label_smooth_window, augment=aug,
         workers=args.workers, threads=args.threads, cache=not args.no_cache,
         progress=not args.no_progress, time_limit_min=args.time_limit_min)
 

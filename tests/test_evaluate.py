@@ -43,6 +43,9 @@ def test_metrics_by_hand():
     den = math.sqrt((3 * 0.05**2 + 0.15**2) * (2 * 0.2**2))
     assert m["pearson_r"] == pytest.approx(num / den)
     assert pearson(np.zeros(4), target) is None
+    moving = steering_metrics(pred, target, smooth_window=3, mask=np.array([False, True, True, False]))
+    assert moving["frames"] == 2 and moving["mse"] == pytest.approx(0.01)
+    assert moving["mse_smoothed"] == pytest.approx((0.1**2 + 0.1**2) / 2)   # smoothed over all 4, then masked
 
 
 def test_evaluate_a_checkpoint_on_a_real_recording_against_hand_numbers(tmp_path, capsys):
@@ -67,6 +70,11 @@ def test_evaluate_a_checkpoint_on_a_real_recording_against_hand_numbers(tmp_path
     assert res["mse_smoothed"] == pytest.approx(np.mean((0.1 - sm) ** 2), rel=1e-6)
     assert res["pearson_r"] is None                     # a constant prediction has no correlation
     assert res["pred_mean"] == pytest.approx(0.1)
+    speed = np.array([float(l.split(",")[6]) for l in (rec / "driving_log.csv").read_text().splitlines()])
+    assert main([str(ck), "--data", str(rec), "--json", str(out_json), "--min-speed-mph", "5"]) == 0
+    moving = json.loads(out_json.read_text())["results"][0]
+    assert moving["frames"] == int((speed >= 5).sum()) and 0 < moving["frames"] < 10
+    assert moving["zero_mse"] == pytest.approx(np.mean(steer[speed >= 5] ** 2))
 
 
 def test_evaluate_reports_bad_input_clearly(tmp_path, caplog):

@@ -99,3 +99,14 @@ def test_augment_keeps_steering_in_range():
     for seed in range(20):
         _, s = augment(img, 0.95, cfg, np.random.default_rng(seed))
         assert -1.0 <= s <= 1.0
+
+
+def test_label_smoothing_replaces_steering_by_its_moving_average(lake):
+    from models.dataset import smooth_rows
+    rows = lake.rows[:10]
+    sm = smooth_rows(rows, 3)
+    s = [r.steering for r in rows]
+    assert [r.center for r in sm] == [r.center for r in rows]
+    assert sm[4].steering == pytest.approx((s[3] + s[4] + s[5]) / 3)
+    assert sm[0].steering == pytest.approx((s[0] + s[1]) / 2)
+    assert smooth_rows(rows, 1) == rows

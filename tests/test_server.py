@@ -177,6 +177,12 @@ def test_engine_pings_are_answered(server):
         with pytest.raises(TimeoutError):
             sim.receive_command(timeout_s=1.0)       # PONGs are skipped, no event arrives
         assert sim.pongs_received == 2
+        # and it keeps pinging like the Unity client's ping thread (every 25 s; faster here), or
+        # engineio 3 would drop the session after 30 s without a ping
+        sim.ping_interval_s = 0.2
+        with pytest.raises(TimeoutError):
+            sim.receive_command(timeout_s=1.1)
+        assert sim.pings_sent >= 5 and sim.pongs_received >= 5
 
 
 def test_reply_goes_only_to_the_asking_client(server, fixture_frames):
@@ -206,13 +212,20 @@ def test_oversize_message_is_refused_and_server_lives_on(server, fixture_frames)
     ws.recv()  # OPEN
     chunk = "x" * (300 * 1024)
     ws.send_frame(websocket.ABNF.create_frame('42["telemetry",{"image":"' + chunk, websocket.ABNF.OPCODE_TEXT, 0))
-    with pytest.raises((websocket.WebSocketException, ConnectionError, OSError)):
+    closed = False
+    try:
         for _ in range(5):
             ws.send_frame(websocket.ABNF.create_frame(chunk, websocket.ABNF.OPCODE_CONT, 0))
         while True:
             opcode, _ = ws.recv_data()
             if opcode == websocket.ABNF.OPCODE_CLOSE:
-                raise ConnectionError("closed")
+                closed = True
+                break
+    except websocket.WebSocketTimeoutException:
+        pytest.fail("the server did not refuse a fragmented 1.8 MB message")
+    except (websocket.WebSocketConnectionClosedException, OSError):
+        closed = True
+    assert closed
     ws.close()
     assert server.alive()
     with SimulatorClient(server.host, server.port, timeout_s=10) as sim:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from drive_server.sim import PHYSICS_DT_S, RECORD_HZ
 from drive_server.sim.expert import ExpertDriver
-from drive_server.sim.render import encode_jpeg
+from drive_server.sim.render import JPEG_QUALITY, encode_jpeg, use_single_thread
 from drive_server.sim.world import World
 
 log = logging.getLogger(__name__)
@@ -56,12 +56,13 @@ def timestamp_name(camera: str, t: dt.datetime) -> str:
 
 def record(out_dir: str | Path, *, track: str | None = None, seed: int | None = None,
            duration_s: float = 60.0, expert_seed: int = 0, start_s_m: float | None = None,
-           perturb: bool = True, clock_start: dt.datetime = CLOCK_START, quality: int = 85) -> dict:
+           perturb: bool = True, clock_start: dt.datetime = CLOCK_START, quality: int = JPEG_QUALITY) -> dict:
     """Drive the expert on a track for duration_s of simulated time and write a Unity-style
     recording into out_dir (appending to an existing driving_log.csv, as Unity does).
 
     Returns a summary: rows, images, path of the CSV, track, steering statistics.
     """
+    use_single_thread()
     out = Path(out_dir).resolve()
     img_dir = out / IMG_DIR
     img_dir.mkdir(parents=True, exist_ok=True)

@@ -40,7 +40,7 @@ TEXTURE_RES_M = 0.1          # metres per texel of mip level 0
 TEXTURE_MARGIN_M = 50.0
 MIP_LEVELS = 5
 HORIZON_BAND_PX = 3          # panorama rows drawn below the horizon (distant hills/ground)
-JPEG_QUALITY = 85
+JPEG_QUALITY = 75          # Unity Texture2D.EncodeToJPG default
 
 # colours, RGB
 SKY_TOP = (96, 146, 214)
@@ -276,6 +276,12 @@ class Renderer:
 
     def render_jpeg(self, x_m: float, y_m: float, heading_rad: float, camera: str = "center") -> bytes:
         return encode_jpeg(self.render(x_m, y_m, heading_rad, camera))
+
+
+def use_single_thread() -> None:
+    """Run OpenCV single-threaded in this process: for 320x160 frames the thread pool costs more
+    than it gains, badly so on a busy 2-core machine (measured: docs/simulator.md)."""
+    cv2.setNumThreads(1)
 
 
 def encode_jpeg(bgr: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:

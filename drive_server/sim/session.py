@@ -24,7 +24,7 @@ from pathlib import Path
 from drive_server import protocol
 from drive_server.sim import LOCKSTEP_DT_S
 from drive_server.sim.metrics import MODES
-from drive_server.sim.render import encode_jpeg
+from drive_server.sim.render import encode_jpeg, use_single_thread
 from drive_server.sim.world import World
 
 log = logging.getLogger(__name__)
@@ -38,14 +38,15 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
                   seed: int | None = None, realtime: bool = False, out_dir: str | Path | None = None,
                   mode: str = "time-on-track", start_s_m: float = 0.0,
                   reply_timeout_s: float = REPLY_TIMEOUT_S, video: bool = False,
-                  connect_timeout_s: float = 10.0) -> dict:
+                  connect_timeout_s: float = 10.0, single_thread: bool = True) -> dict:
     """Drive the built-in simulator against the drive server at host:port; returns the metrics.
 
     track: a track name (default 'lake'); seed: a procedural track from that seed (used when no
     track name is given). mode: 'time-on-track' (stop when off the track) or 'autonomy'
     (NVIDIA's score: the car is put back on the center after every > 1 m excursion).
     out_dir: write a top-down PNG of the driven path (and with video=True an MP4 of the center
-    camera) there.
+    camera) there. single_thread: run OpenCV single-threaded in this process (faster for these
+    small frames; note that it is process-wide).
 
     Returns: run_time_s, off_track, laps, mean_abs_cte_m, max_abs_cte_m, distance_m,
     mean_speed_mph, autonomy_pct, interventions, end_reason ('duration' | 'off_track' |
@@ -59,6 +60,8 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if duration_s <= 0:
         raise ValueError("duration_s must be positive")
+    if single_thread:
+        use_single_thread()
     world = World(track, seed=seed, start_s_m=start_s_m, mode=mode)
     video_writer = _open_video(out_dir, world) if (video and out_dir) else None
     car = world.car
