@@ -218,9 +218,10 @@ def main() -> int:
     print("\nper-stage split, ours (server's run log, p50 ms):")
     for key, h in handler.items():
         transport = med[key]["p50"] - h["handler_p50_ms"]
-        print(f"  {key}: transport+socket.io {transport:.2f} | decode {h['decode_p50_ms']:.2f} | "
-              f"preprocess {h['preprocess_p50_ms']:.2f} | inference {h['inference_p50_ms']:.2f} | "
-              f"handler total {h['handler_p50_ms']:.2f}")
+        other = h["handler_p50_ms"] - h["decode_p50_ms"] - h["preprocess_p50_ms"] - h["inference_p50_ms"]
+        print(f"  {key}: round trip {med[key]['p50']:.2f} = client<->server transport {transport:.2f} + handler "
+              f"{h['handler_p50_ms']:.2f} (decode {h['decode_p50_ms']:.2f} | preprocess {h['preprocess_p50_ms']:.2f} | "
+              f"inference {h['inference_p50_ms']:.2f} | parse+controller+log+send {other:.2f})")
     split = stage_split_offline(str(model), [f.jpeg for f in frames], threads_ours=0 or None)
     print("per-stage split measured in-process on the same frames (p50 ms):")
     for key, s in split.items():

@@ -41,7 +41,8 @@ DEFAULT_ARCHS = ["laksnet", "nvidia", "ablation_7conv_3x3", "ablation_5conv_5x5"
 
 
 def train(arch: str, data: list[str], out: Path, args) -> float:
-    cmd = ["nice", "-n", "10", sys.executable, "-m", "models.train", "--data", *data, "--arch", arch,
+    # training at niceness 10 whatever this script runs at (nice is relative)
+    cmd = ["nice", "-n", str(max(0, 10 - os.nice(0))), sys.executable, "-m", "models.train", "--data", *data, "--arch", arch,
            "--epochs", str(args.epochs), "--out", str(out), "--seed", str(args.train_seed),
            "--val-fraction", "0.1", "--threads", str(args.threads), "--no-progress",
            "--log-level", "WARNING"]

@@ -59,6 +59,14 @@ class _SimServer(socketio.Server):
 
     drive_server: "DriveServer | None" = None
 
+    def _handle_event(self, sid, namespace, id, data):
+        # A client that left '/' (a '41' packet) and still sends telemetry is joined again, as
+        # at connect: the simulator never sends CONNECT, and every telemetry gets a reply.
+        if (namespace or "/") == "/" and not self.manager.is_connected(sid, "/") and sid in self.environ:
+            log.info("%s: event outside the default namespace; joining it again", sid)
+            self._handle_connect(sid, "/")
+        return super()._handle_event(sid, namespace, id, data)
+
     def _handle_eio_message(self, sid, data):
         try:
             return super()._handle_eio_message(sid, data)
@@ -121,7 +129,10 @@ class DriveServer:
         self.sio.on("disconnect", self.on_disconnect)
         self.sio.on("telemetry", self.on_telemetry)
 
-        self.flask = Flask("drive_server")
+        # Explicit paths: Flask's own lookup fails when the package comes from an editable
+        # install's import hook (namespace-like path), e.g. when run from a script elsewhere.
+        here = Path(__file__).resolve().parent
+        self.flask = Flask("drive_server", root_path=str(here), instance_path=str(here / "instance"))
         self.flask.add_url_rule("/", "index", self._index)
         self.flask.add_url_rule("/status", "status", self._status)
         self.wsgi_app = socketio.WSGIApp(self.sio, self.flask)
@@ -154,13 +165,16 @@ class DriveServer:
     def origin_guard(self, environ, start_response):
         """Refuse cross-origin browser requests and DNS-rebinding Host headers (403)."""
         origin = environ.get("HTTP_ORIGIN")
-        reason = ""
-        if origin and origin not in self.allowed_origins:
-            if origin == "null" or not self._host_allowed(urlsplit(origin).hostname):
-                reason = f"cross-origin request from {origin!r} refused"
         host = environ.get("HTTP_HOST")
-        if not reason and host and not self._host_allowed(urlsplit("//" + host).hostname):
-            reason = f"request for host {host!r} refused"
+        reason = ""
+        try:
+            if origin and origin not in self.allowed_origins:
+                if origin == "null" or not self._host_allowed(urlsplit(origin).hostname):
+                    reason = f"cross-origin request from {origin[:100]!r} refused"
+            if not reason and host and not self._host_allowed(urlsplit("//" + host).hostname):
+                reason = f"request for host {host[:100]!r} refused"
+        except ValueError:
+            reason = "malformed Origin or Host header refused"
         if reason:
             log.warning("%s (%s)", reason, environ.get("REMOTE_ADDR", "?"))
             body = (reason + "\n").encode()

@@ -53,6 +53,7 @@ class TrainConfig:
     lr: float = DEFAULT_LR
     lr_schedule: str = "constant"            # or "cosine"
     weight_decay: float = 0.0
+    grad_clip_norm: float | None = None      # clip the gradient's global L2 norm (None: off)
     out: str = "checkpoints/model.pt"
     seed: int = 0
     val_data: list[str] = field(default_factory=list)
@@ -91,7 +92,8 @@ def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device) -> torc
     return to_input_tensor(images_u8, spec).to(device, non_blocking=True)
 
 
-def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False) -> tuple[float, int]:
+def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False,
+               grad_clip_norm: float | None = None) -> tuple[float, int]:
     """One pass; returns (sum of squared errors, sample count) of this process."""
     training = optimizer is not None
     model.train(training)
@@ -106,6 +108,8 @@ def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="
             if training:
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                if grad_clip_norm:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip_norm)
                 optimizer.step()
             batch_n = y.shape[0]
             sse += float(loss.detach()) * batch_n
@@ -115,7 +119,7 @@ def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="
     return sse, n
 
 
-def _plot(history: list[dict], path: Path, title: str) -> None:
+def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -126,6 +130,8 @@ def _plot(history: list[dict], path: Path, title: str) -> None:
     val = [h["val_loss"] for h in history]
     if any(v is not None for v in val):
         ax.plot(epochs, [np.nan if v is None else v for v in val], "s-", label="val MSE (center camera)")
+    if val_zero_mse is not None:
+        ax.axhline(val_zero_mse, color="gray", ls="--", label="val MSE of always steering 0")
     ax.set_xlabel("epoch")
     ax.set_ylabel("MSE (steering units^2)")
     ax.set_title(title, fontsize=9)
@@ -146,6 +152,9 @@ def train(config: TrainConfig) -> Path:
     t_start = time.monotonic()
     if config.threads:
         torch.set_num_threads(config.threads)
+    # Denormal floats slow CPU math many times over (the suspected cause of an NVIDIA-model epoch
+    # that ran 5x slower after a loss spike); flushing them to zero changes no result that matters.
+    torch.set_flush_denormal(True)
     requested = config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     ctx: DistContext = init_distributed(torch.device(requested).type)
     try:
@@ -240,7 +249,7 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         "val_frames": len(val_ds) if val_ds is not None else 0, "val_zero_mse": val_zero_mse,
         "epochs": config.epochs, "batch_size": config.batch_size, "seed": config.seed,
         "optimizer": "Adam", "loss": "MSE", "lr": config.lr, "lr_schedule": config.lr_schedule,
-        "weight_decay": config.weight_decay,
+        "weight_decay": config.weight_decay, "grad_clip_norm": config.grad_clip_norm,
         "steering_correction": config.steering_correction, "side_cameras": config.side_cameras,
         "keep_zero_fraction": config.keep_zero_fraction, "label_smooth_window_rows": config.label_smooth_window,
         "augment": config.augment.to_dict(),
@@ -258,7 +267,7 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         if sampler is not None:
             sampler.set_epoch(epoch)
         sse, n = _run_epoch(net, train_loader, spec, device, optimizer, loss_fn,
-                            desc=f"epoch {epoch}/{config.epochs}", show=show)
+                            desc=f"epoch {epoch}/{config.epochs}", show=show, grad_clip_norm=config.grad_clip_norm)
         sse, n = all_reduce_sum([sse, n], ctx, device)
         train_loss = sse / max(n, 1)
         val_loss = None
@@ -298,7 +307,7 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
               best_val if val_loader is not None and best_epoch is not None else None, diverged, stopped_early)
         if config.plot:
             _plot(history, loss_plot_path(out), f"{config.arch}  lr {config.lr:g}  data "
-                  + ", ".join(Path(d).name for d in config.data))
+                  + ", ".join(Path(d).name for d in config.data), val_zero_mse)
         log.info("wrote %s (best epoch %s, val MSE %s) in %.1f s", out, best_epoch,
                  "-" if best_val == math.inf else f"{best_val:.5f}", time.monotonic() - t_start)
     barrier(ctx)
@@ -350,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (the paper's 0.1 diverges)")
     p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=d.lr_schedule)
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--grad-clip-norm", type=float, default=None, help="clip the gradient L2 norm (off by default)")
     p.add_argument("--out", default=d.out, help="checkpoint path (best epoch); a _loss.png goes beside it")
     p.add_argument("--seed", type=int, default=d.seed)
     g = p.add_mutually_exclusive_group()
@@ -391,7 +401,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
         data=args.data, arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
-        weight_decay=args.weight_decay, out=args.out, seed=args.seed, val_data=args.val_data,
+        weight_decay=args.weight_decay, grad_clip_norm=args.grad_clip_norm, out=args.out, seed=args.seed, val_data=args.val_data,
         val_fraction=0.0 if args.val_data else args.val_fraction, block_rows=args.block_rows,
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,

@@ -286,3 +286,12 @@ def test_server_survived_everything(server):
     assert server.alive()
     assert "Traceback" not in server.stderr_text()
     assert math.isfinite(server.port)
+
+
+@pytest.mark.parametrize("raw", ["", "9", "4", "42", "4x", "41", "2probe", "40/nope,"])
+def test_odd_engine_packets_do_not_stop_the_chain(server, raw):
+    with SimulatorClient(server.host, server.port, timeout_s=10) as sim:
+        sim.send_raw(raw)
+        sim.send_telemetry({})
+        assert sim.receive_command() == ("manual", {})
+    assert server.alive()
