@@ -18,6 +18,7 @@ import json
 import os
 import queue
 import re
+import shutil
 import signal
 import statistics
 import subprocess
@@ -231,6 +232,7 @@ def main() -> int:
         Path(args.json).write_text(json.dumps({"rounds": results, "medians": med, "ratio_p50": ratio,
                                                "ratio_p50_vs_1thread": ratio1, "handler": handler,
                                                "stages_offline": split}, indent=2) + "\n")
+    shutil.rmtree(tmp, ignore_errors=True)
     return 0
 
 

@@ -3,6 +3,7 @@ them, so loading a checkpoint never runs code."""
 from __future__ import annotations
 
 import pickle
+import struct
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,13 +58,17 @@ def read_checkpoint_dict(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
+    if not zipfile.is_zipfile(path):
+        # torch.save writes a zip archive; anything else (junk, a legacy pickle) is refused
+        # before torch.load sees it.
+        raise CheckpointError(f"{path} is not a checkpoint (not a torch.save zip archive)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise CheckpointError(
             f"{path} is not a safe checkpoint (it would need to run code to load; refused): "
             f"{str(exc).splitlines()[0]}") from None
-    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError) as exc:
+    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, struct.error) as exc:
         raise CheckpointError(f"{path} is not a readable checkpoint: {str(exc).splitlines()[0]}") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} file")

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import pickle
 import signal
 import socket
 
@@ -33,8 +32,6 @@ def test_checkpoint_that_would_run_code_is_refused(tmp_path, checkpoint_path):
     payload = torch.load(checkpoint_path, weights_only=True)
     payload["provenance"] = {"note": _RunsCode(marker)}
     torch.save(payload, evil)
-    # the file really would run code with a plain unpickler
-    assert b"exec" in evil.read_bytes() or pickle.dumps(_RunsCode(marker))
     res = run_cli("-m", "drive_server", "--model", str(evil), "--port", "0", "--log-dir", str(tmp_path / "runs"))
     assert res.returncode == 2
     err = res.stderr.strip().splitlines()
@@ -42,6 +39,9 @@ def test_checkpoint_that_would_run_code_is_refused(tmp_path, checkpoint_path):
     assert "Traceback" not in res.stderr
     assert not marker.exists()
     assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").iterdir())
+    # control: the file really runs code under a plain (unsafe) torch.load
+    res = run_cli("-c", f"import torch; torch.load({str(evil)!r}, weights_only=False)")
+    assert marker.read_text() == "pwned", res.stderr
 
 
 @pytest.mark.parametrize("make, message", [
