@@ -146,12 +146,14 @@ def main() -> int:
     ap.add_argument("--max-time-s", type=float, default=300.0)
     ap.add_argument("--speed", type=float, default=10.0)
     ap.add_argument("--out", default="benchmarks/results/table2")
-    ap.add_argument("--reuse", action="store_true", help="reuse checkpoints already in OUT_ckpt/")
+    ap.add_argument("--reuse", action="store_true", help="reuse checkpoints already in the checkpoint folder")
+    ap.add_argument("--ckpt-dir", default=None, help="checkpoint folder (default data/<OUT name>_ckpt)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("drive_server").setLevel(logging.WARNING)
     out = ROOT / args.out
-    ckpt_dir = ROOT / "data" / (out.name + "_ckpt")       # data/ and runs/ are git-ignored
+    # data/ and runs/ are git-ignored
+    ckpt_dir = Path(args.ckpt_dir) if args.ckpt_dir else ROOT / "data" / (out.name + "_ckpt")
     run_dir = ROOT / "runs" / out.name
     cfg = {k: v for k, v in vars(args).items() if k != "reuse"}
     rows = []

@@ -32,6 +32,30 @@ class LoadedCheckpoint:
     path: Path
 
 
+def plain_data(value, where: str = "provenance"):
+    """Copy `value` as plain JSON-like data (dict/list/str/int/float/bool/None).
+
+    weights_only=True refuses anything else when loading, even a str subclass such as
+    torch.__version__, so a checkpoint that holds one could be written but never read back.
+    Paths, tuples and numpy scalars are converted; other objects raise TypeError here.
+    """
+    if value is None or type(value) in (bool, int, float, str):
+        return value
+    if isinstance(value, (str, Path)):
+        return str(value)
+    if isinstance(value, bool):
+        return bool(value)
+    if isinstance(value, dict):
+        return {str(k): plain_data(v, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain_data(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:   # numpy / torch scalars
+        return plain_data(value.item(), where)
+    if isinstance(value, (int, float)):
+        return float(value) if isinstance(value, float) else int(value)
+    raise TypeError(f"{where}: {type(value).__name__} cannot be stored in a checkpoint (plain data only)")
+
+
 def save_checkpoint(path: str | Path, model: nn.Module, arch: str, arch_args: dict,
                     preprocess: PreprocessSpec, provenance: dict) -> Path:
     """Write a checkpoint atomically (temp file + rename)."""
@@ -42,10 +66,10 @@ def save_checkpoint(path: str | Path, model: nn.Module, arch: str, arch_args: di
         "format": CHECKPOINT_FORMAT,
         "format_version": CHECKPOINT_VERSION,
         "arch": arch,
-        "arch_args": dict(arch_args),
+        "arch_args": plain_data(dict(arch_args), "arch_args"),
         "state_dict": state,
         "preprocess": preprocess.to_dict(),
-        "provenance": provenance,
+        "provenance": plain_data(provenance),
     }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)

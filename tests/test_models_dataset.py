@@ -110,3 +110,15 @@ def test_label_smoothing_replaces_steering_by_its_moving_average(lake):
     assert sm[4].steering == pytest.approx((s[3] + s[4] + s[5]) / 3)
     assert sm[0].steering == pytest.approx((s[0] + s[1]) / 2)
     assert smooth_rows(rows, 1) == rows
+
+
+def test_an_undecodable_image_is_skipped_with_a_warning(lake, tmp_path, caplog):
+    import shutil
+    bad = tmp_path / "center_broken.jpg"
+    shutil.copy(lake.rows[0].center, bad)
+    bad.write_bytes(bad.read_bytes()[:50])                     # a truncated JPEG
+    samples = make_samples(lake.rows[:3], side_cameras=False)
+    samples.insert(1, samples[0].__class__(bad, 0.5, "center", "x", 99))
+    ds = SteeringDataset(samples, LAKSNET_PREPROCESS, None, cache=True)
+    assert len(ds) == 3 and [s.path for s in ds.samples] == [s.path for s in samples if s.path != bad]
+    assert "center_broken.jpg" in caplog.text
