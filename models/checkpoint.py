@@ -85,7 +85,7 @@ def read_checkpoint_dict(path: str | Path) -> dict:
     if not zipfile.is_zipfile(path):
         # torch.save writes a zip archive; anything else (junk, a legacy pickle) is refused
         # before torch.load sees it.
-        raise CheckpointError(f"{path} is not a checkpoint (not a torch.save zip archive)")
+        raise CheckpointError(f"{path} is not a readable checkpoint (not a torch.save zip archive)")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

@@ -34,7 +34,7 @@ def test_objects_are_refused_at_save_time_not_at_load_time(tmp_path):
 def test_junk_files_get_one_clear_error(tmp_path, content):
     path = tmp_path / "junk.pt"
     path.write_bytes(content)
-    with pytest.raises(CheckpointError, match="not a checkpoint"):
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
         read_checkpoint_dict(path)
 
 
