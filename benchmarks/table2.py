@@ -42,7 +42,8 @@ DEFAULT_ARCHS = ["laksnet", "nvidia", "ablation_7conv_3x3", "ablation_5conv_5x5"
 
 def train(arch: str, data: list[str], out: Path, args) -> float:
     # training at niceness 10 whatever this script runs at (nice is relative)
-    cmd = ["nice", "-n", str(max(0, 10 - os.nice(0))), sys.executable, "-m", "models.train", "--data", *data, "--arch", arch,
+    cmd = ["nice", "-n", str(max(0, 10 - os.nice(0))), sys.executable, "-m", "models.train",
+           "--data", *data, "--arch", arch,
            "--epochs", str(args.epochs), "--out", str(out), "--seed", str(args.train_seed),
            "--val-fraction", "0.1", "--threads", str(args.threads), "--no-progress",
            "--log-level", "WARNING"]
@@ -116,7 +117,8 @@ def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log
 
 
 def markdown(rows: list[dict], cfg: dict) -> str:
-    out = ["| model | params | median time on track (s) | runs (s) | completed | mean abs cte (m) | val MSE | train wall (s) |",
+    out = ["| model | params | median time on track (s) | runs (s) | completed | mean abs cte (m) "
+           "| val MSE | train wall (s) |",
            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         times = ", ".join(f"{x['run_time_s']:.0f}" for x in r["runs"])

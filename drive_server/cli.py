@@ -10,8 +10,10 @@ import argparse
 import errno
 import json
 import logging
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 from pathlib import Path
 
@@ -142,12 +144,15 @@ def _run_builtin(args, server, sock, session_fn) -> int:
     from drive_server.runlog import merge_summary
 
     result: dict = {}
+    # The run folder exists only once the simulator has connected, so without --sim-out the
+    # picture is drawn into a scratch folder and moved into the run folder afterwards.
+    sim_out = Path(args.sim_out) if args.sim_out else Path(tempfile.mkdtemp(prefix="laksnet-sim-"))
 
     def target():
         try:
             result["metrics"] = session_fn(server.bound_host, server.bound_port, duration_s=args.duration,
                                            track=args.track, seed=args.seed, realtime=args.realtime,
-                                           out_dir=args.sim_out)
+                                           out_dir=sim_out)
         except Exception as exc:  # noqa: BLE001 - reported below, the server must still close its logs
             log.exception("built-in simulator failed")
             result["error"] = f"{type(exc).__name__}: {exc}"
@@ -164,8 +169,12 @@ def _run_builtin(args, server, sock, session_fn) -> int:
         print(json.dumps(metrics, indent=2))
         return 0
     run_dir = server.closed_runs[-1]
+    if args.sim_out is None:
+        if metrics.get("png") and Path(metrics["png"]).is_file():
+            metrics["png"] = str(shutil.move(metrics["png"], run_dir / Path(metrics["png"]).name))
+        shutil.rmtree(sim_out, ignore_errors=True)
     summary = merge_summary(run_dir, metrics)
-    if args.sim_out is None and metrics.get("png"):
-        log.info("top-down view: %s", metrics["png"])
+    if metrics.get("png"):
+        log.info("top-down view of the run: %s", metrics["png"])
     print(json.dumps(summary, indent=2))
     return 0

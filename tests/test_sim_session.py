@@ -78,7 +78,8 @@ def server(tmp_path_factory):
 def _latest_run(log_dir: Path, after: set) -> Path:
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
-        runs = [p for p in log_dir.glob("*") if p.is_dir() and p not in after and (p / "summary.json").exists()]
+        runs = [p for p in log_dir.glob("*")
+                if p.is_dir() and p not in after and (p / "summary.json").exists()]
         if runs:
             return sorted(runs)[-1]
         time.sleep(0.1)
@@ -131,6 +132,9 @@ def test_lockstep_is_deterministic(tmp_path):
     assert all(k in a for k in keys), sorted(a)
     assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
     assert a["track"] == "seed7"
+    # without --sim-out the top-down picture lands in the run folder, beside summary.json
+    png = Path(a["png"])
+    assert png.parent == Path(a["run_dir"]) and png.stat().st_size > 10_000
 
 
 def test_realtime_clock_moves_while_the_server_thinks(server):

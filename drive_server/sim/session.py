@@ -50,8 +50,8 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
 
     Returns: run_time_s, off_track, laps, mean_abs_cte_m, max_abs_cte_m, distance_m,
     mean_speed_mph, autonomy_pct, interventions, end_reason ('duration' | 'off_track' |
-    'timeout' | 'disconnected'), track, seed, frames (telemetries sent), replies, clock,
-    wall_time_s.
+    'timeout' (no reply in time) | 'stalled' (both chains broken by bad steers) |
+    'disconnected'), track, seed, frames (telemetries sent), replies, clock, wall_time_s.
     """
     # imported here so that drive_server.sim does not import the socket client at import time
     from drive_server.simclient import SimulatorClient
@@ -120,7 +120,7 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
                     stalled_chains += 1
                     log.warning("bad steer (%s): this request chain stalls, as in Unity", exc)
                     if stalled_chains >= 2:
-                        end_reason = "timeout"
+                        end_reason = "stalled"     # no chain left: Unity would send nothing more
                         break
                     continue
             if realtime:
