@@ -44,10 +44,15 @@ def draw_run(track: Track, path: list[tuple[float, float, float]], summary: dict
         lines.append(f"|cte| mean {summary.get('mean_abs_cte_m', 0):.2f} m  max "
                      f"{summary.get('max_abs_cte_m', 0):.2f} m  laps {summary.get('laps', 0)}")
     lines.append("path color: |cte| green 0 m, yellow 1 m, red >= 2 m; white dot start")
+    # White text on a darkened box (an outline drawn with a thicker stroke does not line up:
+    # OpenCV's Hershey glyph advance grows with the stroke thickness).
+    font, font_scale = cv2.FONT_HERSHEY_SIMPLEX, 0.6
+    width_px = max(cv2.getTextSize(t, font, font_scale, 1)[0][0] for t in lines)
+    box = img[4:12 + 22 * len(lines), 4:min(img.shape[1], 16 + width_px)]
+    box[:] = (box * 0.35).astype(np.uint8)
     for i, text in enumerate(lines):
         y = 24 + 22 * i
-        cv2.putText(img, text, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(img, text, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(img, text, (10, y), font, font_scale, (255, 255, 255), 1, cv2.LINE_AA)
     return img
 
 
