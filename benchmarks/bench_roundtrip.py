@@ -16,15 +16,10 @@ import argparse
 import base64
 import json
 import os
-import queue
-import re
 import shutil
-import signal
 import statistics
-import subprocess
 import sys
 import tempfile
-import threading
 import time
 from io import BytesIO
 from pathlib import Path
@@ -34,46 +29,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from drive_server.launch import start_process  # noqa: E402
 from drive_server.replay import load_frames, replay  # noqa: E402
 
-LISTEN_RE = re.compile(r"listening on http://([0-9.]+):(\d+)")
 FIXTURES = REPO / "tests" / "fixtures"
-
-
-def start(cmd: list[str], env: dict) -> tuple[subprocess.Popen, int]:
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    q: queue.Queue = queue.Queue()
-
-    def pump(stream, forward):
-        for line in iter(stream.readline, ""):
-            if forward:
-                q.put(line)
-        stream.close()
-
-    threading.Thread(target=pump, args=(proc.stdout, True), daemon=True).start()
-    threading.Thread(target=pump, args=(proc.stderr, False), daemon=True).start()
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{cmd} exited with {proc.returncode}")
-        try:
-            m = LISTEN_RE.search(q.get(timeout=0.5))
-        except queue.Empty:
-            continue
-        if m:
-            return proc, int(m.group(2))
-    proc.kill()
-    raise RuntimeError(f"{cmd} did not start")
-
-
-def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=15)
 
 
 def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int, repeats: int = 3) -> dict:
@@ -170,12 +129,12 @@ def main() -> int:
     procs = {}
     try:
         for name, (cmd, _) in servers.items():
-            procs[name] = start(cmd, env)
+            procs[name] = start_process(cmd, env=env, timeout_s=120)
         results: dict[str, list[dict]] = {name: [] for name in servers}
         for rnd in range(args.rounds):
             for name, (cmd, settle_s) in servers.items():
                 try:
-                    res = replay(frames, "127.0.0.1", procs[name][1], timeout_s=30,
+                    res = replay(frames, "127.0.0.1", procs[name].port, timeout_s=30,
                                  loops=1 + args.frames // len(frames), warmup=args.warmup,
                                  skip_events=int(settle_s > 0))
                 except (TimeoutError, ConnectionError) as exc:
@@ -189,8 +148,8 @@ def main() -> int:
                 print(f"round {rnd + 1} {name:44s} p50 {r['p50']:6.2f} ms  p99 {r['p99']:6.2f} ms  {r['fps']:6.0f} fps",
                       flush=True)
     finally:
-        for proc, _ in procs.values():
-            stop(proc)
+        for proc in procs.values():
+            proc.stop(timeout_s=15)
 
     # our servers' own per-frame timing, from the run logs (one run per connection)
     handler = {}

@@ -3,6 +3,10 @@
     .venv/bin/python benchmarks/table2.py --data data/sim/table_* --out benchmarks/results/table2 \
         [--archs laksnet nvidia ablation_...] [--epochs 3] [--time-limit-min 2.5] \
         [--tracks canyon valley coast] [--starts 2] [--max-time-s 300]
+    # harder conditions, the already trained checkpoints (no training), plus the real-data one:
+    .venv/bin/python benchmarks/table2.py --reuse --ckpt-dir data/table2_ckpt --data data/sim/table_* \
+        --speed 20 --latency-ms 100 --look overcast --also-eval checkpoints/laksnet.pt \
+        --out benchmarks/results/table2_hard
 
 For every architecture: train with `python -m models.train` on the same recordings with the same
 budget (epochs, wall-time limit, seed), then start `python -m drive_server --model CKPT --port 0`
@@ -95,7 +99,7 @@ class Server:
 
 
 def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log_dir: Path,
-             speed_mph: float) -> list[dict]:
+             speed_mph: float, conditions: dict | None = None) -> list[dict]:
     srv = Server(model, log_dir, speed_mph)
     runs = []
     try:
@@ -104,10 +108,11 @@ def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log
             for k in range(starts):
                 start = k * length / starts
                 r = drive_session("127.0.0.1", srv.port, duration_s=max_time_s, track=name,
-                                  start_s_m=start)
+                                  start_s_m=start, **(conditions or {}))
                 runs.append({"track": name, "start_s_m": round(start, 1), "run_time_s": r["run_time_s"],
                              "end_reason": r["end_reason"], "mean_abs_cte_m": r["mean_abs_cte_m"],
                              "mean_speed_mph": r["mean_speed_mph"], "distance_m": r["distance_m"],
+                             "max_abs_cte_m": r["max_abs_cte_m"], "sliding_s": r.get("sliding_s"),
                              "wall_time_s": r["wall_time_s"]})
                 log.info("%s %s start %.0f: %.1f s (%s)", model.stem, name, start, r["run_time_s"],
                          r["end_reason"])
@@ -150,6 +155,11 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/table2")
     ap.add_argument("--reuse", action="store_true", help="reuse checkpoints already in the checkpoint folder")
     ap.add_argument("--ckpt-dir", default=None, help="checkpoint folder (default data/<OUT name>_ckpt)")
+    ap.add_argument("--also-eval", nargs="+", default=[], metavar="CKPT",
+                    help="after the table's models, also evaluate these checkpoints (e.g. checkpoints/laksnet.pt, "
+                         "trained on real Unity recordings); rows named by path")
+    from drive_server.sim.__main__ import add_condition_args, condition_kwargs
+    add_condition_args(ap)
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("drive_server").setLevel(logging.WARNING)
@@ -164,9 +174,12 @@ def main() -> int:
         ap.error("--data is required unless --eval is given")
     jobs = [(Path(c).stem, Path(c)) for c in args.eval] if args.eval else \
         [(arch, ckpt_dir / f"{arch}.pt") for arch in args.archs]
+    also = {c for c in args.also_eval}
+    jobs += [(c, Path(c)) for c in args.also_eval]
+    conditions = condition_kwargs(args)
     for arch, ckpt in jobs:
         train_wall = 0.0
-        if args.eval is None and not (args.reuse and ckpt.exists()):
+        if args.eval is None and arch not in also and not (args.reuse and ckpt.exists()):
             ckpt_dir.mkdir(parents=True, exist_ok=True)
             log.info("training %s", arch)
             train_wall = train(arch, args.data, ckpt, args)
@@ -175,7 +188,7 @@ def main() -> int:
         prov = d.get("provenance", {})
         params = sum(v.numel() for v in d["state_dict"].values())
         val = prov.get("best_val_loss")
-        runs = evaluate(ckpt, args.tracks, args.starts, args.max_time_s, run_dir, args.speed)
+        runs = evaluate(ckpt, args.tracks, args.starts, args.max_time_s, run_dir, args.speed, conditions)
         rows.append({"arch": arch, "params": params, "train_wall_s": round(train_wall, 1), "val_mse": val,
                      "epochs_run": prov.get("epochs_run"),
                      "median_time_s": statistics.median(r["run_time_s"] for r in runs), "runs": runs})

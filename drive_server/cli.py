@@ -54,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--realtime", action="store_true",
                      help="run the built-in simulator in real time (default: lockstep, fixed dt)")
     sim.add_argument("--sim-out", default=None, help="folder for the simulator's top-down PNG (default: the run folder)")
+    try:
+        from drive_server.sim.__main__ import add_condition_args
+    except ImportError:          # the simulator is optional; without it these flags do not exist
+        add_condition_args = None
+    if add_condition_args is not None:
+        add_condition_args(sim)
     return p
 
 
@@ -140,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
     return _run_builtin(args, server, sock, session_fn)
 
 
+def _condition_kwargs(args) -> dict:
+    """The built-in simulator's harder conditions, passed only when set (defaults: off)."""
+    if not hasattr(args, "latency_ms"):
+        return {}
+    from drive_server.sim.__main__ import condition_kwargs
+    return condition_kwargs(args)
+
+
 def _run_builtin(args, server, sock, session_fn) -> int:
     from drive_server.runlog import merge_summary
 
@@ -152,7 +166,7 @@ def _run_builtin(args, server, sock, session_fn) -> int:
         try:
             result["metrics"] = session_fn(server.bound_host, server.bound_port, duration_s=args.duration,
                                            track=args.track, seed=args.seed, realtime=args.realtime,
-                                           out_dir=sim_out)
+                                           out_dir=sim_out, **_condition_kwargs(args))
         except Exception as exc:  # noqa: BLE001 - reported below, the server must still close its logs
             log.exception("built-in simulator failed")
             result["error"] = f"{type(exc).__name__}: {exc}"

@@ -2,6 +2,7 @@
 
   drive   --host H --port P [--track NAME | --seed N] [--duration S] [--realtime]
           [--autonomy] [--out DIR] [--video]       the simulator as a client of any drive server
+          [--latency-ms MS] [--look NAME] [--grip MPS2] [--slide-grip F]   harder conditions
   record  --out DIR [--track NAME | --seed N] [--duration S] [--expert-seed K]
           write Unity-style training data (driving_log.csv + IMG/) driven by the expert
   tracks  list the named tracks (train / held-out)
@@ -21,6 +22,25 @@ def _track_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=None, help="procedural track from this seed")
 
 
+def add_condition_args(p) -> None:
+    """The optional harder conditions (defaults: off); also used by python -m drive_server."""
+    from drive_server.sim.car import MAX_LATERAL_ACCEL_MPS2, SLIDE_GRIP_FRACTION
+    from drive_server.sim.looks import LOOKS
+    p.add_argument("--latency-ms", type=float, default=0.0, metavar="MS",
+                   help="lockstep: a command takes effect MS of simulated time after its frame (default 0)")
+    p.add_argument("--look", default="default", choices=sorted(LOOKS),
+                   help="colours and lighting of the world (default: the training look)")
+    p.add_argument("--grip", type=float, default=MAX_LATERAL_ACCEL_MPS2, metavar="MPS2",
+                   help=f"lateral grip limit, m/s^2 (default {MAX_LATERAL_ACCEL_MPS2:g}); beyond it the car runs wide")
+    p.add_argument("--slide-grip", type=float, default=SLIDE_GRIP_FRACTION, metavar="F",
+                   help="fraction of the grip left while sliding (default 1: no slide)")
+
+
+def condition_kwargs(args) -> dict:
+    return {"latency_ms": args.latency_ms, "look": args.look, "grip_mps2": args.grip,
+            "slide_grip_fraction": args.slide_grip}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m drive_server.sim", description=__doc__.split("\n")[0])
     ap.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
@@ -38,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", default=None, help="folder for the top-down PNG (and --video MP4)")
     d.add_argument("--video", action="store_true", help="also write an MP4 of the center camera")
     d.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a reply")
+    add_condition_args(d)
 
     r = sub.add_parser("record", help="write Unity-style training data driven by the expert")
     r.add_argument("--out", required=True)
@@ -53,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     _track_args(f)
     f.add_argument("--s", type=float, default=0.0, help="arc length (m)")
     f.add_argument("--cte", type=float, default=0.0, help="cross-track offset (m, + = right)")
+    f.add_argument("--look", default="default", help="colours and lighting (see drive_server.sim.looks)")
 
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -63,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                                seed=args.seed, realtime=args.realtime, out_dir=args.out,
                                mode="autonomy" if args.autonomy else "time-on-track",
                                start_s_m=args.start_s, reply_timeout_s=args.timeout,
-                               video=args.video)
+                               video=args.video, **condition_kwargs(args))
         print(json.dumps(result, indent=2))
         return 0 if result["end_reason"] in ("duration", "off_track") else 1
     if args.cmd == "record":
@@ -83,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         import numpy as np
 
         from drive_server.sim.world import World
-        w = World(args.track, seed=args.seed)
+        w = World(args.track, seed=args.seed, look=args.look)
         w.reset(args.s, cte_m=args.cte)
         img = np.hstack([w.frame_bgr(c) for c in ("left", "center", "right")])
         cv2.imwrite(args.out, img)

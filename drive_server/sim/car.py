@@ -28,6 +28,7 @@ MAX_BRAKE_MPS2 = 9.0          # full foot brake
 ROLLING_DRAG_MPS2 = 0.3       # coasting: rolling resistance ...
 AIR_DRAG_PER_M = 0.005        # ... plus air drag k*v^2 (0.4 m/s^2 in all at 10 mph)
 MAX_LATERAL_ACCEL_MPS2 = 9.0  # tyre grip: the yaw rate cannot exceed a_lat / v
+SLIDE_GRIP_FRACTION = 1.0     # grip left while sliding, as a fraction of the limit (1: no slide)
 
 
 @dataclass
@@ -53,14 +54,32 @@ class CarState:
 class Car:
     """Kinematic bicycle with lagged steering and drive; step() advances one physics step."""
 
-    def __init__(self, state: CarState | None = None, dt_s: float = PHYSICS_DT_S):
+    def __init__(self, state: CarState | None = None, dt_s: float = PHYSICS_DT_S,
+                 grip_mps2: float = MAX_LATERAL_ACCEL_MPS2,
+                 slide_grip_fraction: float = SLIDE_GRIP_FRACTION):
+        """grip_mps2: the most lateral acceleration the tyres give (default 9 m/s^2, a dry
+        road). Asking for more (too fast for the steering angle) makes the car understeer: it
+        turns only as much as the grip allows and so runs wide, outwards of the bend.
+        slide_grip_fraction < 1: once the limit is exceeded the tyres slide and give only that
+        fraction of the grip until the demand falls below it again (kinetic < static friction),
+        so brushing the limit costs more than reaching it. Both deterministic."""
+        if not (grip_mps2 > 0 and math.isfinite(grip_mps2)):
+            raise ValueError(f"grip_mps2 must be positive, got {grip_mps2}")
+        if not 0 < slide_grip_fraction <= 1:
+            raise ValueError(f"slide_grip_fraction must be in (0, 1], got {slide_grip_fraction}")
         self.state = state or CarState()
         self.dt_s = float(dt_s)
+        self.grip_mps2 = float(grip_mps2)
+        self.slide_grip_fraction = float(slide_grip_fraction)
+        self.sliding = False
+        self.slide_steps = 0           # physics steps spent sliding (limit exceeded), this run
         self.steering_cmd = 0.0
         self.throttle_cmd = 0.0
 
     def reset(self, x_m: float, y_m: float, heading_rad: float, speed_mph: float = 0.0) -> None:
         self.state = CarState(x_m, y_m, heading_rad, speed_mph * MPS_PER_MPH)
+        self.sliding = False
+        self.slide_steps = 0
         self.steering_cmd = 0.0
         self.throttle_cmd = 0.0
 
@@ -94,8 +113,15 @@ class Car:
         beta = math.atan(0.5 * math.tan(delta))
         yaw_rate = -st.speed_mps * math.cos(beta) * math.tan(delta) / WHEELBASE_M
         if st.speed_mps > 0.5:
-            lim = MAX_LATERAL_ACCEL_MPS2 / st.speed_mps
+            grip = self.grip_mps2 * self.slide_grip_fraction if self.sliding else self.grip_mps2
+            lim = grip / st.speed_mps
+            # understeer: beyond the grip the car turns only at the limit and runs wide
+            self.sliding = abs(yaw_rate) > lim
+            if self.sliding:
+                self.slide_steps += 1
             yaw_rate = max(-lim, min(lim, yaw_rate))
+        else:
+            self.sliding = False
         move = st.heading_rad - beta
         st.x_m += st.speed_mps * math.cos(move) * dt
         st.y_m += st.speed_mps * math.sin(move) * dt

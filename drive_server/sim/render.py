@@ -25,6 +25,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from drive_server.sim.looks import Look, get_look
 from drive_server.sim.track import CURB_RADIUS_M, Track
 
 log = logging.getLogger(__name__)
@@ -118,8 +119,9 @@ class WorldTexture:
     """Top-down BGR painting of a track's world, with its mip pyramid."""
 
     def __init__(self, track: Track, res_m: float = TEXTURE_RES_M, margin_m: float = TEXTURE_MARGIN_M,
-                 seed: int = 0):
+                 seed: int = 0, look: str | Look | None = None):
         self.track = track
+        self.look = get_look(look)
         self.res_m = res_m
         x0, y0, x1, y1 = track.bounds_m
         self.x0 = x0 - margin_m
@@ -139,11 +141,13 @@ class WorldTexture:
     def _paint(self, rng: np.random.Generator) -> list[np.ndarray]:
         tr = self.track
         h, w = self.h, self.w
+        lk = self.look
+        GRASS_, SAND_, DIRT_ = lk.colour("GRASS", GRASS), lk.colour("SAND", SAND), lk.colour("DIRT", DIRT)
         # terrain everywhere: grass/sand mix by low-frequency noise, painted at 1/4 resolution
         lh, lw = (h + 3) // 4, (w + 3) // 4
         mix = np.clip(_noise(rng, (lh, lw), 100) * 0.6 + 0.5, 0, 1)[..., None]
         blotch = _noise(rng, (lh, lw), 6)[..., None] * 12 + _noise(rng, (lh, lw), 2)[..., None] * 8
-        low = np.float32(GRASS) * (1 - mix) + np.float32(SAND) * mix + blotch
+        low = np.float32(GRASS_) * (1 - mix) + np.float32(SAND_) * mix + blotch
         low = cv2.cvtColor(np.clip(low, 0, 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
         level0 = cv2.resize(low, (w, h), interpolation=cv2.INTER_LINEAR)
 
@@ -191,29 +195,34 @@ class WorldTexture:
         hw = tr.half_width_m
         # soft blend from shoulder dirt into the terrain
         a = np.clip((hw + dirt_w - ad) / 1.5, 0, 1)[:, None]
-        col = col * (1 - a) + (np.float32(DIRT) + grain * 9 + streak * 8) * a
+        col = col * (1 - a) + (np.float32(DIRT_) + grain * 9 + streak * 8) * a
         layers = [
-            (ad <= hw, ASPHALT, 8, 6),
-            ((ad <= hw) & (ad > hw - 0.25), EDGE_STRIP, 5, 3),
-            ((ad > hw - 0.55) & (ad < hw - 0.35), YELLOW, 5, 3),
-            (curb_here & (ad > hw) & (ad < hw + 0.9) & stripe_white, CURB_WHITE, 3, 2),
-            (curb_here & (ad > hw) & (ad < hw + 0.9) & ~stripe_white, CURB_RED, 3, 2),
+            (ad <= hw, lk.colour("ASPHALT", ASPHALT), 8, 6),
+            ((ad <= hw) & (ad > hw - 0.25), lk.colour("EDGE_STRIP", EDGE_STRIP), 5, 3),
+            ((ad > hw - 0.55) & (ad < hw - 0.35), lk.colour("YELLOW", YELLOW), 5, 3),
+            (curb_here & (ad > hw) & (ad < hw + 0.9) & stripe_white, lk.colour("CURB_WHITE", CURB_WHITE), 3, 2),
+            (curb_here & (ad > hw) & (ad < hw + 0.9) & ~stripe_white, lk.colour("CURB_RED", CURB_RED), 3, 2),
         ]
         for sel, colour, g_amp, s_amp in layers:
             col[sel] = np.float32(colour) + grain[sel] * g_amp + streak[sel] * s_amp
         level0[by, bx] = np.clip(col, 0, 255).astype(np.uint8)[:, ::-1]
+        level0 = lk.light_bgr(level0)
         levels = [level0]
         for _ in range(1, MIP_LEVELS):
             levels.append(cv2.pyrDown(levels[-1]))
         return levels
 
 
-def _paint_panorama(width: int, height: int, horizon: float, seed: int) -> np.ndarray:
+def _paint_panorama(width: int, height: int, horizon: float, seed: int,
+                    look: Look | None = None) -> np.ndarray:
     """360 degree BGR panorama: sky gradient, hills with trees, distant ground below the horizon."""
+    lk = get_look(look)
+    SKY_TOP_, SKY_HORIZON_ = lk.colour("SKY_TOP", SKY_TOP), lk.colour("SKY_HORIZON", SKY_HORIZON)
+    HILL_, TREE_, TRUNK_ = lk.colour("HILL", HILL), lk.colour("TREE", TREE), lk.colour("TRUNK", TRUNK)
     rng = np.random.default_rng(seed)
     rows = np.arange(height, dtype=np.float32)[:, None]
     t = np.clip(rows / max(horizon, 1.0), 0, 1)[..., None]
-    sky = (np.float32(SKY_TOP) * (1 - t) + np.float32(SKY_HORIZON) * t)
+    sky = (np.float32(SKY_TOP_) * (1 - t) + np.float32(SKY_HORIZON_) * t)
     pano = np.broadcast_to(sky, (height, width, 3)).copy()
     ang = np.arange(width) * (2 * math.pi / width)
     profile = np.zeros(width)
@@ -226,7 +235,7 @@ def _paint_panorama(width: int, height: int, horizon: float, seed: int) -> np.nd
     for j in range(width):
         top = int(horizon - hill_h[j])
         if top < height:
-            pano[max(top, 0):, j] = np.float32(HILL) + shade[max(top, 0):, j, None] * 10
+            pano[max(top, 0):, j] = np.float32(HILL_) + shade[max(top, 0):, j, None] * 10
     canvas = np.ascontiguousarray(pano)
     for _ in range(int(width / 9)):
         x = int(rng.integers(0, width))
@@ -235,35 +244,38 @@ def _paint_panorama(width: int, height: int, horizon: float, seed: int) -> np.nd
         tw = max(2, th // 4)
         for dx in (0, -width, width):
             cx = x + dx
-            cv2.line(canvas, (cx, base), (cx, base - th // 3), TRUNK, 1)
+            cv2.line(canvas, (cx, base), (cx, base - th // 3), TRUNK_, 1)
             tri = np.array([[cx - tw, base - th // 4], [cx + tw, base - th // 4], [cx, base - th]], np.int32)
-            cv2.fillConvexPoly(canvas, tri, tuple(int(c + rng.integers(-10, 10)) for c in TREE))
+            cv2.fillConvexPoly(canvas, tri, tuple(int(c + rng.integers(-10, 10)) for c in TREE_))
     below = int(math.ceil(horizon))
-    canvas[below:] = np.float32(DISTANT)
+    canvas[below:] = np.float32(lk.colour("DISTANT", DISTANT))
     rgb = np.clip(canvas, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    return lk.light_bgr(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
-def _hood(cam: Camera) -> tuple[int, np.ndarray, np.ndarray]:
+def _hood(cam: Camera, look: Look | None = None) -> tuple[int, np.ndarray, np.ndarray]:
     """(first row, BGR pixels, mask) of the car hood seen at the bottom of the frame."""
+    lk = get_look(look)
     img = np.zeros((FRAME_H, FRAME_W, 3), np.uint8)
     mask = np.zeros((FRAME_H, FRAME_W), np.uint8)
     center = (FRAME_W // 2 + int(cam.lateral_m * 20), FRAME_H + 58)
     cv2.ellipse(mask, center, (230, 78), 0, 0, 360, 255, -1, lineType=cv2.LINE_AA)
-    cv2.ellipse(img, center, (230, 78), 0, 0, 360, _rgb2bgr(HOOD_RIM), -1, lineType=cv2.LINE_AA)
-    cv2.ellipse(img, (center[0], center[1] + 4), (226, 76), 0, 0, 360, _rgb2bgr(HOOD), -1,
+    cv2.ellipse(img, center, (230, 78), 0, 0, 360, _rgb2bgr(lk.colour("HOOD_RIM", HOOD_RIM)), -1, lineType=cv2.LINE_AA)
+    cv2.ellipse(img, (center[0], center[1] + 4), (226, 76), 0, 0, 360, _rgb2bgr(lk.colour("HOOD", HOOD)), -1,
                 lineType=cv2.LINE_AA)
     rows = np.nonzero(mask.any(axis=1))[0]
     r0 = int(rows[0]) if len(rows) else FRAME_H
-    return r0, img[r0:].copy(), (mask[r0:] > 127)
+    return r0, lk.light_bgr(img[r0:]).copy(), (mask[r0:] > 127)
 
 
 class Renderer:
     """Renders the three cameras of a car on one track (fast homography path)."""
 
-    def __init__(self, track: Track, texture: WorldTexture | None = None, seed: int = 0):
+    def __init__(self, track: Track, texture: WorldTexture | None = None, seed: int = 0,
+                 look: str | Look | None = None):
         self.track = track
-        self.texture = texture or get_texture(track)
+        self.texture = texture or get_texture(track, look)
+        self.look = self.texture.look
         self.seed = seed
         self.cams = {name: _CameraRig(cam, self.texture, seed) for name, cam in CAMERAS.items()}
 
@@ -300,13 +312,15 @@ class _CameraRig:
         self.horizon = cam.horizon_row
         self.sky_rows = min(FRAME_H, int(math.ceil(self.horizon)) + HORIZON_BAND_PX)
         self.pano_w = int(round(2 * math.pi * f))
-        self.pano = _get_panorama(self.pano_w, self.sky_rows, self.horizon, seed + (texture.track.seed or 0))
+        self.pano = _get_panorama(self.pano_w, self.sky_rows, self.horizon, seed + (texture.track.seed or 0),
+                                  texture.look)
         u = np.arange(FRAME_W, dtype=np.float64)
         alpha = np.arctan((u - (FRAME_W - 1) / 2) / f)          # + = right of the optical axis
         self.col_offset = -alpha * self.pano_w / (2 * math.pi)
-        self.hood_r0, self.hood_img, self.hood_mask = _hood(cam)
+        self.hood_r0, self.hood_img, self.hood_mask = _hood(cam, texture.look)
         self.bands = self._bands()
-        self.border = tuple(int(c) for c in _rgb2bgr(GRASS))
+        self.border = tuple(int(c) for c in texture.look.light_bgr(
+            np.uint8([[_rgb2bgr(texture.look.colour("GRASS", GRASS))]]))[0, 0])
         self.out = np.empty((FRAME_H, FRAME_W, 3), np.uint8)
 
     def _bands(self) -> list[tuple[int, int, int]]:
@@ -392,21 +406,24 @@ class RayCastRenderer:
 
 
 @lru_cache(maxsize=8)
-def _get_panorama(width: int, height: int, horizon: float, seed: int) -> np.ndarray:
-    return _paint_panorama(width, height, horizon, seed)
+def _get_panorama(width: int, height: int, horizon: float, seed: int, look: Look | None = None) -> np.ndarray:
+    return _paint_panorama(width, height, horizon, seed, look)
 
 
-_TEXTURES: dict[tuple[str, int | None, int], WorldTexture] = {}
+_TEXTURES: dict[tuple, WorldTexture] = {}
 
 
-def get_texture(track: Track) -> WorldTexture:
-    """The world texture of a track, painted once per process (the two most recent are kept)."""
-    key = (track.name, track.seed, track.n)
+def get_texture(track: Track, look: str | Look | None = None) -> WorldTexture:
+    """The world texture of a track in a look, painted once per process (the two most recent are
+    kept)."""
+    lk = get_look(look)
+    key = (track.name, track.seed, track.n, lk.name, id(lk))
     tex = _TEXTURES.get(key)
     if tex is None:
-        tex = WorldTexture(track)
+        tex = WorldTexture(track, look=lk)
         while len(_TEXTURES) >= 2:
             _TEXTURES.pop(next(iter(_TEXTURES)))
         _TEXTURES[key] = tex
-        log.info("painted world texture for track %s: %dx%d texels", track.name, tex.w, tex.h)
+        log.info("painted world texture for track %s (look %s): %dx%d texels", track.name, lk.name,
+                 tex.w, tex.h)
     return tex

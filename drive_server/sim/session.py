@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from pathlib import Path
 
 from drive_server import protocol
 from drive_server.sim import LOCKSTEP_DT_S
+from drive_server.sim.car import MAX_LATERAL_ACCEL_MPS2, SLIDE_GRIP_FRACTION
 from drive_server.sim.metrics import MODES
 from drive_server.sim.render import encode_jpeg, use_single_thread
 from drive_server.sim.world import World
@@ -38,7 +40,10 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
                   seed: int | None = None, realtime: bool = False, out_dir: str | Path | None = None,
                   mode: str = "time-on-track", start_s_m: float = 0.0,
                   reply_timeout_s: float = REPLY_TIMEOUT_S, video: bool = False,
-                  connect_timeout_s: float = 10.0, single_thread: bool = True) -> dict:
+                  connect_timeout_s: float = 10.0, single_thread: bool = True,
+                  latency_ms: float = 0.0, look: str | None = None,
+                  grip_mps2: float = MAX_LATERAL_ACCEL_MPS2,
+                  slide_grip_fraction: float = SLIDE_GRIP_FRACTION) -> dict:
     """Drive the built-in simulator against the drive server at host:port; returns the metrics.
 
     track: a track name (default 'lake'); seed: a procedural track from that seed (used when no
@@ -47,6 +52,14 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
     out_dir: write a top-down PNG of the driven path (and with video=True an MP4 of the center
     camera) there. single_thread: run OpenCV single-threaded in this process (faster for these
     small frames; note that it is process-wide).
+
+    Harder conditions (defaults: off, the world the training data was recorded in):
+    latency_ms (lockstep only): each command takes effect that much simulated time after the frame
+    it answers (rounded to 0.01 s physics steps), as in Unity where physics runs on while the
+    server thinks. Lockstep with two request chains already has 50 ms (one reply step) of it.
+    look: 'default' | 'overcast' | 'dusk' | 'desert' (drive_server.sim.looks): other colours and
+    lighting. grip_mps2 (default 9): lateral grip limit; beyond it the car understeers (runs wide).
+    slide_grip_fraction (default 1): grip left while sliding (see drive_server.sim.car.Car).
 
     Returns: run_time_s, off_track, laps, mean_abs_cte_m, max_abs_cte_m, distance_m,
     mean_speed_mph, autonomy_pct, interventions, end_reason ('duration' | 'off_track' |
@@ -60,9 +73,15 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if duration_s <= 0:
         raise ValueError("duration_s must be positive")
+    if latency_ms and realtime:
+        raise ValueError("latency_ms is for the lockstep clock; in realtime the server's own "
+                         "thinking time is the latency")
     if single_thread:
         use_single_thread()
-    world = World(track, seed=seed, start_s_m=start_s_m, mode=mode)
+    world = World(track, seed=seed, start_s_m=start_s_m, mode=mode, look=look, grip_mps2=grip_mps2,
+                  slide_grip_fraction=slide_grip_fraction, latency_ms=latency_ms)
+    delayed = bool(world.latency_steps) and not realtime
+    frame_steps: deque[int] = deque()      # physics step of each telemetry in flight, oldest first
     video_writer = _open_video(out_dir, world) if (video and out_dir) else None
     car = world.car
     replies = 0
@@ -78,6 +97,7 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
             video_writer.write(bgr)
         st = car.state
         frames += 1
+        frame_steps.append(world.step_count)
         return protocol.format_telemetry(st.wheel_angle_deg, st.throttle, st.speed_mph,
                                          encode_jpeg(bgr))
 
@@ -89,6 +109,7 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         client.connect(early_telemetry=first)
         client.send_telemetry(first)
         frames += 1
+        frame_steps.append(frame_steps[0])
         last_ping = time.monotonic()
         phys_clock = time.monotonic()
         last_frame = phys_clock
@@ -111,6 +132,8 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
                 log.debug("ignoring event %r", event)
                 continue
             replies += 1
+            # the oldest telemetry in flight is the one answered (the server answers in order)
+            frame_step = frame_steps.popleft() if frame_steps else world.step_count
             command = None
             if event == "steer":
                 try:
@@ -143,7 +166,10 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
                     car.command(*command)
             else:
                 if command is not None:
-                    car.command(*command)
+                    if delayed:
+                        world.command_for_frame(frame_step, *command)
+                    else:
+                        car.command(*command)
                 world.advance(LOCKSTEP_DT_S)
             if world.off_track:
                 end_reason = "off_track"
@@ -166,6 +192,11 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         "duration_s": float(duration_s),
         "wall_time_s": round(wall_s, 3),
         "track_length_m": round(world.track.length_m, 1),
+        "latency_ms": world.latency_ms,
+        "look": world.look.name,
+        "grip_mps2": car.grip_mps2,
+        "slide_grip_fraction": car.slide_grip_fraction,
+        "sliding_s": round(car.slide_steps * car.dt_s, 2),
     })
     if result["seed"] is None:
         result["seed"] = seed

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import logging
+from collections import deque
 
 import numpy as np
 
 from drive_server.sim import PHYSICS_DT_S
-from drive_server.sim.car import Car
+from drive_server.sim.car import MAX_LATERAL_ACCEL_MPS2, SLIDE_GRIP_FRACTION, Car
+from drive_server.sim.looks import Look
 from drive_server.sim.metrics import INTERVENTION_CTE_M, RunMetrics
 from drive_server.sim.render import Renderer, encode_jpeg
 from drive_server.sim.track import Track, get_track
@@ -27,13 +29,25 @@ def resolve_track(track: str | Track | None = None, seed: int | None = None) -> 
 
 
 class World:
-    """Track + car + cameras. advance() runs physics and keeps the metrics and the end state."""
+    """Track + car + cameras. advance() runs physics and keeps the metrics and the end state.
+
+    Harder conditions (all off by default): look (other colours/lighting, drive_server.sim.looks),
+    grip_mps2 / slide_grip_fraction (lateral grip limit, see Car), latency_ms (a command given
+    with command_for_frame() takes effect that much simulated time after the frame it answers,
+    rounded to whole physics steps)."""
 
     def __init__(self, track: str | Track | None = None, seed: int | None = None,
-                 start_s_m: float = 0.0, start_speed_mph: float = 0.0, mode: str = "time-on-track"):
+                 start_s_m: float = 0.0, start_speed_mph: float = 0.0, mode: str = "time-on-track",
+                 look: str | Look | None = None, grip_mps2: float = MAX_LATERAL_ACCEL_MPS2,
+                 slide_grip_fraction: float = SLIDE_GRIP_FRACTION, latency_ms: float = 0.0):
+        if not (latency_ms >= 0 and np.isfinite(latency_ms)):
+            raise ValueError(f"latency_ms must be >= 0, got {latency_ms}")
         self.track = resolve_track(track, seed)
-        self.renderer = Renderer(self.track)
-        self.car = Car()
+        self.renderer = Renderer(self.track, look=look)
+        self.look = self.renderer.look
+        self.car = Car(grip_mps2=grip_mps2, slide_grip_fraction=slide_grip_fraction)
+        self.latency_ms = float(latency_ms)
+        self.latency_steps = int(round(self.latency_ms / 1000.0 / self.car.dt_s))
         self.mode = mode
         self.seed = seed
         self.reset(start_s_m, start_speed_mph)
@@ -48,13 +62,20 @@ class World:
         self.index = tp.index
         self.off_track = False
         self.time_s = 0.0
+        self.step_count = 0                       # physics steps since reset
+        self._pending: deque[tuple[int, float, float]] = deque()   # (due step, steering, throttle)
         self.metrics = RunMetrics(self.track.name, self.track.seed if self.seed is None else self.seed,
                                   mode=self.mode)
 
     # ------------------------------------------------------------------ physics
     def step_physics(self) -> None:
         """One physics step; updates cross-track error, progress, off-track and metrics."""
+        pending = self._pending
+        while pending and pending[0][0] <= self.step_count:
+            _, steering, throttle = pending.popleft()
+            self.car.command(steering, throttle)
         self.car.step()
+        self.step_count += 1
         st = self.car.state
         s, cte, idx = self.track.locate_many(np.array([[st.x_m, st.y_m]]), self.index)
         s_new, self.cte_m, self.index = float(s[0]), float(cte[0]), int(idx[0])
@@ -74,6 +95,17 @@ class World:
             if self.track.is_off_track(st.x_m, st.y_m, st.heading_rad, self.index):
                 self.off_track = True
                 self.metrics.off_track = True
+
+    def command_for_frame(self, frame_step: int, steering: float, throttle: float) -> None:
+        """A command answering the frame rendered at physics step frame_step: it takes effect
+        latency_steps after that frame (at once if that time has passed)."""
+        if not (np.isfinite(steering) and np.isfinite(throttle)):
+            raise ValueError(f"non-finite command steering={steering} throttle={throttle}")
+        due = int(frame_step) + self.latency_steps
+        if due <= self.step_count and not self._pending:
+            self.car.command(steering, throttle)
+        else:
+            self._pending.append((max(due, self.step_count), float(steering), float(throttle)))
 
     def advance(self, duration_s: float, stop_when_off: bool = True) -> int:
         """Run whole physics steps for duration_s (stops early once off track); returns steps."""
