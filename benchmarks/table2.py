@@ -123,16 +123,18 @@ def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log
 
 def markdown(rows: list[dict], cfg: dict) -> str:
     out = ["| model | params | median time on track (s) | runs (s) | completed | mean abs cte (m) "
-           "| val MSE | train wall (s) |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "| max abs cte (m) | sliding (s) | val MSE | train wall (s) |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         times = ", ".join(f"{x['run_time_s']:.0f}" for x in r["runs"])
         done = sum(x["end_reason"] == "duration" for x in r["runs"])
         cte = statistics.median(x["mean_abs_cte_m"] for x in r["runs"])
+        cte_max = max(x.get("max_abs_cte_m", float("nan")) for x in r["runs"])
+        slide = sum(x.get("sliding_s") or 0.0 for x in r["runs"])
         val = r.get("val_mse")
         out.append(f"| {r['arch']} | {r.get('params', '?')} | {r['median_time_s']:.1f} | {times} | "
-                   f"{done}/{len(r['runs'])} | {cte:.2f} | {val if val is None else f'{val:.4f}'} | "
-                   f"{r.get('train_wall_s', 0):.0f} |")
+                   f"{done}/{len(r['runs'])} | {cte:.2f} | {cte_max:.2f} | {slide:.1f} | "
+                   f"{val if val is None else f'{val:.4f}'} | {r.get('train_wall_s', 0):.0f} |")
     out.append("")
     out.append(f"Config: {json.dumps(cfg)}")
     return "\n".join(out)
@@ -192,8 +194,9 @@ def main() -> int:
         rows.append({"arch": arch, "params": params, "train_wall_s": round(train_wall, 1), "val_mse": val,
                      "epochs_run": prov.get("epochs_run"),
                      "median_time_s": statistics.median(r["run_time_s"] for r in runs), "runs": runs})
-        out.with_suffix(".json").write_text(json.dumps({"config": cfg, "rows": rows}, indent=2))
-        out.with_suffix(".md").write_text(markdown(rows, cfg) + "\n")
+        # OUT + suffix (not with_suffix: an OUT like table2_grip5.5 keeps its name)
+        out.with_name(out.name + ".json").write_text(json.dumps({"config": cfg, "rows": rows}, indent=2))
+        out.with_name(out.name + ".md").write_text(markdown(rows, cfg) + "\n")
     log.info("table 2 done in %.0f s", time.monotonic() - t_start)
     print(markdown(rows, cfg))
     return 0
