@@ -165,9 +165,9 @@ def test_default_run_equals_explicit_zero_conditions(scripted_server):  # noqa: 
     b = drive_session("127.0.0.1", port, latency_ms=0.0, look="default", grip_mps2=9.0,
                       slide_grip_fraction=1.0, **kw)
     assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
-    assert a["latency_ms"] == 0.0 and a["look"] == "default"
+    assert a["actuation_latency_ms"] == 0.0 and a["look"] == "default"
     c = drive_session("127.0.0.1", port, latency_ms=150.0, **kw)
-    assert c["latency_ms"] == 150.0
+    assert c["actuation_latency_ms"] == 150.0
     assert {k: a[k] for k in keys} != {k: c[k] for k in keys}     # the latency has an effect
     with pytest.raises(ValueError):
         drive_session("127.0.0.1", port, latency_ms=100.0, realtime=True, **kw)

@@ -192,7 +192,7 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         "duration_s": float(duration_s),
         "wall_time_s": round(wall_s, 3),
         "track_length_m": round(world.track.length_m, 1),
-        "latency_ms": world.latency_ms,
+        "actuation_latency_ms": world.latency_ms,   # not "latency_ms": the server's summary has that
         "look": world.look.name,
         "grip_mps2": car.grip_mps2,
         "slide_grip_fraction": car.slide_grip_fraction,
