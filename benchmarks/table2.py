@@ -23,23 +23,20 @@ import argparse
 import json
 import logging
 import os
-import queue
-import re
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from drive_server.launch import start_drive_server  # noqa: E402
 from drive_server.sim.session import drive_session  # noqa: E402
 from drive_server.sim.track import HELDOUT_TRACKS, get_track  # noqa: E402
 
 log = logging.getLogger("table2")
-LISTEN_RE = re.compile(r"listening on http://([^\s:]+|\[[^\]]+\]):(\d+)")
 DEFAULT_ARCHS = ["laksnet", "nvidia", "ablation_7conv_3x3", "ablation_5conv_5x5",
                  "ablation_5conv_3x7x7_2x5x5", "ablation_3conv_7x7", "ablation_3conv_3x3"]
 
@@ -61,46 +58,9 @@ def train(arch: str, data: list[str], out: Path, args) -> float:
     return time.monotonic() - t0
 
 
-class Server:
-    def __init__(self, model: Path, log_dir: Path, speed_mph: float):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0", "--speed",
-             str(speed_mph), "--log-dir", str(log_dir), "--log-level", "WARNING"],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        lines: queue.Queue = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
-        self.port = None
-        deadline = time.monotonic() + 120
-        seen = []
-        while self.port is None and time.monotonic() < deadline:
-            try:
-                line = lines.get(timeout=1.0)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    break
-                continue
-            seen.append(line)
-            m = LISTEN_RE.search(line)
-            if m:
-                self.port = int(m.group(2))
-        if self.port is None:
-            self.stop()
-            raise RuntimeError("server did not start: " + "".join(seen[-10:]))
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-
-
 def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log_dir: Path,
              speed_mph: float, conditions: dict | None = None) -> list[dict]:
-    srv = Server(model, log_dir, speed_mph)
+    srv = start_drive_server(model, log_dir, "--speed", str(speed_mph), timeout_s=120)
     runs = []
     try:
         for name in tracks:

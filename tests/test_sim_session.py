@@ -1,14 +1,12 @@
 """Built-in simulator as a client of OUR real drive server (subprocess, real Socket.IO stack)."""
 import csv
 import json
-import os
-import queue
-import re
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
+
+from drive_server.launch import start_drive_server
 
 import pytest
 import torch
@@ -17,7 +15,6 @@ from drive_server.sim import LOCKSTEP_DT_S
 from drive_server.sim.session import drive_session
 
 ROOT = Path(__file__).resolve().parents[1]
-LISTEN_RE = re.compile(r"listening on http://([^\s:]+|\[[^\]]+\]):(\d+)")
 
 
 def _random_checkpoint(path: Path) -> Path:
@@ -29,48 +26,10 @@ def _random_checkpoint(path: Path) -> Path:
     return path
 
 
-class ServerProcess:
-    def __init__(self, model: Path, log_dir: Path):
-        self.log_dir = log_dir
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0",
-             "--log-dir", str(log_dir), "--log-level", "WARNING"],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        lines: queue.Queue = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(l) for l in self.proc.stdout], daemon=True).start()
-        deadline = time.monotonic() + 60
-        self.port = None
-        seen = []
-        while time.monotonic() < deadline and self.port is None:
-            try:
-                line = lines.get(timeout=1.0)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    break
-                continue
-            seen.append(line)
-            m = LISTEN_RE.search(line)
-            if m:
-                self.port = int(m.group(2))
-        if self.port is None:
-            self.stop()
-            raise RuntimeError("drive server did not start: " + "".join(seen[-20:]))
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("simserver")
-    srv = ServerProcess(_random_checkpoint(tmp / "random.pt"), tmp / "runs")
+    srv = start_drive_server(_random_checkpoint(tmp / "random.pt"), tmp / "runs")
     yield srv
     srv.stop()
 
