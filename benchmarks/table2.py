@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drive_server.launch import start_drive_server  # noqa: E402
+from drive_server.sim import LOCKSTEP_DT_S  # noqa: E402
 from drive_server.sim.session import drive_session  # noqa: E402
 from drive_server.sim.track import HELDOUT_TRACKS, get_track  # noqa: E402
 
@@ -60,7 +61,10 @@ def train(arch: str, data: list[str], out: Path, args) -> float:
 
 def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log_dir: Path,
              speed_mph: float, conditions: dict | None = None) -> list[dict]:
-    srv = start_drive_server(model, log_dir, "--speed", str(speed_mph), timeout_s=120)
+    # The simulator runs lockstep: give the server's speed controller the same fixed step, so a
+    # table does not depend on how busy the machine was (measured dt would).
+    srv = start_drive_server(model, log_dir, "--speed", str(speed_mph), "--control-dt-s", str(LOCKSTEP_DT_S),
+                             timeout_s=120)
     runs = []
     try:
         for name in tracks:

@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest WebSocket message accepted, KiB (default 1024; a frame is ~30)")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="a browser origin allowed besides this machine (repeatable)")
+    p.add_argument("--control-dt-s", type=float, default=None, metavar="S",
+                   help="fixed time step for the speed controller, for a lockstep simulator "
+                        "(default: the measured time between frames)")
     p.add_argument("--no-fast-unmask", action="store_true", help=argparse.SUPPRESS)  # benchmarks only
     sim = p.add_argument_group("built-in simulator")
     sim.add_argument("--simulator", choices=("builtin",), default=None,
@@ -87,7 +90,9 @@ def _build(args):
         log_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise StartupError(f"cannot create --log-dir {log_dir}: {exc.strerror or exc}") from None
-    fixed_dt_s = None
+    if args.control_dt_s is not None and not (0 < args.control_dt_s <= 1):
+        raise StartupError(f"--control-dt-s must be in (0, 1] seconds, got {args.control_dt_s}")
+    fixed_dt_s = args.control_dt_s
     session_fn = None
     if args.simulator == "builtin":
         try:
@@ -96,7 +101,8 @@ def _build(args):
         except ImportError as exc:
             raise StartupError(f"the built-in simulator is not available: {exc}") from None
         session_fn = drive_session
-        fixed_dt_s = None if args.realtime else LOCKSTEP_DT_S
+        if fixed_dt_s is None and not args.realtime:
+            fixed_dt_s = LOCKSTEP_DT_S
     try:
         pilot = Pilot(args.model, device=args.device, runtime=args.runtime, threads=args.threads)
     except (CheckpointError, PilotError) as exc:

@@ -107,3 +107,19 @@ def test_realtime_clock_moves_while_the_server_thinks(server):
 def test_unreachable_server_fails_clearly():
     with pytest.raises(ConnectionError):
         drive_session("127.0.0.1", 1, duration_s=1.0, connect_timeout_s=1.0)
+
+
+def test_stand_alone_server_with_fixed_control_step_is_deterministic(tmp_path):
+    """`python -m drive_server --control-dt-s 0.05` (as benchmarks/table2.py runs it) + the
+    lockstep simulator as a separate client: two runs give the same metrics, whatever the load."""
+    from drive_server.sim import LOCKSTEP_DT_S
+
+    model = _random_checkpoint(tmp_path / "random.pt")
+    srv = start_drive_server(model, tmp_path / "runs", "--control-dt-s", str(LOCKSTEP_DT_S))
+    try:
+        runs = [drive_session("127.0.0.1", srv.port, duration_s=3.0, seed=7) for _ in range(2)]
+    finally:
+        srv.stop()
+    keys = ("run_time_s", "distance_m", "mean_abs_cte_m", "max_abs_cte_m", "mean_speed_mph", "end_reason")
+    assert runs[0]["distance_m"] > 1.0            # the controller's throttle moved the car
+    assert {k: runs[0][k] for k in keys} == {k: runs[1][k] for k in keys}
