@@ -196,5 +196,17 @@ def _run_builtin(args, server, sock, session_fn) -> int:
     summary = merge_summary(run_dir, metrics)
     if metrics.get("png"):
         log.info("top-down view of the run: %s", metrics["png"])
+    print(_one_line_summary(summary), flush=True)
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _one_line_summary(summary: dict) -> str:
+    """What a newcomer looks for first: how long the car stayed on the road, and where the log is."""
+    latency = summary.get("latency_ms") or {}
+    return (f"track {summary.get('track', '?')}: on the road for {summary.get('run_time_s', 0):.1f} s"
+            f"{' (then off track)' if summary.get('off_track') else ''}, "
+            f"end: {summary.get('end_reason', '?')}, "
+            f"{summary.get('distance_m', 0):.0f} m at {summary.get('mean_speed_mph', 0):.1f} mph, "
+            f"mean |cte| {summary.get('mean_abs_cte_m', 0):.2f} m, latency p50 {latency.get('p50', 0):.2f} ms; "
+            f"run log {summary.get('run_dir', '?')}")
