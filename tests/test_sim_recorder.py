@@ -118,6 +118,18 @@ def test_env_gym_conventions():
     assert terminated and info["off_track"] and info["cte_m"] > 0
 
 
+def test_env_takes_the_harder_conditions():
+    plain = SimEnv(track="lake")
+    dusk = SimEnv(track="lake", look="dusk", latency_ms=100.0)
+    obs_plain, _ = plain.reset(seed=0)
+    obs_dusk, _ = dusk.reset(seed=0)
+    assert float(np.abs(obs_plain.astype(int) - obs_dusk.astype(int)).mean()) > 5.0   # other colours
+    # with 100 ms latency a steering command has not reached the wheels after one 50 ms step
+    _, _, _, _, info_plain = plain.step((1.0, 0.0))
+    _, _, _, _, info_dusk = dusk.step((1.0, 0.0))
+    assert abs(dusk.world.car.state.wheel_angle_deg) < abs(plain.world.car.state.wheel_angle_deg)
+
+
 def test_autonomy_mode_resets_and_scores():
     assert autonomy_pct(0, 100.0) == 100.0
     assert autonomy_pct(2, 60.0) == pytest.approx(80.0)

@@ -35,8 +35,11 @@ class SimEnv(_Base):
 
     def __init__(self, track: str | None = None, seed: int | None = None,
                  max_duration_s: float = 150.0, dt_s: float = LOCKSTEP_DT_S,
-                 start_speed_mph: float = 0.0, random_start: bool = False, camera: str = "center"):
-        self.world = World(track, seed=seed)
+                 start_speed_mph: float = 0.0, random_start: bool = False, camera: str = "center",
+                 **conditions):
+        # conditions: the World's optional harder conditions (look, grip_mps2,
+        # slide_grip_fraction, latency_ms); defaults as in World.
+        self.world = World(track, seed=seed, **conditions)
         self.max_duration_s = float(max_duration_s)
         self.dt_s = float(dt_s)
         self.start_speed_mph = float(start_speed_mph)
@@ -59,7 +62,9 @@ class SimEnv(_Base):
 
     def step(self, action):
         steering, throttle = float(action[0]), float(action[1])
-        self.world.car.command(steering, throttle)
+        # answers the frame returned last (rendered at the current step); with latency_ms it
+        # reaches the car that much simulated time later
+        self.world.command_for_frame(self.world.step_count, steering, throttle)
         d0 = self.world.metrics.distance_m
         self.world.advance(self.dt_s)
         reward = self.world.metrics.distance_m - d0
