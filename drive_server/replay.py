@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from drive_server import protocol
+from drive_server.runlog import percentiles
 from drive_server.simclient import SimulatorClient
 
 log = logging.getLogger(__name__)
@@ -53,11 +54,7 @@ class ReplayResult:
     source: str = ""
 
     def latency(self) -> dict:
-        if not self.round_trip_ms:
-            return {"p50": None, "p90": None, "p99": None, "max": None}
-        arr = np.asarray(self.round_trip_ms)
-        p50, p90, p99 = np.percentile(arr, [50, 90, 99])
-        return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(arr.max())}
+        return percentiles(self.round_trip_ms)
 
     def steering_error(self) -> dict:
         pairs = [(p, r) for p, r in zip(self.predicted_steering, self.recorded_steering)

@@ -6,7 +6,7 @@ import html
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
+from drive_server.runlog import percentiles
 
 
 @dataclass
@@ -25,7 +25,7 @@ class Counters:
     recent_latency_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1000))
 
     def snapshot(self, **static) -> dict:
-        lat = np.asarray(self.recent_latency_ms, dtype=np.float64)
+        recent = percentiles(list(self.recent_latency_ms))
         out = {
             "status": "up",
             "uptime_s": round(time.monotonic() - self.started_monotonic_s, 3),
@@ -39,8 +39,8 @@ class Counters:
             "last_speed_mph": self.last_speed_mph,
             "last_steering": self.last_steering,
             "last_throttle": self.last_throttle,
-            "latency_ms_p50_recent": round(float(np.median(lat)), 4) if lat.size else None,
-            "latency_ms_p99_recent": round(float(np.percentile(lat, 99)), 4) if lat.size else None,
+            "latency_ms_p50_recent": recent["p50"],
+            "latency_ms_p99_recent": recent["p99"],
         }
         out.update(static)
         return out

@@ -14,9 +14,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from drive_server.protocol import MAX_STEER_ANGLE_DEG  # the wire unit: steering ±1 = ±25°
 from drive_server.sim import PHYSICS_DT_S
 
-MAX_STEER_ANGLE_DEG = 25.0
 MAX_SPEED_MPH = 30.0
 MPS_PER_MPH = 0.44704
 WHEELBASE_M = 2.6

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drive_server.sim.car import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, WHEELBASE_M
+from drive_server.protocol import MAX_STEER_ANGLE_DEG
+from drive_server.sim.car import MPS_PER_MPH, WHEELBASE_M
 from drive_server.sim.world import World
 
 

@@ -31,7 +31,6 @@ from drive_server.sim.world import World
 
 log = logging.getLogger(__name__)
 
-PING_INTERVAL_S = 25.0
 REALTIME_FRAME_S = 1.0 / 60.0
 REPLY_TIMEOUT_S = 10.0
 
@@ -110,14 +109,10 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         client.send_telemetry(first)
         frames += 1
         frame_steps.append(frame_steps[0])
-        last_ping = time.monotonic()
         phys_clock = time.monotonic()
         last_frame = phys_clock
         phys_debt_s = 0.0
         while True:
-            if time.monotonic() - last_ping >= PING_INTERVAL_S:
-                client.send_ping()
-                last_ping = time.monotonic()
             try:
                 event, data = client.receive_command(timeout_s=reply_timeout_s)
             except TimeoutError:
