@@ -40,7 +40,7 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int, 
     import torch
     from PIL import Image
 
-    from drive_server.pilot import Pilot
+    from models.pilot import Pilot
     from models.preprocess import crop_resize, decode_jpeg, to_input_tensor
 
     b64 = [base64.b64encode(j).decode() for j in jpegs]

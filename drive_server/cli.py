@@ -77,7 +77,7 @@ def _setup_logging(level: str) -> None:
 def _build(args):
     # Imported here so that --help and argument errors stay fast.
     from drive_server import wsfast
-    from drive_server.pilot import Pilot, PilotError
+    from models.pilot import Pilot, PilotError
     from drive_server.server import DriveServer
     from models.checkpoint import CheckpointError
 

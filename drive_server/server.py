@@ -32,7 +32,7 @@ from flask import Flask, jsonify, request
 
 from drive_server import protocol, wsfast
 from drive_server.controller import SpeedController
-from drive_server.pilot import Pilot
+from models.pilot import Pilot
 from drive_server.runlog import FrameRecord, RunLog
 from drive_server.status import Counters, render_html
 from models.preprocess import ImageDecodeError

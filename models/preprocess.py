@@ -1,6 +1,6 @@
 """One place for image decoding and model-input preprocessing.
 
-Training (models.dataset) and serving (drive_server.pilot) both call these functions, and the
+Training (models.dataset) and serving (models.pilot, used by drive_server and models.closedloop) both call these functions, and the
 PreprocessSpec travels inside every checkpoint, so the crop, resize, color order and
 normalization a model was trained with are exactly the ones it drives with.
 """

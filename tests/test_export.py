@@ -5,7 +5,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from drive_server.pilot import Pilot
+from models.pilot import Pilot
 from models.export import read_onnx_preprocess
 from models.preprocess import jpeg_to_input
 

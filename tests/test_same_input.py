@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from drive_server.pilot import Pilot
+from models.pilot import Pilot
 from drive_server.protocol import format_telemetry, parse_telemetry
 from models.checkpoint import save_checkpoint
 from models.dataset import SteeringDataset, make_samples
