@@ -125,9 +125,14 @@ class Pilot:
         with torch.inference_mode():
             return float(self.model(t).reshape(-1)[0])
 
-    def predict_rgb(self, rgb: np.ndarray) -> float:
-        """Clamped steering for one 160x320 RGB frame."""
-        return clamp_steering(self.infer(to_input_tensor(crop_resize(rgb, self.spec), self.spec)))
+    def predict_frame(self, rgb: np.ndarray) -> float:
+        """Clamped steering for one decoded 160x320x3 uint8 RGB camera frame: the same
+        preprocessing and inference as predict_jpeg, after the decode (models.closedloop feeds
+        it synthesized views)."""
+        raw = self.infer(to_input_tensor(crop_resize(rgb, self.spec), self.spec))
+        if not math.isfinite(raw):
+            raise FloatingPointError(f"model output is not finite: {raw!r}")
+        return clamp_steering(raw)
 
     def predict_jpeg(self, jpeg: bytes) -> Prediction:
         """Decode, preprocess and predict one frame, with the time of each stage.
