@@ -179,7 +179,7 @@ def _run_builtin(args, server, sock, session_fn) -> int:
 
     thread = threading.Thread(target=target, name="builtin-sim", daemon=True)
     thread.start()
-    server.serve(sock, until=lambda: not thread.is_alive() and not server.sessions)
+    server.serve(sock, until=lambda: not thread.is_alive() and not server.connections)
     thread.join(timeout=5.0)
     if "error" in result:
         print(f"error: built-in simulator failed: {result['error']}", file=sys.stderr)

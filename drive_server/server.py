@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import gc
 import logging
-import math
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -31,11 +30,10 @@ from engineio.async_drivers import eventlet as _eio_eventlet
 from flask import Flask, jsonify, request
 
 from drive_server import protocol, wsfast
-from drive_server.controller import SpeedController
-from models.pilot import Pilot
+from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
 from drive_server.status import Counters, render_html
-from models.preprocess import ImageDecodeError
+from models.pilot import Pilot
 
 log = logging.getLogger("drive_server")
 
@@ -43,15 +41,12 @@ LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "ip6-localhost"}
 
 
 @dataclass
-class Session:
+class Connection:
+    """One connected simulator: its frame-path state and its run log."""
     sid: str
-    controller: SpeedController
+    state: ConnectionState
     runlog: RunLog | None
     remote_addr: str = ""
-    started_s: float = field(default_factory=time.perf_counter)
-    last_frame_s: float | None = None
-    decimal_comma: bool = False
-    frames_seen: int = 0
 
 
 class _SimServer(socketio.Server):
@@ -89,11 +84,12 @@ class DriveServer:
         self.target_speed_mph = float(target_speed_mph)
         self.log_dir = Path(log_dir)
         self.record_frames = record_frames
-        self.fixed_dt_s = fixed_dt_s
         self.max_message_bytes = int(max_message_bytes)
         self.allowed_origins = tuple(allowed_origins)
         self.write_logs = write_logs
-        self.sessions: dict[str, Session] = {}
+        self.frame_handler = FrameHandler(pilot, target_speed_mph=self.target_speed_mph, fixed_dt_s=fixed_dt_s,
+                                   record_frames=record_frames)
+        self.connections: dict[str, Connection] = {}
         self.closed_runs: list[Path] = []
         self.counters = Counters()
         self.bound_host = "127.0.0.1"
@@ -143,7 +139,7 @@ class DriveServer:
             model=str(self.pilot.checkpoint.path), arch=self.pilot.arch, runtime=self.pilot.runtime,
             device=self.pilot.device, target_speed_mph=self.target_speed_mph,
             listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
-            active_runs=[str(s.runlog.dir) for s in self.sessions.values() if s.runlog is not None])
+            active_runs=[str(s.runlog.dir) for s in self.connections.values() if s.runlog is not None])
 
     def _index(self):
         snap = self.status_snapshot()
@@ -184,7 +180,7 @@ class DriveServer:
 
     # ------------------------------------------------------------------ Socket.IO side
     def on_connect(self, sid, environ):
-        if sid in self.sessions:     # a client that does send CONNECT gets here twice
+        if sid in self.connections:     # a client that does send CONNECT gets here twice
             return True
         remote = f"{environ.get('REMOTE_ADDR', '?')}:{environ.get('REMOTE_PORT', '?')}"
         runlog = None
@@ -196,63 +192,56 @@ class DriveServer:
                     "target_speed_mph": self.target_speed_mph, "client": remote})
             except OSError as exc:
                 log.error("cannot create a run log under %s: %s (driving without a log)", self.log_dir, exc)
-        controller = SpeedController(target_speed_mph=self.target_speed_mph)
-        controller.reset()
-        self.sessions[sid] = Session(sid=sid, controller=controller, runlog=runlog, remote_addr=remote)
+        state = self.frame_handler.new_connection(time.perf_counter(), name=sid)
+        self.connections[sid] = Connection(sid=sid, state=state, runlog=runlog, remote_addr=remote)
         self.counters.connections_total += 1
-        self.counters.connected_clients = len(self.sessions)
+        self.counters.connected_clients = len(self.connections)
         log.info("simulator connected: %s (sid %s), run log %s", remote, sid,
                  runlog.dir if runlog else "off")
         return True
 
     def on_disconnect(self, sid):
-        session = self.sessions.pop(sid, None)
-        self.counters.connected_clients = len(self.sessions)
-        if session is not None:
-            self._close_session(session, "disconnected")
+        conn = self.connections.pop(sid, None)
+        self.counters.connected_clients = len(self.connections)
+        if conn is not None:
+            self._close_connection(conn, "disconnected")
 
-    def _close_session(self, session: Session, end_reason: str) -> None:
-        if session.runlog is None or session.runlog.closed:
+    def _close_connection(self, conn: Connection, end_reason: str) -> None:
+        if conn.runlog is None or conn.runlog.closed:
             return
-        summary = session.runlog.close(end_reason=end_reason)
-        self.closed_runs.append(session.runlog.dir)
-        log.info("run %s ended (%s): %d frames, %.1f s, %.1f m, latency p50 %s ms", session.runlog.dir,
+        summary = conn.runlog.close(end_reason=end_reason)
+        self.closed_runs.append(conn.runlog.dir)
+        log.info("run %s ended (%s): %d frames, %.1f s, %.1f m, latency p50 %s ms", conn.runlog.dir,
                  summary["end_reason"], summary["frames"], summary["duration_s"], summary["distance_m"],
                  summary["latency_ms"]["p50"])
 
     def close_all(self, end_reason: str) -> None:
-        for sid in list(self.sessions):
-            self._close_session(self.sessions.pop(sid), end_reason)
+        for sid in list(self.connections):
+            self._close_connection(self.connections.pop(sid), end_reason)
         self.counters.connected_clients = 0
 
     def on_telemetry(self, sid, *args):
         """Answer one telemetry. Never raises: every telemetry gets exactly one reply."""
         t0 = time.perf_counter()
-        session = self.sessions.get(sid)
-        if session is None:
-            self.on_connect(sid, self.sio.environ.get(sid, {}))
-            session = self.sessions[sid]
-        time_s = self._frame_time_s(session, t0)
-        try:
-            event, payload, rec = self._process(session, args, t0, time_s)
-        except Exception as exc:  # noqa: BLE001 - the simulator's chain must not stall
-            log.exception("%s: unexpected error on a frame; sending a safe command", sid)
-            event, payload = "steer", protocol.format_steer(0.0, 0.0, session.decimal_comma)
-            rec = FrameRecord(time_s=time_s, event="steer", sent_steering=0.0,
-                              sent_throttle=0.0, error=f"internal: {type(exc).__name__}: {exc}")
-        self._reply(sid, event, payload)
-        rec.latency_ms = (time.perf_counter() - t0) * 1e3
-        self._account(session, rec)
+        conn = self._connection(sid)
+        self._send(conn, self.frame_handler.handle(conn.state, args, t0), t0)
 
     def answer_broken_packet(self, sid: str, error: str) -> None:
         t0 = time.perf_counter()
-        session = self.sessions.get(sid)
-        decimal_comma = session.decimal_comma if session else False
-        self._reply(sid, "steer", protocol.format_steer(0.0, 0.0, decimal_comma))
-        if session is not None:
-            rec = FrameRecord(time_s=self._frame_time_s(session, t0), event="steer", sent_steering=0.0,
-                              sent_throttle=0.0, error=error, latency_ms=(time.perf_counter() - t0) * 1e3)
-            self._account(session, rec)
+        conn = self._connection(sid)
+        self._send(conn, self.frame_handler.handle_unparseable(conn.state, error, t0), t0)
+
+    def _connection(self, sid: str) -> "Connection":
+        conn = self.connections.get(sid)
+        if conn is None:      # an event before connect (e.g. after a '41' left the namespace)
+            self.on_connect(sid, self.sio.environ.get(sid, {}))
+            conn = self.connections[sid]
+        return conn
+
+    def _send(self, conn: "Connection", reply: Reply, t0: float) -> None:
+        self._reply(conn.sid, reply.event, reply.payload)
+        reply.record.latency_ms = (time.perf_counter() - t0) * 1e3
+        self._account(conn, reply.record)
 
     def _reply(self, sid: str, event: str, payload: dict) -> None:
         try:
@@ -265,7 +254,7 @@ class DriveServer:
         # greenlet would read and process that one first and the reply would wait for it.
         eventlet.sleep(0)
 
-    def _account(self, session: Session, rec: FrameRecord) -> None:
+    def _account(self, conn: "Connection", rec: FrameRecord) -> None:
         c = self.counters
         c.telemetry_total += 1
         if rec.event == "manual":
@@ -277,74 +266,12 @@ class DriveServer:
             c.last_error = rec.error
         c.last_speed_mph, c.last_steering, c.last_throttle = rec.speed_mph, rec.sent_steering, rec.sent_throttle
         c.recent_latency_ms.append(rec.latency_ms)
-        if session.runlog is not None:
+        if conn.runlog is not None:
             try:
-                session.runlog.add(rec)
+                conn.runlog.add(rec)
             except OSError as exc:
-                log.error("run log %s: write failed (%s); logging stops for this run", session.runlog.dir, exc)
-                session.runlog = None
-
-    def _frame_time_s(self, session: Session, now_s: float) -> float:
-        """Run-log time of this frame: simulated time in lockstep mode (fixed dt per reply),
-        wall time since the connection otherwise."""
-        session.frames_seen += 1
-        if self.fixed_dt_s is not None:
-            return (session.frames_seen - 1) * self.fixed_dt_s
-        return now_s - session.started_s
-
-    def _dt_s(self, session: Session, now_s: float) -> float:
-        if self.fixed_dt_s is not None:
-            return self.fixed_dt_s
-        dt_s = 0.0 if session.last_frame_s is None else now_s - session.last_frame_s
-        session.last_frame_s = now_s
-        return dt_s
-
-    def _process(self, session: Session, args: tuple, t0: float, time_s: float) -> tuple[str, dict, FrameRecord]:
-        if len(args) != 1:
-            return self._safe(session, time_s, None, f"protocol: telemetry with {len(args)} payloads, expected 1")
-        data = args[0]
-        if protocol.is_empty_telemetry(data):
-            return "manual", protocol.format_manual(), FrameRecord(time_s=time_s, event="manual")
-        try:
-            tel = protocol.parse_telemetry(data)
-        except protocol.ProtocolError as exc:
-            speed = None
-            if isinstance(data, dict) and "speed" in data:
-                try:
-                    speed = protocol.parse_number(data["speed"])[0]
-                except protocol.ProtocolError:
-                    speed = None
-            return self._safe(session, time_s, speed, f"protocol: {exc}")
-        session.decimal_comma = tel.decimal_comma
-        throttle = session.controller.update(tel.speed_mph, self._dt_s(session, t0))
-        try:
-            pred = self.pilot.predict_jpeg(tel.jpeg)
-        except ImageDecodeError as exc:
-            return self._safe(session, time_s, tel.speed_mph, f"image: {exc}", tel=tel)
-        except FloatingPointError as exc:
-            return self._safe(session, time_s, tel.speed_mph, f"model: {exc}", tel=tel)
-        payload = protocol.format_steer(pred.steering, throttle, tel.decimal_comma)
-        rec = FrameRecord(time_s=time_s, event="steer", speed_mph=tel.speed_mph,
-                          telemetry_steering_deg=tel.steering_deg, telemetry_throttle=tel.throttle,
-                          predicted_steering=pred.steering, sent_steering=pred.steering,
-                          sent_throttle=throttle, p_term=session.controller.p_term,
-                          i_term=session.controller.i_term, decode_ms=pred.decode_ms,
-                          preprocess_ms=pred.preprocess_ms, inference_ms=pred.inference_ms,
-                          jpeg=tel.jpeg if self.record_frames else None)
-        return "steer", payload, rec
-
-    def _safe(self, session: Session, time_s: float, speed_mph: float | None, error: str,
-              tel: protocol.Telemetry | None = None) -> tuple[str, dict, FrameRecord]:
-        """Straight wheel; coast, or brake when far above the target speed."""
-        log.warning("%s: unusable frame, safe command sent: %s", session.sid, error)
-        throttle = 0.0
-        if speed_mph is not None and math.isfinite(speed_mph):
-            throttle = min(0.0, session.controller.update(speed_mph, 0.0))
-        rec = FrameRecord(time_s=time_s, event="steer", speed_mph=speed_mph,
-                          telemetry_steering_deg=tel.steering_deg if tel else None,
-                          telemetry_throttle=tel.throttle if tel else None,
-                          sent_steering=0.0, sent_throttle=throttle, error=error)
-        return "steer", protocol.format_steer(0.0, throttle, session.decimal_comma), rec
+                log.error("run log %s: write failed (%s); logging stops for this run", conn.runlog.dir, exc)
+                conn.runlog = None
 
     # ------------------------------------------------------------------ running
     def listen(self, host: str = "127.0.0.1", port: int = 4567):
