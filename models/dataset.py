@@ -3,7 +3,9 @@
 - Each JPEG is decoded ONCE with models.preprocess.read_image and cropped/resized with
   crop_resize into one uint8 array (N, h, w, 3) (about 40 KB per LaksNet image); batches become
   float only at the end, through to_input_tensor. `cache=False` decodes per sample instead
-  (benchmarks/bench_train_cache.py compares the two).
+  (benchmarks/bench_train_cache.py compares the two). With `cache_dir`, the decoded images are
+  kept on disk instead (models.cache: memory-mapped, keyed by preprocessing spec and image hash),
+  so they need not fit in RAM and the next run decodes nothing.
 - Side cameras: the left image is labelled steering + correction, the right one steering -
   correction (seen from the left camera, the car must steer right to get back to the center).
 - Split by time: neighbouring frames at 15 Hz are near-duplicates, so a random split leaks.
@@ -145,14 +147,20 @@ class SteeringDataset(Dataset):
     """
 
     def __init__(self, samples: list[Sample], spec: PreprocessSpec, augment_cfg: AugmentConfig | None = None,
-                 seed: int = 0, cache: bool = True, progress: bool = False):
+                 seed: int = 0, cache: bool = True, progress: bool = False, cache_dir: str | Path | None = None,
+                 cache_verify: str = "full"):
         self.spec = spec
         self.augment_cfg = augment_cfg if augment_cfg is not None else AugmentConfig.none()
         self.seed = seed
         self.epoch = 0
         self.cached = cache
         self.frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
-        if cache:
+        if cache and cache_dir is not None:
+            from models.cache import FrameCache
+            store, ok = FrameCache(cache_dir, spec, verify=cache_verify).load([s.path for s in samples], progress)
+            self.images = store.take(np.flatnonzero(ok))
+            samples = [s for s, good in zip(samples, ok) if good]
+        elif cache:
             images, ok = build_cache([s.path for s in samples], spec, progress=progress)
             self.images = images[ok]
             samples = [s for s, good in zip(samples, ok) if good]

@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 from tqdm import tqdm
 
 from models.augment import AugmentConfig
+from models.cache import default_cache_dir
 from models.checkpoint import save_checkpoint
 from models.dataset import SteeringDataset, make_samples, smooth_rows, split_by_time
 from models.distributed import DistContext, all_reduce_sum, barrier, cleanup, init_distributed
@@ -69,6 +70,7 @@ class TrainConfig:
     workers: int = 0
     threads: int | None = None
     cache: bool = True
+    cache_dir: str | None = None             # disk-backed frame cache (models.cache); None: in RAM
     progress: bool = True
     time_limit_min: float | None = None      # stop after the epoch that crosses this wall time
     plot: bool = True
@@ -200,8 +202,9 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
                  len(train_rows), len(train_samples), config.side_cameras, config.steering_correction,
                  len(val_samples))
     train_ds = SteeringDataset(train_samples, spec, config.augment, seed=config.seed, cache=config.cache,
-                               progress=show)
-    val_ds = SteeringDataset(val_samples, spec, None, cache=config.cache, progress=show) if val_samples else None
+                               progress=show, cache_dir=config.cache_dir)
+    val_ds = SteeringDataset(val_samples, spec, None, cache=config.cache, progress=show,
+                             cache_dir=config.cache_dir) if val_samples else None
 
     sampler = DistributedSampler(train_ds, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True,
                                  seed=config.seed) if ctx.enabled else None
@@ -387,6 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     p.add_argument("--no-cache", action="store_true", help="decode JPEGs per sample instead of once")
+    p.add_argument("--cache-dir", default=str(default_cache_dir()),
+                   help="disk-backed decode-once frame cache (memory-mapped, keyed by preprocessing and image "
+                        "hash; the next run decodes nothing); 'memory': keep the decoded frames in RAM instead")
     p.add_argument("--time-limit-min", type=float, default=None, help="stop after the epoch that passes this")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--log-level", default="INFO")
@@ -407,6 +413,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
         label_smooth_window=args.label_smooth_window, augment=aug,
         workers=args.workers, threads=args.threads, cache=not args.no_cache,
+        cache_dir=None if args.cache_dir == "memory" else args.cache_dir,
         progress=not args.no_progress, time_limit_min=args.time_limit_min)
 
 
