@@ -1,0 +1,166 @@
+"""The Unity simulator's camera as a pinhole over a flat road, and the views it would have seen.
+
+A recorded center frame can be turned into the frame the same camera would have recorded had the
+car stood somewhere else nearby: shifted sideways, moved forward, or yawed. Points on the road
+(a plane `height_m` below the camera) move by a ground-plane homography; what lies above the
+horizon is treated as far away and moves with the yaw only (the two maps agree at the horizon,
+so the seam is continuous). The hood rows at the bottom belong to the car and are kept as
+recorded. This is NVIDIA's DAVE-2 view synthesis ("End to End Learning for Self-Driving Cars",
+2016), used here by the real-frame closed loop (models.closedloop) and by training's viewpoint
+augmentation (models.augment), with one calibration for both.
+
+Frames: the car frame has X to the right, Y down, Z forward, origin at the camera; a pose is
+(lateral_m to the right, forward_m, yaw_rad to the right = clockwise seen from above). The
+calibration (`UNITY_CAMERA`) was measured on real recordings by models.calibrate: the left and
+right cameras are the center camera moved sideways, so warping the center frame to their
+offset must reproduce them; consecutive center frames give the scale (the car moves
+speed x dt forward between them).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH
+
+CALIBRATION_FILE = Path(__file__).with_name("unity_camera.json")
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole camera over a flat road (pixels of the 320x160 frame, square pixels)."""
+
+    focal_px: float            # focal length in pixels (fx = fy)
+    horizon_row: float         # image row of the horizon (sets the pitch)
+    height_m: float            # camera height above the road
+    side_offset_m: float       # lateral offset of the left/right cameras from the center one
+    hood_row: int = FRAME_HEIGHT  # rows >= this show the car's own hood: never warped
+    center_col: float = (FRAME_WIDTH - 1) / 2.0
+    center_row: float = (FRAME_HEIGHT - 1) / 2.0
+
+    @property
+    def pitch_rad(self) -> float:
+        """Downward pitch of the optical axis (horizon above the image center = looking down)."""
+        return math.atan2(self.center_row - self.horizon_row, self.focal_px)
+
+    @property
+    def side_offset_heights(self) -> float:
+        return self.side_offset_m / self.height_m
+
+    def K(self) -> np.ndarray:
+        return np.array([[self.focal_px, 0.0, self.center_col],
+                         [0.0, self.focal_px, self.center_row],
+                         [0.0, 0.0, 1.0]])
+
+    def with_(self, **changes) -> "CameraModel":
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CameraModel":
+        return cls(**{k: d[k] for k in ("focal_px", "horizon_row", "height_m", "side_offset_m",
+                                         "hood_row", "center_col", "center_row") if k in d})
+
+
+def _pitch_matrix(pitch_rad: float) -> np.ndarray:
+    """Car frame -> camera frame for a camera pitched down by pitch_rad (rotation about X)."""
+    c, s = math.cos(pitch_rad), math.sin(pitch_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _yaw_matrix(yaw_rad: float) -> np.ndarray:
+    """New car frame -> original car frame for a car yawed right by yaw_rad (about Y)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def view_homographies(cam: CameraModel, lateral_m: float = 0.0, forward_m: float = 0.0,
+                      yaw_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(H_road, H_far): maps from a pixel of the new view to the pixel of the recorded frame.
+
+    H_road = K Rp (I + t n^T / h) Ry Rp^T K^-1 for road points (n = the road's normal, down),
+    H_far  = K Rp Ry Rp^T K^-1 for points at infinity (yaw only).
+    """
+    K = cam.K()
+    K_inv = np.linalg.inv(K)
+    Rp = _pitch_matrix(cam.pitch_rad)
+    Ry = _yaw_matrix(yaw_rad)
+    t = np.array([lateral_m, 0.0, forward_m]) / cam.height_m
+    n = np.array([0.0, 1.0, 0.0])
+    H_road = K @ Rp @ (np.eye(3) + np.outer(t, n)) @ Ry @ Rp.T @ K_inv
+    H_far = K @ Rp @ Ry @ Rp.T @ K_inv
+    return H_road / H_road[2, 2], H_far / H_far[2, 2]
+
+
+class ViewSynthesizer:
+    """Warp recorded frames to nearby poses, reusing its buffers (one instance per thread).
+
+    `rows` limits the work to the image rows a model needs (e.g. its crop); other rows of the
+    output are left as in the recorded frame.
+    """
+
+    def __init__(self, cam: CameraModel, rows: tuple[int, int] = (0, FRAME_HEIGHT)):
+        self.cam = cam
+        top, bottom = rows
+        if not 0 <= top < bottom <= FRAME_HEIGHT:
+            raise ValueError(f"bad row range {rows}")
+        self.top, self.bottom = top, bottom
+        self._out = np.empty((FRAME_HEIGHT, FRAME_WIDTH, 3), np.uint8)
+        # rows of the output that see the road (below the horizon, above the hood) and sky
+        horizon = int(math.ceil(cam.horizon_row))
+        self.road_rows = (max(top, horizon), min(bottom, cam.hood_row))
+        self.far_rows = (top, min(bottom, horizon))
+
+    def warp(self, rgb: np.ndarray, lateral_m: float = 0.0, forward_m: float = 0.0,
+             yaw_rad: float = 0.0) -> np.ndarray:
+        """The view from the pose (lateral_m right, forward_m, yaw_rad right) relative to the
+        pose the frame was recorded at. Returns an internal buffer: copy it to keep it."""
+        out = self._out
+        out[:] = rgb
+        if lateral_m == 0.0 and forward_m == 0.0 and yaw_rad == 0.0:
+            return out
+        H_road, H_far = view_homographies(self.cam, lateral_m, forward_m, yaw_rad)
+        for (r0, r1), H in ((self.road_rows, H_road), (self.far_rows, H_far)):
+            if r1 <= r0:
+                continue
+            # output rows r0..r1 only: shift the output origin by r0
+            T = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
+            cv2.warpPerspective(rgb, H @ T, (FRAME_WIDTH, r1 - r0), dst=out[r0:r1],
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_REPLICATE)
+        return out
+
+
+def road_error(a: np.ndarray, b: np.ndarray, rows: tuple[int, int], blur_px: float = 2.0) -> float:
+    """Mean absolute gray-level difference of two frames over the road rows, both blurred
+    (the photometric error the calibration minimizes)."""
+    r0, r1 = rows
+    ga = cv2.cvtColor(np.ascontiguousarray(a[r0:r1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gb = cv2.cvtColor(np.ascontiguousarray(b[r0:r1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    if blur_px > 0:
+        ga = cv2.GaussianBlur(ga, (0, 0), blur_px)
+        gb = cv2.GaussianBlur(gb, (0, 0), blur_px)
+    return float(np.mean(np.abs(ga - gb)))
+
+
+def load_calibration(path: str | Path = CALIBRATION_FILE) -> CameraModel:
+    data = json.loads(Path(path).read_text())
+    return CameraModel.from_dict(data["camera"])
+
+
+def _default_camera() -> CameraModel:
+    try:
+        return load_calibration()
+    except FileNotFoundError:  # before the first calibration: Unity's default 60 deg camera
+        return CameraModel(focal_px=FRAME_HEIGHT / 2 / math.tan(math.radians(30)), horizon_row=60.0,
+                           height_m=1.5, side_offset_m=0.9, hood_row=137)
+
+
+UNITY_CAMERA = _default_camera()
