@@ -1,4 +1,4 @@
-"""WebSocket unmasking of one client frame: eventlet's per-byte _apply_mask vs wsfast's
+"""WebSocket unmasking of one client frame: eventlet's per-byte _apply_mask vs drive_server.transport's
 whole-buffer XOR, side by side in one run, on a real telemetry message (base64 JPEG inside the
 Socket.IO packet, as the simulator sends it). Prints medians and the ratio.
 
@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from drive_server.protocol import encode_event, format_telemetry  # noqa: E402
-from drive_server.wsfast import fast_apply_mask, original_apply_mask  # noqa: E402
+from drive_server.transport import eventlet_apply_mask as original_apply_mask, fast_apply_mask  # noqa: E402
 
 
 def median_ms(fn, payload: bytes, mask: bytes, repeats: int) -> float:

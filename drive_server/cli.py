@@ -76,10 +76,9 @@ def _setup_logging(level: str) -> None:
 
 def _build(args):
     # Imported here so that --help and argument errors stay fast.
-    from drive_server import wsfast
-    from models.pilot import Pilot, PilotError
     from drive_server.server import DriveServer
     from models.checkpoint import CheckpointError
+    from models.pilot import Pilot, PilotError
 
     if args.speed <= 0 or args.speed > 30:
         raise StartupError(f"--speed {args.speed}: must be in (0, 30] mph (the car's top speed is 30)")
@@ -110,8 +109,6 @@ def _build(args):
     server = DriveServer(pilot, target_speed_mph=args.speed, log_dir=log_dir, record_frames=args.record_frames,
                          fixed_dt_s=fixed_dt_s, max_message_bytes=args.max_message_kib * 1024,
                          fast_unmask=not args.no_fast_unmask, allowed_origins=tuple(args.allow_origin))
-    if args.no_fast_unmask:
-        wsfast.uninstall()
     host = "127.0.0.1" if args.simulator == "builtin" else args.host
     port = 0 if args.simulator == "builtin" else args.port
     try:
@@ -142,7 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"drive server listening on http://{url_host}:{server.bound_port} "
           f"(model {server.pilot.arch} from {args.model}, runtime {server.pilot.runtime} on {server.pilot.device}, "
           f"target {args.speed:g} mph, logs in {args.log_dir})", flush=True)
-    if server.bound_host not in ("127.0.0.1", "::1", "localhost"):
+    from drive_server.httpguard import is_loopback
+
+    if not is_loopback(server.bound_host):
         log.warning("listening on %s: other machines can connect", server.bound_host)
 
     if session_fn is None:

@@ -1,17 +1,14 @@
-"""The Socket.IO drive server (python-socketio 4.6.1 + engineio 3.13.2 + eventlet + flask).
+"""The drive server: connections, run logs and the HTTP side around the frame path.
 
-What the simulator's client needs from it (../shared/docs/simulator-protocol.md):
-- It never sends the Socket.IO CONNECT packet. python-socketio 4.6.1 joins every new Engine.IO
-  session to the default namespace by itself (Server._handle_eio_connect calls
-  _handle_connect(sid, '/')), so our `connect` handler runs and events are delivered.
-- One reply per telemetry, always, to the asking sid only: `steer` with string values, `manual`
-  for an empty telemetry, a safe `steer` (straight wheel, coast or brake) plus a logged warning
-  for a frame that cannot be used. Handlers run synchronously (async_handlers=False: no greenlet
-  per frame); a handler that raised would make engineio drop the connection, so nothing escapes
-  on_telemetry, and packets socketio cannot even parse are answered too (_SimServer).
-- Messages above max_message_bytes (1 MiB default, vs engineio's 100 MB) close that one
-  connection with WebSocket status 1009; the server goes on. Cross-origin browser requests
-  (an Origin header that is not this machine) and DNS-rebinding Host headers get 403.
+Rooms (docs/server.md, "A frame's journey"):
+- drive_server.transport: the pinned Socket.IO stack (python-socketio 4.6.1 + engineio 3.13.2 +
+  eventlet), joining clients that never send CONNECT, the capped WebSocket with whole-buffer
+  unmasking; per-server TransportSettings.
+- drive_server.httpguard: the WSGI middleware that refuses cross-site browser requests (403).
+- drive_server.pipeline: FrameHandler, one telemetry in, one reply and one FrameRecord out.
+- drive_server.runlog / stats / status: the run folder, the run statistics, the status page.
+DriveServer wires them: one FrameHandler, one Connection (frame-path state + run log) per
+simulator, replies sent to the asking sid only, and a clean close of every run log on stop.
 """
 from __future__ import annotations
 
@@ -21,23 +18,19 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import urlsplit
 
 import eventlet
 import eventlet.wsgi
 import socketio
-from engineio.async_drivers import eventlet as _eio_eventlet
-from flask import Flask, jsonify, request
 
-from drive_server import protocol, wsfast
+from drive_server.httpguard import OriginGuard
 from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
-from drive_server.status import Counters, render_html
+from drive_server.status import Counters, status_app
+from drive_server.transport import DEFAULT_MAX_MESSAGE_BYTES, SimulatorSocketServer, TransportSettings
 from models.pilot import Pilot
 
 log = logging.getLogger("drive_server")
-
-LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "ip6-localhost"}
 
 
 @dataclass
@@ -49,43 +42,17 @@ class Connection:
     remote_addr: str = ""
 
 
-class _SimServer(socketio.Server):
-    """socketio.Server that answers a telemetry even when the packet itself is broken."""
-
-    drive_server: "DriveServer | None" = None
-
-    def _handle_event(self, sid, namespace, id, data):
-        # A client that left '/' (a '41' packet) and still sends telemetry is joined again, as
-        # at connect: the simulator never sends CONNECT, and every telemetry gets a reply.
-        if (namespace or "/") == "/" and not self.manager.is_connected(sid, "/") and sid in self.environ:
-            log.info("%s: event outside the default namespace; joining it again", sid)
-            self._handle_connect(sid, "/")
-        return super()._handle_event(sid, namespace, id, data)
-
-    def _handle_eio_message(self, sid, data):
-        try:
-            return super()._handle_eio_message(sid, data)
-        except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
-            # e.g. 42["telemetry",{broken json, 42{}, 42"x": socketio raises before any handler.
-            text = data if isinstance(data, str) else repr(data)[:80]
-            log.warning("%s: unparseable Socket.IO packet (%s: %s): %.80s", sid, type(exc).__name__, exc, text)
-            if self.drive_server is not None and isinstance(data, str) and "telemetry" in data[:40]:
-                self.drive_server.answer_broken_packet(sid, f"bad packet: {type(exc).__name__}: {exc}")
-
-
 class DriveServer:
     """One pilot, one controller per connection, one run log per connection."""
 
     def __init__(self, pilot: Pilot, *, target_speed_mph: float = 10.0, log_dir: str | Path = "runs",
                  record_frames: bool = False, fixed_dt_s: float | None = None,
-                 max_message_bytes: int = wsfast.DEFAULT_MAX_MESSAGE_BYTES, fast_unmask: bool = True,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, fast_unmask: bool = True,
                  allowed_origins: tuple[str, ...] = (), write_logs: bool = True):
         self.pilot = pilot
         self.target_speed_mph = float(target_speed_mph)
         self.log_dir = Path(log_dir)
         self.record_frames = record_frames
-        self.max_message_bytes = int(max_message_bytes)
-        self.allowed_origins = tuple(allowed_origins)
         self.write_logs = write_logs
         self.frame_handler = FrameHandler(pilot, target_speed_mph=self.target_speed_mph, fixed_dt_s=fixed_dt_s,
                                    record_frames=record_frames)
@@ -96,87 +63,21 @@ class DriveServer:
         self.bound_port = 0
         self._stop_requested = False
         self.stop_reason = ""
-        if fast_unmask:
-            wsfast.install(self.max_message_bytes)
-
-        self.sio = _SimServer(async_mode="eventlet", async_handlers=False, logger=False,
-                              engineio_logger=False, cors_allowed_origins="*",  # origin_guard decides
-                              max_http_buffer_size=self.max_message_bytes, allow_upgrades=True)
-        self.sio.drive_server = self
-        cap = self.max_message_bytes
-
-        class CappedWebSocketWSGI(_eio_eventlet.WebSocketWSGI):
-            """engineio's eventlet WebSocket with a frame cap and TCP_NODELAY."""
-
-            def __init__(self, handler, *args, **kwargs):
-                kwargs["max_frame_length"] = cap
-                super().__init__(handler, *args, **kwargs)
-
-            def __call__(self, environ, start_response):
-                try:
-                    environ["eventlet.input"].get_socket().setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                except (KeyError, AttributeError, OSError) as exc:
-                    log.debug("TCP_NODELAY not set: %s", exc)
-                return super().__call__(environ, start_response)
-
-        # engineio keeps the driver table shared between servers: give this one its own copy.
-        self.sio.eio._async = dict(self.sio.eio._async, websocket=CappedWebSocketWSGI)
+        self.transport = TransportSettings(max_message_bytes=int(max_message_bytes), fast_unmask=fast_unmask)
+        self.sio = SimulatorSocketServer(self.transport, on_unparseable_telemetry=self.answer_broken_packet)
         self.sio.on("connect", self.on_connect)
         self.sio.on("disconnect", self.on_disconnect)
         self.sio.on("telemetry", self.on_telemetry)
+        self.http_guard = OriginGuard(socketio.WSGIApp(self.sio, status_app(self.status_snapshot)),
+                                      allowed_origins=tuple(allowed_origins))
+        self.wsgi_app = self.http_guard
 
-        # Explicit paths: Flask's own lookup fails when the package comes from an editable
-        # install's import hook (namespace-like path), e.g. when run from a script elsewhere.
-        here = Path(__file__).resolve().parent
-        self.flask = Flask("drive_server", root_path=str(here), instance_path=str(here / "instance"))
-        self.flask.add_url_rule("/", "index", self._index)
-        self.flask.add_url_rule("/status", "status", self._status)
-        self.wsgi_app = socketio.WSGIApp(self.sio, self.flask)
-
-    # ------------------------------------------------------------------ HTTP side
     def status_snapshot(self) -> dict:
         return self.counters.snapshot(
             model=str(self.pilot.checkpoint.path), arch=self.pilot.arch, runtime=self.pilot.runtime,
             device=self.pilot.device, target_speed_mph=self.target_speed_mph,
             listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
-            active_runs=[str(s.runlog.dir) for s in self.connections.values() if s.runlog is not None])
-
-    def _index(self):
-        snap = self.status_snapshot()
-        if request.accept_mimetypes.best == "application/json":
-            return jsonify(snap)
-        return render_html(snap)
-
-    def _status(self):
-        return jsonify(self.status_snapshot())
-
-    def _host_allowed(self, hostname: str | None) -> bool:
-        if not hostname:
-            return False
-        hostname = hostname.lower().strip("[]")
-        if hostname in LOOPBACK_NAMES or hostname == self.bound_host:
-            return True
-        return self.bound_host not in LOOPBACK_NAMES  # listening on a LAN address on purpose
-
-    def origin_guard(self, environ, start_response):
-        """Refuse cross-origin browser requests and DNS-rebinding Host headers (403)."""
-        origin = environ.get("HTTP_ORIGIN")
-        host = environ.get("HTTP_HOST")
-        reason = ""
-        try:
-            if origin and origin not in self.allowed_origins:
-                if origin == "null" or not self._host_allowed(urlsplit(origin).hostname):
-                    reason = f"cross-origin request from {origin[:100]!r} refused"
-            if not reason and host and not self._host_allowed(urlsplit("//" + host).hostname):
-                reason = f"request for host {host[:100]!r} refused"
-        except ValueError:
-            reason = "malformed Origin or Host header refused"
-        if reason:
-            log.warning("%s (%s)", reason, environ.get("REMOTE_ADDR", "?"))
-            body = (reason + "\n").encode()
-            start_response("403 Forbidden", [("Content-Type", "text/plain"), ("Content-Length", str(len(body)))])
-            return [body]
-        return self.wsgi_app(environ, start_response)
+            active_runs=[str(c.runlog.dir) for c in self.connections.values() if c.runlog is not None])
 
     # ------------------------------------------------------------------ Socket.IO side
     def on_connect(self, sid, environ):
@@ -279,6 +180,7 @@ class DriveServer:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         sock = eventlet.listen((host, port), family=family)
         self.bound_host, self.bound_port = sock.getsockname()[:2]
+        self.http_guard.bound_host = self.bound_host
         return sock
 
     def request_stop(self, reason: str) -> None:
@@ -293,7 +195,7 @@ class DriveServer:
         gc.collect()
         gc.freeze()
         pool = eventlet.GreenPool(64)
-        server_gt = eventlet.spawn(eventlet.wsgi.server, sock, self.origin_guard, log=wsgi_log,
+        server_gt = eventlet.spawn(eventlet.wsgi.server, sock, self.wsgi_app, log=wsgi_log,
                                    log_output=False, custom_pool=pool, socket_timeout=None, debug=False)
         try:
             while not self._stop_requested:

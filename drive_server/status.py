@@ -5,6 +5,8 @@ import collections
 import html
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
 
 from drive_server.runlog import percentiles
 
@@ -53,3 +55,23 @@ def render_html(snapshot: dict) -> str:
             "<title>drive server</title><style>body{font-family:sans-serif}th{text-align:left;"
             "padding-right:1em}</style></head><body><h1>drive server: up</h1>"
             f"<table>{rows}</table><p>JSON: <a href='/status'>/status</a></p></body></html>")
+
+
+def status_app(snapshot: Callable[[], dict]):
+    """The Flask app of GET / (HTML, or JSON when asked for) and GET /status (JSON)."""
+    from flask import Flask, jsonify, request
+
+    # Explicit paths: Flask's own lookup fails when the package comes from an editable
+    # install's import hook (namespace-like path), e.g. when run from a script elsewhere.
+    here = Path(__file__).resolve().parent
+    app = Flask("drive_server", root_path=str(here), instance_path=str(here / "instance"))
+
+    def index():
+        snap = snapshot()
+        if request.accept_mimetypes.best == "application/json":
+            return jsonify(snap)
+        return render_html(snap)
+
+    app.add_url_rule("/", "index", index)
+    app.add_url_rule("/status", "status", lambda: jsonify(snapshot()))
+    return app
