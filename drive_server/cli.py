@@ -160,7 +160,7 @@ def _condition_kwargs(args) -> dict:
 
 
 def _run_builtin(args, server, sock, session_fn) -> int:
-    from drive_server.runlog import merge_summary
+    from drive_server.runlog import merge_simulator_metrics
 
     result: dict = {}
     # The run folder exists only once the simulator has connected, so without --sim-out the
@@ -192,7 +192,7 @@ def _run_builtin(args, server, sock, session_fn) -> int:
         if metrics.get("png") and Path(metrics["png"]).is_file():
             metrics["png"] = str(shutil.move(metrics["png"], run_dir / Path(metrics["png"]).name))
         shutil.rmtree(sim_out, ignore_errors=True)
-    summary = merge_summary(run_dir, metrics)
+    summary = merge_simulator_metrics(run_dir, metrics)
     if metrics.get("png"):
         log.info("top-down view of the run: %s", metrics["png"])
     print(_one_line_summary(summary), flush=True)

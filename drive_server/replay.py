@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from drive_server import protocol
-from drive_server.runlog import percentiles
+from drive_server.stats import percentiles
 from drive_server.simclient import SimulatorClient
 
 log = logging.getLogger(__name__)

@@ -26,7 +26,8 @@ import socketio
 from drive_server.httpguard import OriginGuard
 from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
-from drive_server.status import Counters, status_app
+from drive_server.stats import RunStats
+from drive_server.status import status_app
 from drive_server.transport import DEFAULT_MAX_MESSAGE_BYTES, SimulatorSocketServer, TransportSettings
 from models.pilot import Pilot
 
@@ -38,6 +39,7 @@ class Connection:
     """One connected simulator: its frame-path state and its run log."""
     sid: str
     state: ConnectionState
+    stats: RunStats
     runlog: RunLog | None
     remote_addr: str = ""
 
@@ -58,7 +60,8 @@ class DriveServer:
                                    record_frames=record_frames)
         self.connections: dict[str, Connection] = {}
         self.closed_runs: list[Path] = []
-        self.counters = Counters()
+        self.totals = RunStats("server", keep_all=False)   # every frame of every connection
+        self.connections_total = 0
         self.bound_host = "127.0.0.1"
         self.bound_port = 0
         self._stop_requested = False
@@ -73,11 +76,16 @@ class DriveServer:
         self.wsgi_app = self.http_guard
 
     def status_snapshot(self) -> dict:
-        return self.counters.snapshot(
-            model=str(self.pilot.checkpoint.path), arch=self.pilot.arch, runtime=self.pilot.runtime,
-            device=self.pilot.device, target_speed_mph=self.target_speed_mph,
-            listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
-            active_runs=[str(c.runlog.dir) for c in self.connections.values() if c.runlog is not None])
+        """What the status page shows: the server's totals, its connections, the static facts."""
+        connections = list(self.connections.values())
+        snap = {"status": "up", "connections_total": self.connections_total,
+                "connected_clients": len(connections)}
+        snap.update(self.totals.snapshot())
+        snap.update(model=str(self.pilot.checkpoint.path), arch=self.pilot.arch, runtime=self.pilot.runtime,
+                    device=self.pilot.device, target_speed_mph=self.target_speed_mph,
+                    listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
+                    active_runs=[str(c.runlog.dir) for c in connections if c.runlog is not None])
+        return snap
 
     # ------------------------------------------------------------------ Socket.IO side
     def on_connect(self, sid, environ):
@@ -85,25 +93,24 @@ class DriveServer:
             return True
         remote = f"{environ.get('REMOTE_ADDR', '?')}:{environ.get('REMOTE_PORT', '?')}"
         runlog = None
+        stats = RunStats(sid)
         if self.write_logs:
             try:
-                runlog = RunLog(self.log_dir, record_frames=self.record_frames, meta={
+                runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=stats, meta={
                     "model": str(self.pilot.checkpoint.path), "arch": self.pilot.arch,
                     "runtime": self.pilot.runtime, "device": self.pilot.device,
                     "target_speed_mph": self.target_speed_mph, "client": remote})
             except OSError as exc:
                 log.error("cannot create a run log under %s: %s (driving without a log)", self.log_dir, exc)
         state = self.frame_handler.new_connection(time.perf_counter(), name=sid)
-        self.connections[sid] = Connection(sid=sid, state=state, runlog=runlog, remote_addr=remote)
-        self.counters.connections_total += 1
-        self.counters.connected_clients = len(self.connections)
+        self.connections[sid] = Connection(sid=sid, state=state, stats=stats, runlog=runlog, remote_addr=remote)
+        self.connections_total += 1
         log.info("simulator connected: %s (sid %s), run log %s", remote, sid,
                  runlog.dir if runlog else "off")
         return True
 
     def on_disconnect(self, sid):
         conn = self.connections.pop(sid, None)
-        self.counters.connected_clients = len(self.connections)
         if conn is not None:
             self._close_connection(conn, "disconnected")
 
@@ -119,7 +126,6 @@ class DriveServer:
     def close_all(self, end_reason: str) -> None:
         for sid in list(self.connections):
             self._close_connection(self.connections.pop(sid), end_reason)
-        self.counters.connected_clients = 0
 
     def on_telemetry(self, sid, *args):
         """Answer one telemetry. Never raises: every telemetry gets exactly one reply."""
@@ -155,24 +161,16 @@ class DriveServer:
         # greenlet would read and process that one first and the reply would wait for it.
         eventlet.sleep(0)
 
-    def _account(self, conn: "Connection", rec: FrameRecord) -> None:
-        c = self.counters
-        c.telemetry_total += 1
-        if rec.event == "manual":
-            c.manual_replies += 1
-        else:
-            c.steer_replies += 1
-        if rec.error:
-            c.errors_total += 1
-            c.last_error = rec.error
-        c.last_speed_mph, c.last_steering, c.last_throttle = rec.speed_mph, rec.sent_steering, rec.sent_throttle
-        c.recent_latency_ms.append(rec.latency_ms)
-        if conn.runlog is not None:
-            try:
-                conn.runlog.add(rec)
-            except OSError as exc:
-                log.error("run log %s: write failed (%s); logging stops for this run", conn.runlog.dir, exc)
-                conn.runlog = None
+    def _account(self, conn: Connection, rec: FrameRecord) -> None:
+        self.totals.add(rec)
+        if conn.runlog is None:
+            conn.stats.add(rec)
+            return
+        try:
+            conn.runlog.add(rec)          # counts rec in conn.stats, then writes the row
+        except OSError as exc:
+            log.error("run log %s: write failed (%s); logging stops for this run", conn.runlog.dir, exc)
+            conn.runlog = None
 
     # ------------------------------------------------------------------ running
     def listen(self, host: str = "127.0.0.1", port: int = 4567):

@@ -1,51 +1,13 @@
-"""Live counters of a running drive server, shown by GET / (HTML) and GET /status (JSON)."""
+"""The status page of a running drive server: GET / (HTML) and GET /status (JSON).
+
+What it shows comes from the server's snapshot function (DriveServer.status_snapshot): the
+server-wide drive_server.stats.RunStats, the connections, and the static facts (model, runtime).
+"""
 from __future__ import annotations
 
-import collections
 import html
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
-
-from drive_server.runlog import percentiles
-
-
-@dataclass
-class Counters:
-    started_monotonic_s: float = field(default_factory=time.monotonic)
-    connections_total: int = 0
-    connected_clients: int = 0
-    telemetry_total: int = 0
-    steer_replies: int = 0
-    manual_replies: int = 0
-    errors_total: int = 0
-    last_error: str = ""
-    last_speed_mph: float | None = None
-    last_steering: float | None = None
-    last_throttle: float | None = None
-    recent_latency_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1000))
-
-    def snapshot(self, **static) -> dict:
-        recent = percentiles(list(self.recent_latency_ms))
-        out = {
-            "status": "up",
-            "uptime_s": round(time.monotonic() - self.started_monotonic_s, 3),
-            "connections_total": self.connections_total,
-            "connected_clients": self.connected_clients,
-            "telemetry_total": self.telemetry_total,
-            "steer_replies": self.steer_replies,
-            "manual_replies": self.manual_replies,
-            "errors_total": self.errors_total,
-            "last_error": self.last_error,
-            "last_speed_mph": self.last_speed_mph,
-            "last_steering": self.last_steering,
-            "last_throttle": self.last_throttle,
-            "latency_ms_p50_recent": recent["p50"],
-            "latency_ms_p99_recent": recent["p99"],
-        }
-        out.update(static)
-        return out
 
 
 def render_html(snapshot: dict) -> str:

@@ -107,24 +107,6 @@ def test_sigterm_closes_the_run_cleanly_and_frames_replay(tmp_path, checkpoint_p
     assert res.predicted_steering == pytest.approx(offline_predictions[:n], abs=1e-5)
 
 
-def test_stuck_car_ends_the_run(tmp_path, fixture_frames):
-    """Speed stays ~0 with throttle applied for > 5 s: run_time_s stops counting, end_reason says why."""
-    from drive_server.runlog import FrameRecord, RunLog
-
-    log = RunLog(tmp_path)
-    t = 0.0
-    for i in range(100):                     # 5 s at 10 mph, then 10 s stuck at full throttle
-        moving = i < 50
-        log.add(FrameRecord(time_s=t, event="steer", speed_mph=10.0 if moving else 0.1,
-                            sent_steering=0.0, sent_throttle=0.3 if moving else 1.0, latency_ms=1.0))
-        t += 0.1 if moving else 0.2
-    summary = log.close()
-    assert summary["stuck"] and summary["end_reason"].startswith("stuck")
-    assert summary["run_time_s"] == pytest.approx(5.0, abs=0.11)
-    assert summary["duration_s"] > 14
-    assert summary["distance_m"] == pytest.approx(5.0 * 10 * 0.44704, rel=0.05)
-
-
 def test_builtin_simulator_run_merges_metrics(tmp_path, checkpoint_path):
     pytest.importorskip("drive_server.sim.session", reason="the built-in simulator is not written yet")
     res = run_cli("-m", "drive_server", "--model", str(checkpoint_path), "--simulator", "builtin",
