@@ -88,6 +88,9 @@ def rebuild_cte(run) -> CteTrace | None:
     diverged_at = None
     if not np.array_equal(frames, np.arange(1, n + 1)):
         notes.append("cross-track error over time: frames are not numbered 1..N; the rebuild may not line up")
+    # the simulator acts on `replies` replies, then ends the run (its duration reached); the server
+    # answered the telemetry in flight too, and logged it
+    used = s.get("replies") if isinstance(s.get("replies"), int) else n
     for k in range(n):
         # check frame k+1 against the rebuilt state it was rendered at
         rendered_after = max(0, k - 1)
@@ -98,8 +101,8 @@ def rebuild_cte(run) -> CteTrace | None:
                 diverged_at = k
                 break
             cte[k] = c
-        if world.off_track:
-            continue
+        if world.off_track or k >= used:
+            continue          # the simulator had stopped: this reply was never acted on
         if events[k] == "steer" and math.isfinite(sent_s[k]) and math.isfinite(sent_t[k]):
             steer, throttle = _reply_value(sent_s[k]), _reply_value(sent_t[k])
             if delayed:

@@ -18,7 +18,8 @@ import numpy as np
 from drive_server.reporting.rundata import MAX_STEERING_DEG, RunData, error_kind
 
 FOURCC = "mp4v"
-MIN_FPS, MAX_FPS = 1.0, 120.0
+#: MPEG-4 part 2 allows at most 65535 ticks a second; OpenCV uses 1000 ticks a frame, so <= 65 fps
+MIN_FPS, MAX_FPS = 1.0, 60.0
 FRAME_W, FRAME_H = 320, 160           # the simulator's camera
 
 
@@ -37,14 +38,15 @@ class VideoResult:
 
 
 def recorded_fps(run: RunData) -> float:
-    """Frames per second of the run as recorded: (N - 1) / (last time_s - first time_s)."""
+    """Frames per second of the run as recorded: (N - 1) / (last time_s - first time_s), in
+    [MIN_FPS, MAX_FPS] (a replay sent as fast as the server answers plays at MAX_FPS), 2 decimals."""
     t = run.num["time_s"]
     t = t[np.isfinite(t)]
     if t.size >= 2 and t[-1] > t[0]:
         fps = (t.size - 1) / float(t[-1] - t[0])
     else:
         fps = 20.0
-    return float(min(MAX_FPS, max(MIN_FPS, fps)))
+    return round(float(min(MAX_FPS, max(MIN_FPS, fps))), 2)
 
 
 def _safe_frame_path(run: RunData, name: str) -> Path | None:
