@@ -15,8 +15,10 @@ import math
 import re
 from dataclasses import dataclass
 
-#: -1..1 steering maps to -25..25 degrees of wheel angle in the simulator (m_MaximumSteerAngle).
-MAX_STEER_ANGLE_DEG = 25.0
+from models.vehicle import MAX_STEER_ANGLE_DEG, clamp_steering  # noqa: F401  (MAX_STEER_ANGLE_DEG: re-exported)
+
+# -1..1 steering maps to -25..25 degrees of wheel angle in the simulator (m_MaximumSteerAngle):
+# MAX_STEER_ANGLE_DEG and clamp_steering have their one home in models.vehicle.
 #: Top speed of the simulator's car.
 MAX_SPEED_MPH = 30.0
 
@@ -150,7 +152,7 @@ def format_steer(steering: float, throttle: float, decimal_comma: bool = False) 
     steering, throttle = float(steering), float(throttle)
     if not (math.isfinite(steering) and math.isfinite(throttle)):
         raise ValueError(f"refusing to send a non-finite command: {steering!r}, {throttle!r}")
-    steering = min(1.0, max(-1.0, steering))
+    steering = clamp_steering(steering)
     throttle = min(1.0, max(-1.0, throttle))
     return {"steering_angle": format_float(steering, decimal_comma),
             "throttle": format_float(throttle, decimal_comma)}

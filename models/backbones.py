@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from models.preprocess import PreprocessSpec
+from models.preprocess import ROAD_CROP_ROWS, PreprocessSpec
 from models.registry import register_model
 
 IMAGENET_MEAN_255 = (0.485 * 255, 0.456 * 255, 0.406 * 255)
@@ -33,7 +33,7 @@ INCEPTION_STD_255 = (127.5, 127.5, 127.5)
 
 
 def _spec(size: int, mean=IMAGENET_MEAN_255, std=IMAGENET_STD_255) -> PreprocessSpec:
-    return PreprocessSpec(crop_top=65, crop_bottom=135, resize_height=size, resize_width=size,
+    return PreprocessSpec(*ROAD_CROP_ROWS, resize_height=size, resize_width=size,
                           color_space="rgb", mean=tuple(mean), std=tuple(std))
 
 

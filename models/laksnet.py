@@ -9,10 +9,10 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from models.preprocess import PreprocessSpec
+from models.preprocess import ROAD_CROP_ROWS, PreprocessSpec
 from models.registry import register_model
 
-LAKSNET_PREPROCESS = PreprocessSpec(crop_top=65, crop_bottom=135, resize_height=66, resize_width=200,
+LAKSNET_PREPROCESS = PreprocessSpec(*ROAD_CROP_ROWS, resize_height=66, resize_width=200,
                                     color_space="rgb")
 
 

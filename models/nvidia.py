@@ -4,10 +4,10 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from models.preprocess import PreprocessSpec
+from models.preprocess import ROAD_CROP_ROWS, PreprocessSpec
 from models.registry import register_model
 
-NVIDIA_PREPROCESS = PreprocessSpec(crop_top=65, crop_bottom=135, color_space="rgb")
+NVIDIA_PREPROCESS = PreprocessSpec(*ROAD_CROP_ROWS, color_space="rgb")
 
 
 class NvidiaModel(nn.Module):

@@ -19,6 +19,7 @@ import torch
 
 from models.checkpoint import CheckpointError, load_checkpoint
 from models.preprocess import PreprocessSpec, crop_resize, decode_jpeg, to_input_tensor
+from models.vehicle import clamp_steering
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +163,3 @@ def load_checkpoint_clearly(path: str | Path, device: str = "cpu"):
     except Exception as exc:  # noqa: BLE001 - whatever torch.load trips on, it is not a checkpoint
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"{path} is not a readable checkpoint: {first}") from None
-
-
-def clamp_steering(value: float) -> float:
-    return -1.0 if value < -1.0 else 1.0 if value > 1.0 else float(value)

@@ -16,6 +16,9 @@ import torch
 
 FRAME_HEIGHT = 160
 FRAME_WIDTH = 320
+#: The road in a 160x320 simulator frame: rows [65, 135), below the horizon and above the hood
+#: (LaksNet, NVIDIA and the backbones all crop these rows).
+ROAD_CROP_ROWS = (65, 135)
 COLOR_SPACES = ("rgb", "yuv")
 
 
@@ -32,8 +35,8 @@ class PreprocessSpec:
     convert to `color_space`, then input = (pixel - mean) / std per channel.
     """
 
-    crop_top: int = 65
-    crop_bottom: int = 135
+    crop_top: int = ROAD_CROP_ROWS[0]
+    crop_bottom: int = ROAD_CROP_ROWS[1]
     crop_left: int = 0
     crop_right: int = FRAME_WIDTH
     resize_height: int | None = None

@@ -1,4 +1,8 @@
-"""Model registry: architectures are registered by name with their preprocessing."""
+"""Model registry: architectures are registered by name with their preprocessing.
+
+As in timm, the registry knows nothing of the model modules: each module registers its
+architectures with @register_model when it is imported, and models/__init__.py imports them all.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,7 +35,6 @@ def register_model(name: str, preprocess: PreprocessSpec, description: str = "")
 
 
 def _entry(name: str) -> ModelEntry:
-    _load_all()
     try:
         return _REGISTRY[name]
     except KeyError:
@@ -44,7 +47,6 @@ def create_model(name: str, **arch_args) -> nn.Module:
 
 
 def list_models() -> list[str]:
-    _load_all()
     return sorted(_REGISTRY)
 
 
@@ -55,19 +57,3 @@ def get_preprocess(name: str) -> PreprocessSpec:
 
 def get_entry(name: str) -> ModelEntry:
     return _entry(name)
-
-
-def _load_all() -> None:
-    # Importing the architecture modules runs their @register_model decorators.
-    import models.laksnet  # noqa: F401
-    import models.nvidia  # noqa: F401
-    try:
-        import models.ablations  # noqa: F401
-    except ModuleNotFoundError as exc:  # written later; only tolerate its own absence
-        if exc.name != "models.ablations":
-            raise
-    try:
-        import models.backbones  # noqa: F401
-    except ModuleNotFoundError as exc:
-        if exc.name != "models.backbones":
-            raise

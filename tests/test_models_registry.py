@@ -1,7 +1,6 @@
 """Every registered architecture builds, runs on its own input shape and gives one value per image."""
 from __future__ import annotations
 
-import base64
 from pathlib import Path
 
 import pytest
@@ -10,7 +9,7 @@ import torch
 from models import create_model, get_preprocess, list_models
 from models.backbones import BACKBONES
 from models.dataset import load_model_image
-from models.preprocess import decode_jpeg, jpeg_to_input, to_input_tensor
+from models.preprocess import decode_jpeg, to_input_tensor
 
 FIX = Path(__file__).parent / "fixtures"
 FRAME = FIX / "lake_a_40" / "IMG" / "center_2018_07_16_17_12_41_135.jpg"
@@ -86,13 +85,9 @@ def test_squeezenet_head_can_predict_left_steering():
     assert y.item() < 0
 
 
-@pytest.mark.parametrize("name", ["laksnet", "nvidia"])
-def test_same_jpeg_from_disk_and_from_base64_gives_bit_identical_input(name):
-    spec = get_preprocess(name)
-    raw = FRAME.read_bytes()
-    over_the_wire = base64.b64decode(base64.b64encode(raw).decode("ascii"))
-    from_disk = to_input_tensor(load_model_image(FRAME, spec), spec)
-    assert torch.equal(from_disk, jpeg_to_input(over_the_wire, spec))
-    rgb = decode_jpeg(raw)
-    # RGB, not OpenCV's BGR: the sky at the top of a lake frame is blue > red.
-    assert rgb[:20, :, 2].mean() > rgb[:20, :, 0].mean()
+def test_the_decoder_gives_rgb_not_bgr():
+    # The sky at the top of a real lake frame is blue > red; OpenCV's own order would swap them.
+    # (That a recording and the socket give the same input bit for bit: tests/test_same_input.py.)
+    rgb = decode_jpeg(FRAME.read_bytes())
+    assert rgb.shape == (160, 320, 3)
+    assert rgb[:20, :, 2].mean() > rgb[:20, :, 0].mean() + 10

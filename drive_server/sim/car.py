@@ -14,14 +14,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from drive_server.protocol import MAX_STEER_ANGLE_DEG  # the wire unit: steering ±1 = ±25°
 from drive_server.sim import PHYSICS_DT_S
+# the Unity car's units (steering ±1 = ±25°) and steering response, shared with models.closedloop
+from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S, STEER_TAU_S  # noqa: F401
 
 MAX_SPEED_MPH = 30.0
-MPS_PER_MPH = 0.44704
 WHEELBASE_M = 2.6
-STEER_TAU_S = 0.08            # wheel angle lag
-STEER_RATE_DEG_S = 250.0      # steering rack limit
 DRIVE_TAU_S = 0.25            # engine response lag
 MAX_ACCEL_MPS2 = 5.0          # full throttle at standstill
 MAX_BRAKE_MPS2 = 9.0          # full foot brake

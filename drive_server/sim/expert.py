@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drive_server.protocol import MAX_STEER_ANGLE_DEG
-from drive_server.sim.car import MPS_PER_MPH, WHEELBASE_M
+from drive_server.sim.car import WHEELBASE_M
+from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering
 from drive_server.sim.world import World
 
 
@@ -33,7 +33,7 @@ def pure_pursuit_steering(world: World, lookahead_m: float, lateral_offset_m: fl
     alpha = math.atan2(left, fwd)
     kappa = 2.0 * math.sin(alpha) / max(ld, 1e-3)
     delta_left_deg = math.degrees(math.atan(kappa * WHEELBASE_M))
-    return max(-1.0, min(1.0, -delta_left_deg / MAX_STEER_ANGLE_DEG))
+    return clamp_steering(-delta_left_deg / MAX_STEER_ANGLE_DEG)
 
 
 @dataclass
