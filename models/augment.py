@@ -5,14 +5,21 @@ new uint8 image plus the adjusted steering. Geometric amounts are given in pixel
 320x160 camera frame and scaled to the model image, so one setting means the same for LaksNet
 (200 px wide) and NVIDIA (320 px wide).
 
+- viewpoint (the default geometric augmentation, NVIDIA DAVE-2's): with probability
+  `view_prob`, the view from a pose shifted sideways by up to +-`view_lateral_m` and yawed by
+  up to +-`view_yaw_rad`, synthesized with the calibrated ground-plane homography of the
+  Unity camera (models.camera.warp_model_image, the same geometry the real-frame closed loop
+  drives on), labelled with the steering that returns the car to the path within
+  `return_distance_m` (models.vehicle.corrective_steering).
 - flip: mirror left/right, steering -> -steering (probability `flip_prob`).
-- rotation: uniform in +-`rotation_deg` around the image center; steering unchanged.
-- shift: horizontal translation uniform in +-`shift_px` frame pixels, steering +=
-  shift * `steering_per_shift_px` (the image moves right = the car sits further left = steer
-  right, positive). Borders are replicated.
-- brightness: the luma scaled by a factor uniform in [1 - brightness, 1 + brightness/2].
-- shadow: with probability `shadow_prob`, a random quadrilateral spanning the image top to
-  bottom gets its luma multiplied by a factor in [0.4, 0.8].
+- rotation / shift (the older pixel augmentations, off by default): rotation uniform in
+  +-`rotation_deg` around the image center, steering unchanged; horizontal translation uniform
+  in +-`shift_px` frame pixels, steering += shift * `steering_per_shift_px`.
+- photometric, for the graphics settings users run: brightness (luma x [1 - b, 1 + b/2]),
+  contrast and saturation (x [1 - c, 1 + c]), a Gaussian blur (probability `blur_prob`, sigma up
+  to `blur_sigma_px` frame pixels), JPEG re-encoding (probability `jpeg_prob`, quality from
+  `jpeg_quality_min` to 95), and shadows: with probability `shadow_prob`, a random
+  quadrilateral spanning the image top to bottom gets its luma multiplied by [0.4, 0.8].
 """
 from __future__ import annotations
 
@@ -26,11 +33,21 @@ import numpy as np
 @dataclass(frozen=True)
 class AugmentConfig:
     flip_prob: float = 0.5
-    rotation_deg: float = 5.0
-    shift_px: float = 30.0                 # in 320x160 frame pixels
+    rotation_deg: float = 0.0
+    shift_px: float = 0.0                  # in 320x160 frame pixels
     steering_per_shift_px: float = 0.004   # steering units per frame pixel of shift
     brightness: float = 0.4
     shadow_prob: float = 0.3
+    view_prob: float = 0.5
+    view_lateral_m: float = 1.0
+    view_yaw_rad: float = 0.1
+    return_distance_m: float = 10.0
+    contrast: float = 0.3
+    saturation: float = 0.3
+    blur_prob: float = 0.2
+    blur_sigma_px: float = 1.5
+    jpeg_prob: float = 0.3
+    jpeg_quality_min: int = 25
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -38,11 +55,13 @@ class AugmentConfig:
     @classmethod
     def none(cls) -> "AugmentConfig":
         return cls(flip_prob=0.0, rotation_deg=0.0, shift_px=0.0, steering_per_shift_px=0.0,
-                   brightness=0.0, shadow_prob=0.0)
+                   brightness=0.0, shadow_prob=0.0, view_prob=0.0, contrast=0.0, saturation=0.0,
+                   blur_prob=0.0, jpeg_prob=0.0)
 
     @property
     def enabled(self) -> bool:
-        return any((self.flip_prob, self.rotation_deg, self.shift_px, self.brightness, self.shadow_prob))
+        return any((self.flip_prob, self.rotation_deg, self.shift_px, self.brightness, self.shadow_prob,
+                    self.view_prob, self.contrast, self.saturation, self.blur_prob, self.jpeg_prob))
 
 
 def flip(img: np.ndarray, steering: float) -> tuple[np.ndarray, float]:
@@ -85,9 +104,63 @@ def shadow(img: np.ndarray, rng: np.random.Generator, color_space: str = "rgb") 
     return _luma_scale(img, factor, color_space)
 
 
+def contrast(img: np.ndarray, factor: float, color_space: str = "rgb") -> np.ndarray:
+    """Luma spread around its mean scaled by factor (chroma untouched)."""
+    out = img.astype(np.float32)
+    if color_space == "yuv":
+        y = out[..., 0]
+        out[..., 0] = (y - y.mean()) * factor + y.mean()
+    else:
+        gray = out.mean()
+        out = (out - gray) * factor + gray
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def saturation(img: np.ndarray, factor: float, color_space: str = "rgb") -> np.ndarray:
+    """Color saturation scaled by factor (0: gray)."""
+    out = img.astype(np.float32)
+    if color_space == "yuv":
+        out[..., 1:] = (out[..., 1:] - 128.0) * factor + 128.0
+    else:
+        gray = out @ np.array([0.299, 0.587, 0.114], np.float32)
+        out = (out - gray[..., None]) * factor + gray[..., None]
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def blur(img: np.ndarray, sigma_model_px: float) -> np.ndarray:
+    return cv2.GaussianBlur(img, (0, 0), sigma_model_px)
+
+
+def jpeg_roundtrip(img: np.ndarray, quality: int, color_space: str = "rgb") -> np.ndarray:
+    """Encode and decode as JPEG at `quality` (the artefacts of a lower graphics/JPEG setting)."""
+    rgb = cv2.cvtColor(img, cv2.COLOR_YUV2RGB) if color_space == "yuv" else img
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        return img
+    out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(out, cv2.COLOR_RGB2YUV) if color_space == "yuv" else out
+
+
+def viewpoint(img: np.ndarray, steering: float, spec, lateral_m: float, yaw_rad: float,
+              return_distance_m: float, camera=None, wheelbase_m: float | None = None) -> tuple[np.ndarray, float]:
+    """The model image seen from a pose lateral_m right / yaw_rad right of the recorded one, and
+    the steering that brings the car back to the path within return_distance_m."""
+    from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, warp_model_image
+    from models.vehicle import corrective_steering
+
+    cam = camera or UNITY_CAMERA
+    out = warp_model_image(img, spec, cam, lateral_m, yaw_rad)
+    return out, corrective_steering(steering, lateral_m, yaw_rad, wheelbase_m or UNITY_WHEELBASE_M,
+                                    return_distance_m)
+
+
 def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random.Generator,
-            frame_to_model_x: float = 1.0, color_space: str = "rgb") -> tuple[np.ndarray, float]:
-    """Apply the configured random augmentations. frame_to_model_x = model width / crop width."""
+            frame_to_model_x: float = 1.0, color_space: str = "rgb", spec=None) -> tuple[np.ndarray, float]:
+    """Apply the configured random augmentations. frame_to_model_x = model width / crop width;
+    `spec` (the model's PreprocessSpec) is needed by the viewpoint synthesis."""
+    if cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
+        img, steering = viewpoint(img, steering, spec, rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m),
+                                  rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad), cfg.return_distance_m)
     dx_frame = rng.uniform(-cfg.shift_px, cfg.shift_px) if cfg.shift_px > 0 else 0.0
     angle_deg = rng.uniform(-cfg.rotation_deg, cfg.rotation_deg) if cfg.rotation_deg > 0 else 0.0
     if dx_frame or angle_deg:
@@ -99,8 +172,16 @@ def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random
         steering += dx_frame * cfg.steering_per_shift_px
     if cfg.brightness > 0:
         img = brightness(img, rng.uniform(1.0 - cfg.brightness, 1.0 + cfg.brightness / 2), color_space)
+    if cfg.contrast > 0:
+        img = contrast(img, rng.uniform(1.0 - cfg.contrast, 1.0 + cfg.contrast), color_space)
+    if cfg.saturation > 0:
+        img = saturation(img, rng.uniform(1.0 - cfg.saturation, 1.0 + cfg.saturation), color_space)
     if cfg.shadow_prob > 0 and rng.random() < cfg.shadow_prob:
         img = shadow(img, rng, color_space)
+    if cfg.blur_prob > 0 and rng.random() < cfg.blur_prob:
+        img = blur(img, rng.uniform(0.3, cfg.blur_sigma_px) * frame_to_model_x)
+    if cfg.jpeg_prob > 0 and rng.random() < cfg.jpeg_prob:
+        img = jpeg_roundtrip(img, int(rng.integers(cfg.jpeg_quality_min, 96)), color_space)
     if cfg.flip_prob > 0 and rng.random() < cfg.flip_prob:
         img, steering = flip(img, steering)
     return img, float(np.clip(steering, -1.0, 1.0))

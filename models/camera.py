@@ -138,6 +138,40 @@ class ViewSynthesizer:
         return out
 
 
+def _frame_from_model(spec, model_hw: tuple[int, int]) -> np.ndarray:
+    """3x3 map from model-image pixel coordinates to 320x160 frame pixel coordinates (the
+    crop and resize of models.preprocess.crop_resize, pixel centers aligned)."""
+    h, w = model_hw
+    sx = (spec.crop_right - spec.crop_left) / w
+    sy = (spec.crop_bottom - spec.crop_top) / h
+    return np.array([[sx, 0.0, spec.crop_left + 0.5 * sx - 0.5],
+                     [0.0, sy, spec.crop_top + 0.5 * sy - 0.5],
+                     [0.0, 0.0, 1.0]])
+
+
+def warp_model_image(img: np.ndarray, spec, cam: CameraModel, lateral_m: float = 0.0,
+                     yaw_rad: float = 0.0) -> np.ndarray:
+    """The same view synthesis as ViewSynthesizer.warp, on a preprocessed model image (the
+    crop_resize output of a recorded frame, any color space): training's viewpoint
+    augmentation works on cached crops. Pixels that would come from outside the crop are
+    replicated from its border, as those from outside the frame are in the closed loop."""
+    h, w = img.shape[:2]
+    A = _frame_from_model(spec, (h, w))
+    A_inv = np.linalg.inv(A)
+    H_road, H_far = view_homographies(cam, lateral_m, 0.0, yaw_rad)
+    # model rows that see the road / the far scenery / the hood
+    horizon = int(np.clip(math.ceil((cam.horizon_row - A[1, 2]) / A[1, 1]), 0, h))
+    hood = int(np.clip(math.ceil((cam.hood_row - A[1, 2]) / A[1, 1]), 0, h))
+    out = img.copy()
+    for (r0, r1), H in (((horizon, hood), H_road), ((0, horizon), H_far)):
+        if r1 <= r0:
+            continue
+        T = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
+        cv2.warpPerspective(img, A_inv @ H @ A @ T, (w, r1 - r0), dst=out[r0:r1],
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
 def road_error(a: np.ndarray, b: np.ndarray, rows: tuple[int, int], blur_px: float = 2.0) -> float:
     """Mean absolute gray-level difference of two frames over the road rows, both blurred
     (the photometric error the calibration minimizes)."""
@@ -163,4 +197,13 @@ def _default_camera() -> CameraModel:
                            height_m=1.5, side_offset_m=0.9, hood_row=137)
 
 
+def _default_wheelbase_m() -> float:
+    try:
+        return float(json.loads(CALIBRATION_FILE.read_text())["car"]["wheelbase_m"])
+    except (FileNotFoundError, KeyError, TypeError):
+        return 2.6
+
+
 UNITY_CAMERA = _default_camera()
+#: The Unity car's effective wheelbase, measured by models.calibrate (yaw rate vs steering).
+UNITY_WHEELBASE_M = _default_wheelbase_m()

@@ -98,8 +98,14 @@ def split_by_time(rows: list[RecordingRow], val_fraction: float, block_rows: int
 
 def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
                  side_cameras: bool = True, keep_zero_fraction: float = 1.0,
-                 seed: int = 0) -> list[Sample]:
+                 seed: int = 0, side_offset_m: float | None = None,
+                 return_distance_m: float | None = None) -> list[Sample]:
     """Samples for rows: the center image, plus left/right with +-correction when asked.
+
+    With side_offset_m and return_distance_m the side labels are geometric instead: the
+    left/right cameras are the center one moved side_offset_m sideways, so their label is the
+    steering that brings a car standing there back to the path within return_distance_m
+    (models.vehicle.corrective_steering, the viewpoint augmentation's rule).
 
     keep_zero_fraction < 1 drops that share of rows whose recorded steering is exactly 0
     (65-77 % of keyboard-driven rows), chosen reproducibly from `seed`.
@@ -111,12 +117,18 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
             continue
         out.append(Sample(r.center, r.steering, "center", r.recording, r.row_index))
         if side_cameras:
+            if side_offset_m is not None and return_distance_m is not None:
+                from models.camera import UNITY_WHEELBASE_M
+                from models.vehicle import corrective_steering
+                left = corrective_steering(r.steering, -side_offset_m, 0.0, UNITY_WHEELBASE_M, return_distance_m)
+                right = corrective_steering(r.steering, side_offset_m, 0.0, UNITY_WHEELBASE_M, return_distance_m)
+            else:
+                left = float(np.clip(r.steering + steering_correction, -1, 1))
+                right = float(np.clip(r.steering - steering_correction, -1, 1))
             if r.left is not None:
-                out.append(Sample(r.left, float(np.clip(r.steering + steering_correction, -1, 1)),
-                                  "left", r.recording, r.row_index))
+                out.append(Sample(r.left, left, "left", r.recording, r.row_index))
             if r.right is not None:
-                out.append(Sample(r.right, float(np.clip(r.steering - steering_correction, -1, 1)),
-                                  "right", r.recording, r.row_index))
+                out.append(Sample(r.right, right, "right", r.recording, r.row_index))
     return out
 
 
@@ -181,5 +193,5 @@ class SteeringDataset(Dataset):
         if self.augment_cfg.enabled:
             rng = np.random.default_rng((self.seed, self.epoch, i))
             img, steering = augment(img, steering, self.augment_cfg, rng, self.frame_to_model_x,
-                                    self.spec.color_space)
+                                    self.spec.color_space, self.spec)
         return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor(steering, dtype=torch.float32)

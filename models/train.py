@@ -66,6 +66,11 @@ class TrainConfig:
     side_cameras: bool = True
     keep_zero_fraction: float = 1.0
     label_smooth_window: int = 1             # rows; >1: train on the moving average of the steering
+    side_labels: str = "constant"            # "constant": +-steering_correction; "geometric": the
+                                             # corrective steering for the side cameras' measured offset
+    rows_every: int = 1                      # train on every N-th row (15 Hz neighbours are near-duplicates)
+    loop_data: list[str] = field(default_factory=list)   # held-out recordings: select the epoch by the
+                                             # real-frame closed loop's interventions per minute
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     workers: int = 0
     threads: int | None = None
@@ -192,8 +197,17 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
             val_rows += va
         split = {"method": "time-blocks", "val_fraction": config.val_fraction,
                  "block_rows": config.block_rows, "guard_rows": config.guard_rows}
+    if config.rows_every > 1:
+        train_rows = train_rows[::config.rows_every]
+    side_offset = side_distance = None
+    if config.side_labels == "geometric":
+        from models.camera import UNITY_CAMERA
+        side_offset, side_distance = UNITY_CAMERA.side_offset_m, config.augment.return_distance_m
+    elif config.side_labels != "constant":
+        raise ValueError(f"side_labels must be 'constant' or 'geometric', got {config.side_labels!r}")
     train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
-                                 config.keep_zero_fraction, config.seed)
+                                 config.keep_zero_fraction, config.seed, side_offset_m=side_offset,
+                                 return_distance_m=side_distance)
     val_samples = make_samples(val_rows, side_cameras=False)
     if not train_samples:
         raise ValueError("no training samples (check --data and --val-fraction)")
@@ -255,13 +269,17 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         "weight_decay": config.weight_decay, "grad_clip_norm": config.grad_clip_norm,
         "steering_correction": config.steering_correction, "side_cameras": config.side_cameras,
         "keep_zero_fraction": config.keep_zero_fraction, "label_smooth_window_rows": config.label_smooth_window,
+        "side_labels": config.side_labels, "rows_every": config.rows_every,
+        "loop_data": [str(d) for d in config.loop_data],
+        "selected_by": "closed-loop interventions per minute" if config.loop_data else
+                       ("val MSE" if val_ds is not None else "train MSE"),
         "augment": config.augment.to_dict(),
         "init_weights": config.weights_path, "parameters": n_params,
         "world_size": ctx.world_size, "device": str(device), "torch_version": str(torch.__version__),
     }
 
     history: list[dict] = []
-    best_val, best_epoch, best_state = math.inf, None, None
+    best_score, best_val, best_epoch, best_state = math.inf, math.inf, None, None
     diverged = False
     stopped_early = False
     for epoch in range(1, config.epochs + 1):
@@ -282,6 +300,13 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
             scheduler.step()
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
                         "seconds": round(time.monotonic() - t0, 2)})
+        loop_score = None
+        if config.loop_data:
+            loop_score = _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx)
+            history[-1]["closed_loop"] = loop_score
+            if ctx.is_main:
+                log.info("epoch %d closed loop: %.2f interventions/min, autonomy %.1f %%", epoch,
+                         loop_score["interventions_per_min"], loop_score["autonomy_pct"])
         if ctx.is_main:
             log.info("epoch %d/%d  train MSE %.5f  val MSE %s  (%.1f s)", epoch, config.epochs, train_loss,
                      "-" if val_loss is None else f"{val_loss:.5f}", history[-1]["seconds"])
@@ -290,9 +315,11 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
             if ctx.is_main:
                 log.error("loss is not finite at epoch %d (lr %g too high?): stopping", epoch, config.lr)
             break
-        score = val_loss if val_loss is not None else train_loss
-        if score < best_val or val_loss is None:
-            best_val, best_epoch = score, epoch
+        score = (loop_score["interventions_per_min"] if loop_score is not None
+                 else val_loss if val_loss is not None else train_loss)
+        if score < best_score or (val_loss is None and loop_score is None):
+            best_score, best_epoch = score, epoch
+            best_val = val_loss if val_loss is not None else train_loss
             best_state = copy.deepcopy(model.state_dict())
             if ctx.is_main:
                 _save(out, model, best_state, config, spec, arch_args, provenance, history, best_epoch,
@@ -315,6 +342,30 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
                  "-" if best_val == math.inf else f"{best_val:.5f}", time.monotonic() - t_start)
     barrier(ctx)
     return out
+
+
+def _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx) -> dict:
+    """This epoch's model through the real-frame closed loop on config.loop_data (main process;
+    the others wait): interventions per minute and autonomy over all those recordings."""
+    result = {}
+    if ctx.is_main:
+        from models.closedloop import evaluate_closed_loop
+
+        path = out.with_name(f"{out.stem}_epoch{epoch:02d}.pt")
+        _save(path, model, copy.deepcopy(model.state_dict()), config, spec, arch_args, provenance, history,
+              epoch, None, False, False)
+        rows = evaluate_closed_loop([path], config.loop_data, baselines=(), threads=config.threads or 1)
+        path.unlink()
+        elapsed = sum(r["elapsed_s"] for r in rows)
+        interventions = sum(r["interventions"] for r in rows)
+        result = {"interventions": interventions, "elapsed_s": round(elapsed, 2),
+                  "interventions_per_min": interventions / (elapsed / 60.0) if elapsed > 0 else math.inf,
+                  "autonomy_pct": max(0.0, (1 - interventions * 6.0 / elapsed) * 100) if elapsed > 0 else 0.0,
+                  "per_recording": {r["recording"]: {"interventions": r["interventions"],
+                                                     "first_intervention_s": r["first_intervention_s"]}
+                                    for r in rows}}
+    barrier(ctx)
+    return result
 
 
 def _save(out, model, state, config, spec, arch_args, provenance, history, best_epoch, best_val,
@@ -373,6 +424,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guard-rows", type=int, default=d.guard_rows,
                    help="training rows dropped on each side of a validation block")
     p.add_argument("--device", default=d.device, help="auto, cpu, cuda")
+    p.add_argument("--side-labels", choices=("constant", "geometric"), default=d.side_labels,
+                   help="side-camera labels: +-steering-correction, or the corrective steering for the "
+                        "calibrated camera offset and --return-distance-m")
+    p.add_argument("--rows-every", type=int, default=d.rows_every, help="train on every N-th row")
+    p.add_argument("--loop-data", nargs="+", default=[], metavar="REC",
+                   help="held-out recordings: select the epoch by the real-frame closed loop on them")
+    p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
+    p.add_argument("--view-lateral-m", type=float, default=a.view_lateral_m)
+    p.add_argument("--view-yaw-rad", type=float, default=a.view_yaw_rad)
+    p.add_argument("--return-distance-m", type=float, default=a.return_distance_m,
+                   help="corrective steering returns the car to the path within this distance")
+    p.add_argument("--contrast", type=float, default=a.contrast)
+    p.add_argument("--saturation", type=float, default=a.saturation)
+    p.add_argument("--blur-prob", type=float, default=a.blur_prob)
+    p.add_argument("--jpeg-prob", type=float, default=a.jpeg_prob)
     p.add_argument("--steering-correction", type=float, default=d.steering_correction,
                    help="added to the steering of left-camera images, subtracted for right-camera ones")
     p.add_argument("--no-side-cameras", action="store_true", help="train on the center camera only")
@@ -403,7 +469,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     aug = AugmentConfig.none() if args.no_augment else AugmentConfig(
         flip_prob=args.flip_prob, rotation_deg=args.rotation_deg, shift_px=args.shift_px,
         steering_per_shift_px=args.steering_per_shift_px, brightness=args.brightness,
-        shadow_prob=args.shadow_prob)
+        shadow_prob=args.shadow_prob, view_prob=args.view_prob, view_lateral_m=args.view_lateral_m,
+        view_yaw_rad=args.view_yaw_rad, return_distance_m=args.return_distance_m, contrast=args.contrast,
+        saturation=args.saturation, blur_prob=args.blur_prob, jpeg_prob=args.jpeg_prob)
     return TrainConfig(
         data=args.data, arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
@@ -411,7 +479,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         val_fraction=0.0 if args.val_data else args.val_fraction, block_rows=args.block_rows,
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
-        label_smooth_window=args.label_smooth_window, augment=aug,
+        label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
+        loop_data=args.loop_data, augment=aug,
         workers=args.workers, threads=args.threads, cache=not args.no_cache,
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir,
         progress=not args.no_progress, time_limit_min=args.time_limit_min)

@@ -64,3 +64,18 @@ class SteeringActuator:
             integral += math.tan(math.radians(mid * MAX_STEER_ANGLE_DEG)) * dt
             left -= dt
         return self.wheel, integral
+
+
+def corrective_steering(steering: float, lateral_m: float, yaw_rad: float, wheelbase_m: float,
+                        return_distance_m: float) -> float:
+    """The steering that brings a car back to the path within return_distance_m (pure pursuit).
+
+    The car sits lateral_m to the right of the path and is yawed yaw_rad to the right of it,
+    where the driver steered `steering`. A path point return_distance_m ahead then lies
+    -(lateral + D tan(yaw)) to the side; the arc through it has curvature 2 x / D^2, added to
+    the path's own (tan(delta) / L):  tan(delta') = tan(delta) - 2 L (lateral + D tan(yaw)) / D^2.
+    """
+    d = float(return_distance_m)
+    tan_new = (math.tan(math.radians(steering * MAX_STEER_ANGLE_DEG))
+               - 2.0 * wheelbase_m * (lateral_m + d * math.tan(yaw_rad)) / (d * d))
+    return clamp_steering(math.degrees(math.atan(tan_new)) / MAX_STEER_ANGLE_DEG)
