@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video-scale", type=int, default=2, metavar="K",
                    help="video size: K x 320x160 (default 2, so that the numbers are legible)")
     p.add_argument("--json", default=None, metavar="OUT.json", help="also the numbers behind the pages, as JSON")
+    p.add_argument("--plots-dir", default=None, metavar="DIR",
+                   help="also save every plot as a PNG there (<run>-<plot>.png, compare-<plot>.png)")
     p.add_argument("--no-cte", action="store_true",
                    help="skip rebuilding the cross-track error of built-in simulator runs (saves ~3 s a run)")
     p.add_argument("--quiet", action="store_true", help="no notes on stderr")
@@ -58,6 +60,16 @@ def _unique_names(runs) -> list[str]:
         seen[r.name] = n
         names.append(r.name if n == 1 else f"{r.name}-{n}")
     return names
+
+
+def _save_plots(folder: str | None, prefix: str, plots) -> None:
+    if not folder:
+        return
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    for p in plots:
+        if p.png is not None:
+            (out / f"{prefix}-{p.key}.png").write_bytes(p.png)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,8 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     for run, name in zip(runs, names):
         t0 = time.perf_counter()
         trace = None if args.no_cte else rebuild_cte(run)
+        if args.no_cte and run.is_builtin():
+            run.notes.append("cross-track error over time: skipped (--no-cte)")
         traces.append(trace)
         run_plots = plots.all_plots([run], [trace] if run.is_builtin() else None)
+        _save_plots(args.plots_dir, name, run_plots)
         picture, picture_note = page.sim_picture(run) if run.is_builtin() else (None, "")
         doc = page.run_page(run, run_plots, trace, picture, picture_note)
         target = (out_dir / f"{name}.html") if out_dir else (run.dir / "report.html")
@@ -118,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(runs) >= 2:
         t0 = time.perf_counter()
         cmp_plots = plots.all_plots(runs, traces if any(r.is_builtin() for r in runs) else None)
+        _save_plots(args.plots_dir, "compare", cmp_plots)
         doc = page.compare_page(runs, cmp_plots, traces)
         target = (out_dir or runs[0].dir) / "compare.html"
         target.write_text(doc, encoding="utf-8")

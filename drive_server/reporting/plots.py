@@ -101,7 +101,9 @@ def _empty(key: str, title: str, runs: list[RunData], notes: list[str], what: st
 
 
 def steering(runs: list[RunData]) -> Plot:
-    key, title = "steering", "Steering: predicted, sent and reported by the simulator (+-1 = +-25 deg)"
+    key = "steering"
+    title = ("Steering: predicted, sent and reported by the simulator (\u00b11 = \u00b125\u00b0)" if len(runs) == 1
+             else "Steering: sent (solid) and reported by the simulator (dotted), \u00b11 = \u00b125\u00b0")
     plt = _plt()
     notes: list[str] = []
     fig, ax = plt.subplots(figsize=(WIDTH_IN, HEIGHT_IN))
@@ -198,11 +200,21 @@ def latency(runs: list[RunData]) -> Plot:
     top = max(float(np.percentile(v, 99.5)) for _, v, _ in values)
     lo = min(float(v.min()) for _, v, _ in values)
     bins = np.linspace(max(0.0, lo), max(top, lo + 1e-3) * 1.05, 60)
+    several = len(values) > 1
     for i, v, label in values:
-        hx.hist(np.clip(v, bins[0], bins[-1]), bins=bins, histtype="step" if len(values) > 1 else "stepfilled",
-                color=_color(i), alpha=0.8 if len(values) > 1 else 0.6, lw=1.2)
+        # several runs: share of each run's frames, so that runs of different lengths compare
+        hx.hist(np.clip(v, bins[0], bins[-1]), bins=bins, histtype="step" if several else "stepfilled",
+                weights=np.full(v.size, 100.0 / v.size) if several else None,
+                color=_color(i), alpha=0.8 if several else 0.6, lw=1.2)
     hx.set_xlabel("ms (last bin: that or more)")
-    hx.set_ylabel("frames")
+    hx.set_ylabel("% of the run's frames" if several else "frames")
+    # a few spikes must not flatten the curve: cut the y axis, say the maximum
+    peak = max(float(v.max()) for _, v, _ in values)
+    cap = max(float(np.percentile(v, 99.5)) for _, v, _ in values) * 2.0
+    if peak > cap:
+        ax.set_ylim(0, cap)
+        ax.text(0.99, 0.97, f"max {peak:.1f} ms (off the scale)", transform=ax.transAxes, va="top", ha="right",
+                fontsize=8, bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "none"})
     hx.grid(True, alpha=0.3)
     _finish(ax, runs, "ms", title, any_legend=False)
     handles, labels = ax.get_legend_handles_labels()
