@@ -1,0 +1,117 @@
+"""Compare training recipes on drivers never trained on: offline MSE/correlation and the
+real-frame closed loop side by side (issue: checkpoints that drive for everybody).
+
+    .venv/bin/python benchmarks/recipes_real.py --data REC [REC ...] --eval-data REC [REC ...] \
+        [--recipes old views views_smooth1 views_smooth11] [--arch laksnet] [--epochs 2] [--rows-every 4] \
+        [--out benchmarks/results/recipes_real]
+
+Each recipe is a set of `python -m models.train` options, trained on the same data with the
+same budget and seed; every checkpoint is then scored on each evaluation recording by
+models.evaluate (MSE vs the zero predictor, correlation with the recorded and the smoothed
+human steering) and models.closedloop (interventions, autonomy, time to the first one).
+Writes OUT.json and OUT.md; checkpoints go to data/<OUT name>_ckpt/ (git-ignored).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from models.closedloop import evaluate_closed_loop  # noqa: E402
+from models.evaluate import evaluate  # noqa: E402
+
+log = logging.getLogger("recipes_real")
+
+_PIXEL_AUG = ["--view-prob", "0", "--contrast", "0", "--saturation", "0", "--blur-prob", "0", "--jpeg-prob", "0"]
+RECIPES: dict[str, list[str]] = {
+    # what the previously shipped checkpoints were trained with: +-0.2 side cameras, pixel shifts and
+    # rotations, brightness and shadows, labels smoothed over 5 rows
+    "old": ["--side-labels", "constant", "--steering-correction", "0.2", "--shift-px", "30", "--rotation-deg", "5",
+            "--label-smooth-window", "5", *_PIXEL_AUG],
+    # viewpoint synthesis + geometric side labels + photometric augmentation, labels smoothed over 5 rows
+    "views": ["--side-labels", "geometric", "--label-smooth-window", "5"],
+    "views_smooth1": ["--side-labels", "geometric", "--label-smooth-window", "1"],
+    "views_smooth11": ["--side-labels", "geometric", "--label-smooth-window", "11"],
+    # the same views without the photometric part (what the photometric augmentation buys)
+    "views_nophoto": ["--side-labels", "geometric", "--label-smooth-window", "5", "--contrast", "0",
+                      "--saturation", "0", "--blur-prob", "0", "--jpeg-prob", "0", "--shadow-prob", "0",
+                      "--brightness", "0"],
+}
+
+
+def train(recipe: str, args, out: Path) -> float:
+    cmd = ["nice", "-n", str(max(0, 10 - os.nice(0))), sys.executable, "-m", "models.train",
+           "--data", *args.data, "--arch", args.arch, "--epochs", str(args.epochs), "--out", str(out),
+           "--seed", str(args.seed), "--rows-every", str(args.rows_every), "--threads", str(args.threads),
+           "--no-progress", "--log-level", "WARNING", "--val-fraction", "0.05", *RECIPES[recipe]]
+    if args.time_limit_min:
+        cmd += ["--time-limit-min", str(args.time_limit_min)]
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=6 * 3600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"training {recipe} failed: {proc.stderr[-2000:]}")
+    return time.monotonic() - t0
+
+
+def markdown(rows: list[dict], cfg: dict) -> str:
+    out = [f"{cfg['arch']}, trained on {len(cfg['data'])} recordings (every {cfg['rows_every']}th row), "
+           f"{cfg['epochs']} epochs, seed {cfg['seed']}; scored on drivers not in training.", "",
+           "| recipe | recording | MSE / zero | r | r smoothed | interventions | per min | autonomy % | first intervention s |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        first = "none" if r["first_intervention_s"] is None else f"{r['first_intervention_s']:.1f}"
+        fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+        out.append(f"| {r['recipe']} | {r['recording']} | {fmt(r['mse_vs_zero'])} | {fmt(r['pearson_r'])} | "
+                   f"{fmt(r['pearson_r_smoothed'])} | {r['interventions']} | {r['interventions_per_min']:.2f} | "
+                   f"{r['autonomy_pct']:.1f} | {first} |")
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--eval-data", nargs="+", required=True)
+    ap.add_argument("--recipes", nargs="+", default=["old", "views", "views_smooth1", "views_smooth11"],
+                    choices=sorted(RECIPES))
+    ap.add_argument("--arch", default="laksnet")
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--rows-every", type=int, default=4)
+    ap.add_argument("--time-limit-min", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--out", default="benchmarks/results/recipes_real")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    out = Path(args.out)
+    ckpt_dir = ROOT / "data" / f"{out.name}_ckpt"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    cfg = {k: getattr(args, k) for k in ("data", "eval_data", "arch", "epochs", "rows_every", "seed")}
+    rows: list[dict] = []
+    for recipe in args.recipes:
+        ckpt = ckpt_dir / f"{args.arch}_{recipe}.pt"
+        if not (args.reuse and ckpt.exists()):
+            log.info("training %s: %.0f s", recipe, train(recipe, args, ckpt))
+        offline = {Path(r["recording"]).name: r for r in evaluate([ckpt], args.eval_data)["results"]}
+        for r in evaluate_closed_loop([ckpt], args.eval_data, baselines=(), threads=1):
+            o = offline[r["recording"]]
+            rows.append({"recipe": recipe, **r, **{k: o[k] for k in ("mse", "zero_mse", "mse_vs_zero", "pearson_r",
+                                                                       "pearson_r_smoothed")}})
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps({"config": cfg, "recipes": {k: RECIPES[k] for k in args.recipes},
+                                                        "rows": rows}, indent=2, allow_nan=False) + "\n")
+        out.with_suffix(".md").write_text(markdown(rows, cfg))
+    print(out.with_suffix(".md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
