@@ -323,9 +323,12 @@ def cte(runs: list[RunData], traces: list) -> Plot:
         ok = np.isfinite(tr.cte_m)
         x, y = _thin(tr.t[ok], tr.cte_m[ok])
         a = np.abs(tr.cte_m[ok])
-        stat = f"mean |cte| {a.mean():.2f} m, max {a.max():.2f} m"
+        stat = f"frames: mean |cte| {a.mean():.2f} m, max {a.max():.2f} m"
         label = stat if len(runs) == 1 else f"{mpl_text(r.label())}: {stat}"
         ax.plot(x, y, lw=1.0, color=_color(i), label=label)
+        if r.summary.get("off_track"):
+            ax.axvline(float(x[-1]), color=_color(i), lw=1.0, ls="--",
+                       label="off the road" if len(runs) == 1 else f"{mpl_text(r.name)} off the road")
     ax.axhline(0.0, color="black", lw=0.6)
     _finish(ax, runs, "m", title)
     return Plot(key, title, _png(fig), notes=notes)
