@@ -33,6 +33,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drive_server.launch import start_drive_server  # noqa: E402
+from drive_server.sim.conditions import Conditions  # noqa: E402
+from drive_server.sim.render import use_single_thread  # noqa: E402
 from drive_server.sim import LOCKSTEP_DT_S  # noqa: E402
 from drive_server.sim.session import drive_session  # noqa: E402
 from drive_server.sim.track import HELDOUT_TRACKS, get_track  # noqa: E402
@@ -60,7 +62,7 @@ def train(arch: str, data: list[str], out: Path, args) -> float:
 
 
 def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log_dir: Path,
-             speed_mph: float, conditions: dict | None = None) -> list[dict]:
+             speed_mph: float, conditions: Conditions = Conditions()) -> list[dict]:
     # The simulator runs lockstep: give the server's speed controller the same fixed step, so a
     # table does not depend on how busy the machine was (measured dt would).
     srv = start_drive_server(model, log_dir, "--speed", str(speed_mph), "--control-dt-s", str(LOCKSTEP_DT_S),
@@ -72,7 +74,7 @@ def evaluate(model: Path, tracks: list[str], starts: int, max_time_s: float, log
             for k in range(starts):
                 start = k * length / starts
                 r = drive_session("127.0.0.1", srv.port, duration_s=max_time_s, track=name,
-                                  start_s_m=start, **(conditions or {}))
+                                  start_s_m=start, conditions=conditions)
                 runs.append({"track": name, "start_s_m": round(start, 1), "run_time_s": r["run_time_s"],
                              "end_reason": r["end_reason"], "mean_abs_cte_m": r["mean_abs_cte_m"],
                              "mean_speed_mph": r["mean_speed_mph"], "distance_m": r["distance_m"],
@@ -124,8 +126,7 @@ def main() -> int:
     ap.add_argument("--also-eval", nargs="+", default=[], metavar="CKPT",
                     help="after the table's models, also evaluate these checkpoints (e.g. checkpoints/laksnet.pt, "
                          "trained on real Unity recordings); rows named by path")
-    from drive_server.sim.__main__ import add_condition_args, condition_kwargs
-    add_condition_args(ap)
+    Conditions.add_arguments(ap)
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("drive_server").setLevel(logging.WARNING)
@@ -142,7 +143,8 @@ def main() -> int:
         [(arch, ckpt_dir / f"{arch}.pt") for arch in args.archs]
     also = {c for c in args.also_eval}
     jobs += [(c, Path(c)) for c in args.also_eval]
-    conditions = condition_kwargs(args)
+    conditions = Conditions.from_args(args)
+    use_single_thread()
     for arch, ckpt in jobs:
         train_wall = 0.0
         if args.eval is None and arch not in also and not (args.reuse and ckpt.exists()):

@@ -57,12 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--realtime", action="store_true",
                      help="run the built-in simulator in real time (default: lockstep, fixed dt)")
     sim.add_argument("--sim-out", default=None, help="folder for the simulator's top-down PNG (default: the run folder)")
-    try:
-        from drive_server.sim.__main__ import add_condition_args
-    except ImportError:          # the simulator is optional; without it these flags do not exist
-        add_condition_args = None
-    if add_condition_args is not None:
-        add_condition_args(sim)
+    from drive_server.sim.conditions import Conditions
+    Conditions.add_arguments(sim)
     return p
 
 
@@ -94,11 +90,8 @@ def _build(args):
     fixed_dt_s = args.control_dt_s
     session_fn = None
     if args.simulator == "builtin":
-        try:
-            from drive_server.sim import LOCKSTEP_DT_S
-            from drive_server.sim.session import drive_session
-        except ImportError as exc:
-            raise StartupError(f"the built-in simulator is not available: {exc}") from None
+        from drive_server.sim import LOCKSTEP_DT_S
+        from drive_server.sim.session import drive_session
         session_fn = drive_session
         if fixed_dt_s is None and not args.realtime:
             fixed_dt_s = LOCKSTEP_DT_S
@@ -151,16 +144,17 @@ def main(argv: list[str] | None = None) -> int:
     return _run_builtin(args, server, sock, session_fn)
 
 
-def _condition_kwargs(args) -> dict:
-    """The built-in simulator's harder conditions, passed only when set (defaults: off)."""
-    if not hasattr(args, "latency_ms"):
-        return {}
-    from drive_server.sim.__main__ import condition_kwargs
-    return condition_kwargs(args)
-
-
 def _run_builtin(args, server, sock, session_fn) -> int:
     from drive_server.runlog import merge_simulator_metrics
+    from drive_server.sim.conditions import Conditions
+    from drive_server.sim.render import use_single_thread
+
+    try:
+        conditions = Conditions.from_args(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_STARTUP_ERROR
+    use_single_thread()      # OpenCV in this process: faster for the simulator's small frames
 
     result: dict = {}
     # The run folder exists only once the simulator has connected, so without --sim-out the
@@ -171,7 +165,7 @@ def _run_builtin(args, server, sock, session_fn) -> int:
         try:
             result["metrics"] = session_fn(server.bound_host, server.bound_port, duration_s=args.duration,
                                            track=args.track, seed=args.seed, realtime=args.realtime,
-                                           out_dir=sim_out, **_condition_kwargs(args))
+                                           out_dir=sim_out, conditions=conditions)
         except Exception as exc:  # noqa: BLE001 - reported below, the server must still close its logs
             log.exception("built-in simulator failed")
             result["error"] = f"{type(exc).__name__}: {exc}"

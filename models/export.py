@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import io
 import json
 import logging
@@ -40,10 +41,13 @@ class ExportError(RuntimeError):
 
 def export_onnx_bytes(model: nn.Module, spec: PreprocessSpec, arch: str = "",
                       arch_args: dict | None = None, batch_size: int = 1) -> bytes:
-    """Serialized ONNX model (fixed batch) of `model` in eval mode, metadata included."""
+    """Serialized ONNX model (fixed batch) of `model` in eval mode, metadata included.
+
+    Exports a copy on the CPU: the caller's model keeps its device and train/eval mode.
+    """
     import onnx
 
-    model = model.to("cpu").eval()
+    model = copy.deepcopy(model).to("cpu").eval()
     h, w = spec.input_hw
     example = torch.zeros(batch_size, 3, h, w, dtype=torch.float32)
     errors = []

@@ -95,8 +95,6 @@ class Pilot:
 
         started = time.perf_counter()
         onnx_bytes = export_checkpoint(self.checkpoint)
-        if self.device != "cpu":
-            self.checkpoint.model.to(self.device)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = self.threads
         opts.inter_op_num_threads = 1

@@ -66,3 +66,17 @@ def test_export_cli_refuses_a_non_checkpoint(tmp_path):
     bad.write_bytes(b"junk")
     res = run_cli("-m", "models.export", str(bad), "--onnx", str(tmp_path / "x.onnx"))
     assert res.returncode == 2 and "error:" in res.stderr and not (tmp_path / "x.onnx").exists()
+
+
+def test_export_leaves_the_callers_model_as_it_was():
+    import torch
+
+    from models.export import export_onnx_bytes
+    from models.registry import create_model, get_preprocess
+
+    model = create_model("laksnet").train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    export_onnx_bytes(model, get_preprocess("laksnet"), "laksnet")
+    assert model.training                                      # not switched to eval
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert next(model.parameters()).device.type == "cpu"

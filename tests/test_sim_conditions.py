@@ -7,6 +7,7 @@ import pytest
 from test_sim_wire import scripted_server  # noqa: F401  (fixture: a scripted Socket.IO server)
 
 from drive_server.sim import PHYSICS_DT_S
+from drive_server.sim.conditions import Conditions
 from drive_server.sim.car import MPS_PER_MPH, WHEELBASE_M, Car
 from drive_server.sim.looks import LOOKS, Look, get_look
 from drive_server.sim.render import Renderer, WorldTexture
@@ -28,7 +29,7 @@ def circle15():
 # ----------------------------------------------------------------------------- latency
 @pytest.mark.parametrize("latency_ms, steps", [(0, 0), (50, 5), (100, 10), (104, 10), (126, 13)])
 def test_latency_delays_command_by_whole_steps(circle15, latency_ms, steps):
-    w = World(circle15, latency_ms=latency_ms)
+    w = World(circle15, conditions=Conditions(latency_ms=latency_ms))
     assert w.latency_steps == steps
     frame = w.step_count
     w.command_for_frame(frame, 1.0, 0.0)
@@ -40,7 +41,7 @@ def test_latency_delays_command_by_whole_steps(circle15, latency_ms, steps):
 
 
 def test_latency_counts_from_the_frame_not_from_the_reply(circle15):
-    w = World(circle15, latency_ms=100)
+    w = World(circle15, conditions=Conditions(latency_ms=100))
     frame = w.step_count
     w.advance(0.05)                                    # the reply comes 5 steps after its frame
     w.command_for_frame(frame, -1.0, 0.0)
@@ -56,8 +57,8 @@ def test_latency_counts_from_the_frame_not_from_the_reply(circle15):
 
 def test_latency_rejects_bad_values(circle15):
     with pytest.raises(ValueError):
-        World(circle15, latency_ms=-1)
-    w = World(circle15, latency_ms=100)
+        Conditions(latency_ms=-1)
+    w = World(circle15, conditions=Conditions(latency_ms=100))
     with pytest.raises(ValueError):
         w.command_for_frame(0, float("nan"), 0.0)
 
@@ -65,7 +66,7 @@ def test_latency_rejects_bad_values(circle15):
 # ----------------------------------------------------------------------------- grip
 def _drive_circle(track: Track, speed_mph: float, duration_s: float, **car_kw) -> World:
     """A good driver (feed-forward + P on cte/heading) at a constant speed on a circle."""
-    w = World(track, **car_kw)
+    w = World(track, conditions=Conditions(**car_kw))
     v = speed_mph * MPS_PER_MPH
     w.car.state.speed_mps = v
     ff = -math.degrees(math.atan(WHEELBASE_M / 15.0)) / 25.0     # CCW: steer left
@@ -162,12 +163,27 @@ def test_default_run_equals_explicit_zero_conditions(scripted_server):  # noqa: 
     keys = ("run_time_s", "end_reason", "mean_abs_cte_m", "max_abs_cte_m", "distance_m", "frames",
             "replies", "mean_speed_mph")
     a = drive_session("127.0.0.1", port, **kw)
-    b = drive_session("127.0.0.1", port, latency_ms=0.0, look="default", grip_mps2=9.0,
-                      slide_grip_fraction=1.0, **kw)
+    b = drive_session("127.0.0.1", port, conditions=Conditions(latency_ms=0.0, look="default", grip_mps2=9.0,
+                                                                slide_grip_fraction=1.0), **kw)
     assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
     assert a["actuation_latency_ms"] == 0.0 and a["look"] == "default"
-    c = drive_session("127.0.0.1", port, latency_ms=150.0, **kw)
+    c = drive_session("127.0.0.1", port, conditions=Conditions(latency_ms=150.0), **kw)
     assert c["actuation_latency_ms"] == 150.0
     assert {k: a[k] for k in keys} != {k: c[k] for k in keys}     # the latency has an effect
     with pytest.raises(ValueError):
-        drive_session("127.0.0.1", port, latency_ms=100.0, realtime=True, **kw)
+        drive_session("127.0.0.1", port, conditions=Conditions(latency_ms=100.0), realtime=True, **kw)
+
+
+def test_conditions_travel_as_one_value_and_come_back_in_the_metrics():
+    c = Conditions(latency_ms=150.0, look="dusk", grip_mps2=6.0, slide_grip_fraction=0.8)
+    assert Conditions.from_metrics(c.as_metrics()) == c
+    assert Conditions.from_metrics({}) == Conditions()                 # a run from before conditions
+    w = World("lake", conditions=c)
+    assert (w.latency_ms, w.look.name, w.car.grip_mps2, w.car.slide_grip_fraction) == (150.0, "dusk", 6.0, 0.8)
+    import argparse
+    p = argparse.ArgumentParser()
+    Conditions.add_arguments(p)
+    assert Conditions.from_args(p.parse_args(["--latency-ms", "150", "--look", "dusk", "--grip", "6",
+                                              "--slide-grip", "0.8"])) == c
+    with pytest.raises(ValueError):
+        Conditions(grip_mps2=0.0)

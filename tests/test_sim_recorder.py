@@ -6,6 +6,7 @@ import re
 import numpy as np
 import pytest
 
+from drive_server.sim.conditions import Conditions
 from drive_server.sim import RECORD_HZ
 from drive_server.sim.env import SimEnv
 from drive_server.sim.metrics import autonomy_pct
@@ -120,7 +121,7 @@ def test_env_gym_conventions():
 
 def test_env_takes_the_harder_conditions():
     plain = SimEnv(track="lake")
-    dusk = SimEnv(track="lake", look="dusk", latency_ms=100.0)
+    dusk = SimEnv(track="lake", conditions=Conditions(look="dusk", latency_ms=100.0))
     obs_plain, _ = plain.reset(seed=0)
     obs_dusk, _ = dusk.reset(seed=0)
     assert float(np.abs(obs_plain.astype(int) - obs_dusk.astype(int)).mean()) > 5.0   # other colours

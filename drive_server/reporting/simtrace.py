@@ -58,18 +58,14 @@ def rebuild_cte(run) -> CteTrace | None:
         return CteTrace(t, np.full(n, np.nan), notes=[f"cross-track error over time: {why}"])
     try:
         from drive_server.sim import LOCKSTEP_DT_S
+        from drive_server.sim.conditions import Conditions
         from drive_server.sim.world import World
     except ImportError as exc:                       # the simulator is optional
         return CteTrace(t, np.full(n, np.nan), notes=[f"cross-track error over time: simulator not available ({exc})"])
-    kwargs = {}
-    for key, arg in (("grip_mps2", "grip_mps2"), ("slide_grip_fraction", "slide_grip_fraction"),
-                     ("actuation_latency_ms", "latency_ms"), ("look", "look")):
-        if s.get(key) is not None:
-            kwargs[arg] = s[key]
     mode = s.get("metrics_mode", "time-on-track")
     try:
-        world = World(s.get("track"), seed=None, mode=mode, **kwargs)
-    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        world = World(s.get("track"), seed=None, mode=mode, conditions=Conditions.from_metrics(s))
+    except Exception as exc:  # noqa: BLE001 - whatever summary.json holds, the report goes on
         return CteTrace(t, np.full(n, np.nan), notes=[f"cross-track error over time: cannot rebuild the "
                                                       f"world of this run ({type(exc).__name__}: {exc})"])
     delayed = bool(world.latency_steps)

@@ -15,30 +15,13 @@ import json
 import logging
 import sys
 
+from drive_server.sim.conditions import Conditions
+
 
 def _track_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--track", default=None, help="named track (default: lake); see `tracks`")
     g.add_argument("--seed", type=int, default=None, help="procedural track from this seed")
-
-
-def add_condition_args(p) -> None:
-    """The optional harder conditions (defaults: off); also used by python -m drive_server."""
-    from drive_server.sim.car import MAX_LATERAL_ACCEL_MPS2, SLIDE_GRIP_FRACTION
-    from drive_server.sim.looks import LOOKS
-    p.add_argument("--latency-ms", type=float, default=0.0, metavar="MS",
-                   help="lockstep: a command takes effect MS of simulated time after its frame (default 0)")
-    p.add_argument("--look", default="default", choices=sorted(LOOKS),
-                   help="colours and lighting of the world (default: the training look)")
-    p.add_argument("--grip", type=float, default=MAX_LATERAL_ACCEL_MPS2, metavar="MPS2",
-                   help=f"lateral grip limit, m/s^2 (default {MAX_LATERAL_ACCEL_MPS2:g}); beyond it the car runs wide")
-    p.add_argument("--slide-grip", type=float, default=SLIDE_GRIP_FRACTION, metavar="F",
-                   help="fraction of the grip left while sliding (default 1: no slide)")
-
-
-def condition_kwargs(args) -> dict:
-    return {"latency_ms": args.latency_ms, "look": args.look, "grip_mps2": args.grip,
-            "slide_grip_fraction": args.slide_grip}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", default=None, help="folder for the top-down PNG (and --video MP4)")
     d.add_argument("--video", action="store_true", help="also write an MP4 of the center camera")
     d.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a reply")
-    add_condition_args(d)
+    Conditions.add_arguments(d)
 
     r = sub.add_parser("record", help="write Unity-style training data driven by the expert")
     r.add_argument("--out", required=True)
@@ -80,16 +63,20 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
     if args.cmd == "drive":
+        from drive_server.sim.render import use_single_thread
         from drive_server.sim.session import drive_session
+        use_single_thread()
         result = drive_session(args.host, args.port, duration_s=args.duration, track=args.track,
                                seed=args.seed, realtime=args.realtime, out_dir=args.out,
                                mode="autonomy" if args.autonomy else "time-on-track",
                                start_s_m=args.start_s, reply_timeout_s=args.timeout,
-                               video=args.video, **condition_kwargs(args))
+                               video=args.video, conditions=Conditions.from_args(args))
         print(json.dumps(result, indent=2))
         return 0 if result["end_reason"] in ("duration", "off_track") else 1
     if args.cmd == "record":
         from drive_server.sim.recorder import record
+        from drive_server.sim.render import use_single_thread
+        use_single_thread()
         result = record(args.out, track=args.track, seed=args.seed, duration_s=args.duration,
                         expert_seed=args.expert_seed, perturb=not args.no_perturb)
         print(json.dumps(result, indent=2))
@@ -105,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         import numpy as np
 
         from drive_server.sim.world import World
-        w = World(args.track, seed=args.seed, look=args.look)
+        w = World(args.track, seed=args.seed, conditions=Conditions(look=args.look))
         w.reset(args.s, cte_m=args.cte)
         img = np.hstack([w.frame_bgr(c) for c in ("left", "center", "right")])
         cv2.imwrite(args.out, img)

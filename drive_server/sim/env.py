@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from drive_server.sim import LOCKSTEP_DT_S
+from drive_server.sim.conditions import Conditions
 from drive_server.sim.world import World
 
 try:  # optional
@@ -36,10 +37,9 @@ class SimEnv(_Base):
     def __init__(self, track: str | None = None, seed: int | None = None,
                  max_duration_s: float = 150.0, dt_s: float = LOCKSTEP_DT_S,
                  start_speed_mph: float = 0.0, random_start: bool = False, camera: str = "center",
-                 **conditions):
-        # conditions: the World's optional harder conditions (look, grip_mps2,
-        # slide_grip_fraction, latency_ms); defaults as in World.
-        self.world = World(track, seed=seed, **conditions)
+                 conditions: Conditions = Conditions()):
+        # conditions: the optional harder conditions (drive_server.sim.conditions); default: off
+        self.world = World(track, seed=seed, conditions=conditions)
         self.max_duration_s = float(max_duration_s)
         self.dt_s = float(dt_s)
         self.start_speed_mph = float(start_speed_mph)

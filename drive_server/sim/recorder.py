@@ -21,7 +21,7 @@ from pathlib import Path
 
 from drive_server.sim import PHYSICS_DT_S, RECORD_HZ
 from drive_server.sim.expert import ExpertDriver
-from drive_server.sim.render import JPEG_QUALITY, encode_jpeg, use_single_thread
+from drive_server.sim.render import JPEG_QUALITY, encode_jpeg
 from drive_server.sim.world import World
 
 log = logging.getLogger(__name__)
@@ -61,8 +61,8 @@ def record(out_dir: str | Path, *, track: str | None = None, seed: int | None = 
     recording into out_dir (appending to an existing driving_log.csv, as Unity does).
 
     Returns a summary: rows, images, path of the CSV, track, steering statistics.
+    OpenCV's thread count is the caller's choice (render.use_single_thread() is faster here).
     """
-    use_single_thread()
     out = Path(out_dir).resolve()
     img_dir = out / IMG_DIR
     img_dir.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """The built-in simulator as a client of a drive server, behaving like the Unity client.
 
-On the wire (see ../shared/docs/simulator-protocol.md), through drive_server.simclient:
+On the wire (see docs/simulator-protocol.md), through drive_server.simclient:
 - a bare WebSocket to /socket.io/?EIO=4&transport=websocket, never a CONNECT packet;
 - an engine PING right away and every 25 s of wall time;
 - TWO telemetries at connect (Unity's `open` handler fires twice): two request chains;
@@ -24,9 +24,9 @@ from pathlib import Path
 
 from drive_server import protocol
 from drive_server.sim import LOCKSTEP_DT_S
-from drive_server.sim.car import MAX_LATERAL_ACCEL_MPS2, SLIDE_GRIP_FRACTION
+from drive_server.sim.conditions import Conditions
 from drive_server.sim.metrics import MODES
-from drive_server.sim.render import encode_jpeg, use_single_thread
+from drive_server.sim.render import encode_jpeg
 from drive_server.sim.world import World
 
 log = logging.getLogger(__name__)
@@ -39,26 +39,17 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
                   seed: int | None = None, realtime: bool = False, out_dir: str | Path | None = None,
                   mode: str = "time-on-track", start_s_m: float = 0.0,
                   reply_timeout_s: float = REPLY_TIMEOUT_S, video: bool = False,
-                  connect_timeout_s: float = 10.0, single_thread: bool = True,
-                  latency_ms: float = 0.0, look: str | None = None,
-                  grip_mps2: float = MAX_LATERAL_ACCEL_MPS2,
-                  slide_grip_fraction: float = SLIDE_GRIP_FRACTION) -> dict:
+                  connect_timeout_s: float = 10.0, conditions: Conditions = Conditions()) -> dict:
     """Drive the built-in simulator against the drive server at host:port; returns the metrics.
 
     track: a track name (default 'lake'); seed: a procedural track from that seed (used when no
     track name is given). mode: 'time-on-track' (stop when off the track) or 'autonomy'
     (NVIDIA's score: the car is put back on the center after every > 1 m excursion).
     out_dir: write a top-down PNG of the driven path (and with video=True an MP4 of the center
-    camera) there. single_thread: run OpenCV single-threaded in this process (faster for these
-    small frames; note that it is process-wide).
-
-    Harder conditions (defaults: off, the world the training data was recorded in):
-    latency_ms (lockstep only): each command takes effect that much simulated time after the frame
-    it answers (rounded to 0.01 s physics steps), as in Unity where physics runs on while the
-    server thinks. Lockstep with two request chains already has 50 ms (one reply step) of it.
-    look: 'default' | 'overcast' | 'dusk' | 'desert' (drive_server.sim.looks): other colours and
-    lighting. grip_mps2 (default 9): lateral grip limit; beyond it the car understeers (runs wide).
-    slide_grip_fraction (default 1): grip left while sliding (see drive_server.sim.car.Car).
+    camera) there. conditions: the harder conditions (drive_server.sim.conditions; default: off,
+    the world the training data was recorded in; latency_ms needs the lockstep clock).
+    OpenCV's thread count is the caller's choice (drive_server.sim.render.use_single_thread()
+    is faster for these small frames, and process-wide).
 
     Returns: run_time_s, off_track, laps, mean_abs_cte_m, max_abs_cte_m, distance_m,
     mean_speed_mph, autonomy_pct, interventions, end_reason ('duration' | 'off_track' |
@@ -72,13 +63,10 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if duration_s <= 0:
         raise ValueError("duration_s must be positive")
-    if latency_ms and realtime:
+    if conditions.latency_ms and realtime:
         raise ValueError("latency_ms is for the lockstep clock; in realtime the server's own "
                          "thinking time is the latency")
-    if single_thread:
-        use_single_thread()
-    world = World(track, seed=seed, start_s_m=start_s_m, mode=mode, look=look, grip_mps2=grip_mps2,
-                  slide_grip_fraction=slide_grip_fraction, latency_ms=latency_ms)
+    world = World(track, seed=seed, start_s_m=start_s_m, mode=mode, conditions=conditions)
     delayed = bool(world.latency_steps) and not realtime
     frame_steps: deque[int] = deque()      # physics step of each telemetry in flight, oldest first
     video_writer = _open_video(out_dir, world) if (video and out_dir) else None
@@ -187,10 +175,7 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         "duration_s": float(duration_s),
         "wall_time_s": round(wall_s, 3),
         "track_length_m": round(world.track.length_m, 1),
-        "actuation_latency_ms": world.latency_ms,   # not "latency_ms": the server's summary has that
-        "look": world.look.name,
-        "grip_mps2": car.grip_mps2,
-        "slide_grip_fraction": car.slide_grip_fraction,
+        **conditions.as_metrics(),     # "actuation_latency_ms": the server's summary has a "latency_ms"
         "sliding_s": round(car.slide_steps * car.dt_s, 2),
     })
     if result["seed"] is None:

@@ -7,8 +7,8 @@ from collections import deque
 import numpy as np
 
 from drive_server.sim import PHYSICS_DT_S
-from drive_server.sim.car import MAX_LATERAL_ACCEL_MPS2, SLIDE_GRIP_FRACTION, Car
-from drive_server.sim.looks import Look
+from drive_server.sim.car import Car
+from drive_server.sim.conditions import Conditions
 from drive_server.sim.metrics import INTERVENTION_CTE_M, RunMetrics
 from drive_server.sim.render import Renderer, encode_jpeg
 from drive_server.sim.track import Track, get_track
@@ -31,22 +31,19 @@ def resolve_track(track: str | Track | None = None, seed: int | None = None) -> 
 class World:
     """Track + car + cameras. advance() runs physics and keeps the metrics and the end state.
 
-    Harder conditions (all off by default): look (other colours/lighting, drive_server.sim.looks),
-    grip_mps2 / slide_grip_fraction (lateral grip limit, see Car), latency_ms (a command given
-    with command_for_frame() takes effect that much simulated time after the frame it answers,
-    rounded to whole physics steps)."""
+    conditions: the harder conditions (drive_server.sim.conditions; all off by default). With
+    latency_ms, a command given with command_for_frame() takes effect that much simulated time
+    after the frame it answers, rounded to whole physics steps."""
 
     def __init__(self, track: str | Track | None = None, seed: int | None = None,
                  start_s_m: float = 0.0, start_speed_mph: float = 0.0, mode: str = "time-on-track",
-                 look: str | Look | None = None, grip_mps2: float = MAX_LATERAL_ACCEL_MPS2,
-                 slide_grip_fraction: float = SLIDE_GRIP_FRACTION, latency_ms: float = 0.0):
-        if not (latency_ms >= 0 and np.isfinite(latency_ms)):
-            raise ValueError(f"latency_ms must be >= 0, got {latency_ms}")
+                 conditions: Conditions = Conditions()):
+        self.conditions = conditions
         self.track = resolve_track(track, seed)
-        self.renderer = Renderer(self.track, look=look)
+        self.renderer = Renderer(self.track, look=conditions.look)
         self.look = self.renderer.look
-        self.car = Car(grip_mps2=grip_mps2, slide_grip_fraction=slide_grip_fraction)
-        self.latency_ms = float(latency_ms)
+        self.car = Car(grip_mps2=conditions.grip_mps2, slide_grip_fraction=conditions.slide_grip_fraction)
+        self.latency_ms = float(conditions.latency_ms)
         self.latency_steps = int(round(self.latency_ms / 1000.0 / self.car.dt_s))
         self.mode = mode
         self.seed = seed
