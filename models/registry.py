@@ -53,7 +53,3 @@ def list_models() -> list[str]:
 def get_preprocess(name: str) -> PreprocessSpec:
     """The preprocessing a registered architecture expects."""
     return _entry(name).preprocess
-
-
-def get_entry(name: str) -> ModelEntry:
-    return _entry(name)

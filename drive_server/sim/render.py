@@ -283,12 +283,6 @@ class Renderer:
         """BGR uint8 (160, 320, 3) frame of `camera` for the car pose (x, y, heading)."""
         return self.cams[camera].render(x_m, y_m, heading_rad)
 
-    def render_rgb(self, x_m: float, y_m: float, heading_rad: float, camera: str = "center") -> np.ndarray:
-        return cv2.cvtColor(self.render(x_m, y_m, heading_rad, camera), cv2.COLOR_BGR2RGB)
-
-    def render_jpeg(self, x_m: float, y_m: float, heading_rad: float, camera: str = "center") -> bytes:
-        return encode_jpeg(self.render(x_m, y_m, heading_rad, camera))
-
 
 def use_single_thread() -> None:
     """Run OpenCV single-threaded in this process: for 320x160 frames the thread pool costs more

@@ -156,10 +156,6 @@ class Track:
         x, y, _ = self.pose_at(s_m)
         return np.array([x, y])
 
-    def curvature_at(self, s_m: float) -> float:
-        i = int(np.searchsorted(self.s, s_m % self.length_m, side="right") - 1) % self.n
-        return float(self.curvature[i])
-
     def progress_delta(self, s_prev_m: float, s_now_m: float) -> float:
         """Signed distance travelled along the track between two arc lengths (handles wrap)."""
         d = (s_now_m - s_prev_m) % self.length_m

@@ -10,7 +10,7 @@ from drive_server.sim import PHYSICS_DT_S
 from drive_server.sim.car import Car
 from drive_server.sim.conditions import Conditions
 from drive_server.sim.metrics import INTERVENTION_CTE_M, RunMetrics
-from drive_server.sim.render import Renderer, encode_jpeg
+from drive_server.sim.render import Renderer
 from drive_server.sim.track import Track, get_track
 
 log = logging.getLogger(__name__)
@@ -126,9 +126,6 @@ class World:
 
     def frame_rgb(self, camera: str = "center") -> np.ndarray:
         return self.frame_bgr(camera)[:, :, ::-1].copy()
-
-    def frame_jpeg(self, camera: str = "center") -> bytes:
-        return encode_jpeg(self.frame_bgr(camera))
 
     def info(self) -> dict:
         st = self.car.state
