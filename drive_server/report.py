@@ -62,6 +62,14 @@ def _unique_names(runs) -> list[str]:
     return names
 
 
+def _rebuild(rebuild_cte, run):
+    try:
+        return rebuild_cte(run)
+    except Exception as exc:  # noqa: BLE001 - a failed rebuild must not cost the report
+        run.notes.append(f"cross-track error over time: the rebuild failed ({type(exc).__name__}: {exc})")
+        return None
+
+
 def _save_plots(folder: str | None, prefix: str, plots) -> None:
     if not folder:
         return
@@ -104,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     written: list[Path] = []
     for run, name in zip(runs, names):
         t0 = time.perf_counter()
-        trace = None if args.no_cte else rebuild_cte(run)
+        trace = None if args.no_cte else _rebuild(rebuild_cte, run)
         if args.no_cte and run.is_builtin():
             run.notes.append("cross-track error over time: skipped (--no-cte)")
         traces.append(trace)

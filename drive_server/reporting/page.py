@@ -195,7 +195,7 @@ def sim_picture(run: RunData, max_width_px: int = 1100) -> tuple[bytes | None, s
     """The simulator's top-down picture of the run, re-encoded as JPEG (a tenth of the PNG's size)."""
     candidates = [run.dir / "sim_track.png"]
     png = run.summary.get("png")
-    if isinstance(png, str) and png:
+    if isinstance(png, str) and png.lower().endswith(".png"):     # --sim-out put it elsewhere
         candidates.append(Path(png))
     for path in candidates:
         if path.is_file():

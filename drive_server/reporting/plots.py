@@ -17,6 +17,8 @@ from drive_server.reporting.rundata import MAX_STEERING_DEG, STAGES, RunData, er
 #: lines longer than this are thinned for drawing (every k-th point); the numbers are not
 MAX_POINTS = 20000
 WIDTH_IN, HEIGHT_IN, DPI = 11.0, 3.2, 100
+MAX_ERROR_KINDS = 12
+OTHER_KINDS = "(other kinds)"
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
 
@@ -289,8 +291,19 @@ def errors(runs: list[RunData]) -> Plot:
             return Plot(key, title, why_not="telemetry.csv has no error column")
         return _empty(key, title, runs, notes, "no errors: every frame was used")
     plt = _plt()
-    kinds = sorted({error_kind(r.text["error"][j]) for _, r, js in rows for j in js})
+    counts: dict[str, int] = {}
+    for _, r, js in rows:
+        for j in js:
+            k = error_kind(r.text["error"][j])
+            counts[k] = counts.get(k, 0) + 1
+    kinds = sorted(counts)
+    if len(kinds) > MAX_ERROR_KINDS:          # the most frequent get a row each, the rest one row
+        top = set(sorted(counts, key=lambda k: -counts[k])[:MAX_ERROR_KINDS - 1])
+        kinds = sorted(top) + [OTHER_KINDS]
     kind_y = {k: n for n, k in enumerate(kinds)}
+
+    def row_of(text: str) -> int:
+        return kind_y.get(error_kind(text), kind_y.get(OTHER_KINDS, 0))
     fig, ax = plt.subplots(figsize=(WIDTH_IN, max(1.8, 0.9 + 0.35 * len(kinds) * (1 if len(runs) == 1 else 1.3))))
     for i, r, js in rows:
         if not js:
@@ -298,7 +311,7 @@ def errors(runs: list[RunData]) -> Plot:
         t = r.t()
         off = 0.0 if len(runs) == 1 else (i - (len(runs) - 1) / 2) * 0.25
         xs = [t[j] for j in js]
-        ys = [kind_y[error_kind(r.text["error"][j])] + off for j in js]
+        ys = [row_of(r.text["error"][j]) + off for j in js]
         label = f"{len(js)} errors" if len(runs) == 1 else f"{mpl_text(r.label())}: {len(js)} errors"
         ax.scatter(xs, ys, marker="|", s=120, color=_color(i) if len(runs) > 1 else "#d62728", label=label)
     ax.set_yticks(range(len(kinds)), [mpl_text(k, 40) for k in kinds])
