@@ -33,30 +33,29 @@ from drive_server.launch import start_process  # noqa: E402
 from drive_server.replay import load_frames, replay  # noqa: E402
 
 FIXTURES = REPO / "tests" / "fixtures"
+OURS = "ours (fast unmask + ONNX Runtime)"
+BEFORE = "ours before (--before checkout)"
 
 
-def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int, repeats: int = 3) -> dict:
+def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int | None, repeats: int = 3) -> dict:
     """Median ms per stage, both pipelines, in this process (no transport)."""
     import torch
     from PIL import Image
 
     from models.pilot import Pilot
-    from models.preprocess import crop_resize, decode_jpeg, to_input_tensor
 
     b64 = [base64.b64encode(j).decode() for j in jpegs]
     pilot = Pilot(model_path, device="cpu", runtime="onnx", threads=threads_ours)
-    spec = pilot.spec
     out: dict[str, dict[str, float]] = {"ours_onnx": {}, "baseline": {}}
     t = {k: [] for k in ("base64", "decode", "preprocess", "inference")}
     for _ in range(repeats):
-        for s in b64:
+        for s in b64:          # the server's own path: Pilot.predict_jpeg times its stages
             t0 = time.perf_counter(); data = base64.b64decode(s, validate=True)
-            t1 = time.perf_counter(); rgb = decode_jpeg(data)
-            t2 = time.perf_counter(); x = to_input_tensor(crop_resize(rgb, spec), spec)
-            t3 = time.perf_counter(); pilot.infer(x)
-            t4 = time.perf_counter()
-            for k, a, b in (("base64", t0, t1), ("decode", t1, t2), ("preprocess", t2, t3), ("inference", t3, t4)):
-                t[k].append((b - a) * 1e3)
+            t1 = time.perf_counter(); pred = pilot.predict_jpeg(data)
+            t["base64"].append((t1 - t0) * 1e3)
+            t["decode"].append(pred.decode_ms)
+            t["preprocess"].append(pred.preprocess_ms)
+            t["inference"].append(pred.inference_ms)
     out["ours_onnx"] = {k: float(np.median(v)) for k, v in t.items()}
 
     # baseline: PIL decode, hand-written preprocessing, torch eager with torch's default threads
@@ -92,6 +91,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", default=None, help="write all numbers here")
     ap.add_argument("--no-torch-variant", action="store_true", help="skip our server with --runtime torch")
+    ap.add_argument("--before", default=None, metavar="DIR",
+                    help="also run the server of another checkout (e.g. `git worktree add DIR REV`), "
+                         "as 'ours before', to compare two versions in the same run")
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_roundtrip_"))
@@ -113,10 +115,12 @@ def main() -> int:
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     py = sys.executable
-    servers = {
-        "ours (fast unmask + ONNX Runtime)": ([py, "-m", "drive_server", "--model", str(model), "--port", "0",
-                                              "--log-dir", str(tmp / "runs_onnx"), "--log-level", "WARNING"], 0.0),
-    }
+    ours_cmd = [py, "-m", "drive_server", "--model", str(model), "--port", "0", "--log-level", "WARNING"]
+    servers = {OURS: (ours_cmd + ["--log-dir", str(tmp / "runs_onnx")], 0.0)}
+    cwd = {}
+    if args.before:
+        servers[BEFORE] = (ours_cmd + ["--log-dir", str(tmp / "runs_before")], 0.0)
+        cwd[BEFORE] = Path(args.before).resolve()
     if not args.no_torch_variant:
         servers["ours (fast unmask + torch)"] = ([py, "-m", "drive_server", "--model", str(model), "--port", "0",
                                                   "--runtime", "torch", "--log-dir", str(tmp / "runs_torch"),
@@ -129,7 +133,7 @@ def main() -> int:
     procs = {}
     try:
         for name, (cmd, _) in servers.items():
-            procs[name] = start_process(cmd, env=env, timeout_s=120)
+            procs[name] = start_process(cmd, env=env, timeout_s=120, cwd=cwd.get(name, REPO))
         results: dict[str, list[dict]] = {name: [] for name in servers}
         for rnd in range(args.rounds):
             for name, (cmd, settle_s) in servers.items():
@@ -153,7 +157,7 @@ def main() -> int:
 
     # our servers' own per-frame timing, from the run logs (one run per connection)
     handler = {}
-    for key, sub in (("ours (fast unmask + ONNX Runtime)", "runs_onnx"), ("ours (fast unmask + torch)", "runs_torch")):
+    for key, sub in ((OURS, "runs_onnx"), (BEFORE, "runs_before"), ("ours (fast unmask + torch)", "runs_torch")):
         runs = sorted((tmp / sub).glob("*/summary.json")) if (tmp / sub).exists() else []
         if runs:
             sums = [json.loads(p.read_text()) for p in runs]
@@ -163,7 +167,7 @@ def main() -> int:
 
     med = {name: {k: statistics.median(r[k] for r in rs) for k in ("p50", "p90", "p99", "fps")}
            for name, rs in results.items() if rs}
-    ours = med["ours (fast unmask + ONNX Runtime)"]
+    ours = med[OURS]
     base = med["baseline drive.py (torch default threads)"]
     print(f"\nmedians over {args.rounds} rounds of {args.frames} frames (machine shared with other jobs):")
     print(f"| server | p50 ms | p90 ms | p99 ms | frames/s |\n| --- | --- | --- | --- | --- |")
@@ -172,8 +176,11 @@ def main() -> int:
     ratio = base["p50"] / ours["p50"]
     ratio1 = med["baseline drive.py (torch 1 thread)"]["p50"] / ours["p50"]
     print(f"\np50 ratio baseline/ours: {ratio:.1f}x (vs baseline with 1 torch thread: {ratio1:.1f}x)")
-    print(f"goal: ours p50 <= 2 ms: {'met' if ours['p50'] <= 2 else 'NOT met'}; p99 <= 6 ms: "
-          f"{'met' if ours['p99'] <= 6 else 'NOT met'}; >= 3x lower p50: {'met' if ratio >= 3 else 'NOT met'}")
+    if BEFORE in med:
+        print(f"p50 ratio before/now: {med[BEFORE]['p50'] / ours['p50']:.2f}x")
+    print(f"goal (quiet machine): ours p50 <= 1.4 ms: {'met' if ours['p50'] <= 1.4 else 'NOT met'}; p99 <= 2.5 ms: "
+          f"{'met' if ours['p99'] <= 2.5 else 'NOT met'}; >= 4x lower p50 than the baseline: "
+          f"{'met' if ratio >= 4 else 'NOT met'}")
 
     print("\nper-stage split, ours (server's run log, p50 ms):")
     for key, h in handler.items():
@@ -182,7 +189,7 @@ def main() -> int:
         print(f"  {key}: round trip {med[key]['p50']:.2f} = client<->server transport {transport:.2f} + handler "
               f"{h['handler_p50_ms']:.2f} (decode {h['decode_p50_ms']:.2f} | preprocess {h['preprocess_p50_ms']:.2f} | "
               f"inference {h['inference_p50_ms']:.2f} | parse+controller+log+send {other:.2f})")
-    split = stage_split_offline(str(model), [f.jpeg for f in frames], threads_ours=0 or None)
+    split = stage_split_offline(str(model), [f.jpeg for f in frames], threads_ours=None)
     print("per-stage split measured in-process on the same frames (p50 ms):")
     for key, s in split.items():
         print(f"  {key}: base64 {s['base64']:.3f} | decode {s['decode']:.3f} | preprocess {s['preprocess']:.3f} | "

@@ -76,9 +76,10 @@ def _pump(stream, sink: list[str], q: queue.Queue | None) -> None:
 
 
 def start_process(cmd: list[str], *, log_dir: Path | None = None, env: dict | None = None,
-                  timeout_s: float = START_TIMEOUT_S) -> ServerProcess:
-    """Run `cmd` and return once it prints its `listening on http://HOST:PORT` line."""
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                  timeout_s: float = START_TIMEOUT_S, cwd: str | Path = REPO) -> ServerProcess:
+    """Run `cmd` (in cwd, this checkout by default) and return once it prints its
+    `listening on http://HOST:PORT` line."""
+    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env if env is not None else server_env())
     out_q: queue.Queue = queue.Queue()
     sp = ServerProcess(proc=proc, host="", port=0, log_dir=log_dir)

@@ -29,6 +29,7 @@ log = logging.getLogger(__name__)
 
 ONNX_OPSET = 18
 INPUT_NAME = "image"        # (1, 3, h, w) float32, normalized as the spec says
+UINT8_INPUT_NAME = "model_image"   # (1, h, w, 3) uint8 from crop_resize (add_uint8_input)
 OUTPUT_NAME = "steering"    # (1, 1) float32
 METADATA_PREPROCESS = "laksnet.preprocess"   # PreprocessSpec.to_dict() as JSON
 METADATA_ARCH = "laksnet.arch"
@@ -85,6 +86,43 @@ def export_onnx_bytes(model: nn.Module, spec: PreprocessSpec, arch: str = "",
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
+    return proto.SerializeToString()
+
+
+def add_uint8_input(onnx_bytes: bytes, spec: PreprocessSpec) -> bytes:
+    """The same model taking the uint8 model image instead of the normalized tensor.
+
+    Input UINT8_INPUT_NAME: uint8 (1, h, w, 3), what models.preprocess.crop_resize returns (the
+    crop, resized, in the spec's color space). The graph casts it to float, moves the channels
+    first and normalizes with the spec's mean and std, as models.preprocess.to_input_tensor does
+    (same operations, same order: the model sees the same input), then runs the model. So the
+    per-frame path needs no torch and no float copy of the image outside ONNX Runtime.
+    """
+    import numpy as np
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    proto = onnx.load_from_string(onnx_bytes)
+    graph = proto.graph
+    h, w = spec.input_hw
+    old_inputs = [i for i in graph.input if i.name == INPUT_NAME]
+    if len(old_inputs) != 1:
+        raise ExportError(f"the exported graph has no input named {INPUT_NAME!r}")
+    graph.input.remove(old_inputs[0])
+    graph.input.insert(0, helper.make_tensor_value_info(UINT8_INPUT_NAME, TensorProto.UINT8, [1, h, w, 3]))
+    graph.initializer.extend([
+        numpy_helper.from_array(np.asarray(spec.mean, np.float32).reshape(1, 3, 1, 1), "preprocess_mean"),
+        numpy_helper.from_array(np.asarray(spec.std, np.float32).reshape(1, 3, 1, 1), "preprocess_std"),
+    ])
+    nodes = [
+        helper.make_node("Cast", [UINT8_INPUT_NAME], ["preprocess_float"], to=TensorProto.FLOAT),
+        helper.make_node("Transpose", ["preprocess_float"], ["preprocess_nchw"], perm=[0, 3, 1, 2]),
+        helper.make_node("Sub", ["preprocess_nchw", "preprocess_mean"], ["preprocess_centered"]),
+        helper.make_node("Div", ["preprocess_centered", "preprocess_std"], [INPUT_NAME]),
+    ]
+    for i, node in enumerate(nodes):
+        graph.node.insert(i, node)
+    onnx.checker.check_model(proto)
     return proto.SerializeToString()
 
 

@@ -3,7 +3,9 @@
 Preprocessing is the checkpoint's own PreprocessSpec applied by models.preprocess (the same
 functions training uses); the pilot has no crop, resize or color order of its own.
 Two runtimes give the same steering (tests check it): plain torch, and ONNX Runtime on a graph
-exported in memory from the checkpoint (models.export), which is several times faster on a CPU.
+exported in memory from the checkpoint (models.export), which is several times faster on a CPU;
+its per-frame path decodes straight to what the crop needs and feeds the uint8 model image,
+in a buffer reused for every frame, to a graph that does the normalization itself.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import numpy as np
 import torch
 
 from models.checkpoint import CheckpointError, load_checkpoint
-from models.preprocess import PreprocessSpec, crop_resize, decode_jpeg, to_input_tensor
+from models.preprocess import FrameToModelImage, PreprocessSpec, crop_resize, decode_jpeg, to_input_tensor
 from models.vehicle import clamp_steering
 
 log = logging.getLogger(__name__)
@@ -56,7 +58,15 @@ def default_threads() -> int:
 
 
 class Pilot:
-    """Load a checkpoint and predict steering from JPEG bytes or RGB frames."""
+    """Load a checkpoint and predict steering from JPEG bytes or RGB frames.
+
+    runtime: 'onnx' (ONNX Runtime on a graph exported at start-up; the per-frame path then has
+    no torch at all: the uint8 model image goes into the graph, which normalizes it), 'torch',
+    or 'auto' (ONNX on CPU, torch on CUDA). threads: the runtime's inference threads (default
+    default_threads()). ONNX Runtime takes them per session; torch only has a process-wide
+    setting, so the torch runtime on CPU calls torch.set_num_threads(threads). Nothing else in
+    the process is changed.
+    """
 
     def __init__(self, checkpoint: str | Path, device: str = "auto", runtime: str = "auto",
                  threads: int | None = None):
@@ -64,15 +74,14 @@ class Pilot:
             raise PilotError(f"unknown runtime {runtime!r} (use {', '.join(RUNTIMES)})")
         self.device = resolve_device(device)
         self.threads = threads or default_threads()
-        if self.device == "cpu":
-            # One torch thread for preprocessing; more only if torch runs the model (below).
-            torch.set_num_threads(1)
         self.checkpoint = load_checkpoint_clearly(checkpoint, self.device)
         self.spec: PreprocessSpec = self.checkpoint.preprocess
         self.arch = self.checkpoint.arch
         self.model = self.checkpoint.model
-        self._session = None
-        self._input_name = None
+        self._onnx_float = None          # the exported graph with the normalized float input
+        self._session = None             # ONNX Runtime session of the uint8-input graph
+        self._float_session = None       # made on first use of infer() with the ONNX runtime
+        self._frames = FrameToModelImage(self.spec)
         if runtime == "onnx" or (runtime == "auto" and self.device == "cpu"):
             try:
                 self._build_onnx()
@@ -88,13 +97,9 @@ class Pilot:
         log.info("pilot: %s from %s, runtime %s on %s, %d thread(s), input %s", self.arch,
                  self.checkpoint.path, self.runtime, self.device, self.threads, self.spec.input_hw)
 
-    def _build_onnx(self) -> None:
+    def _new_session(self, onnx_bytes: bytes):
         import onnxruntime as ort
 
-        from models.export import export_checkpoint
-
-        started = time.perf_counter()
-        onnx_bytes = export_checkpoint(self.checkpoint)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = self.threads
         opts.inter_op_num_threads = 1
@@ -102,21 +107,35 @@ class Pilot:
         providers = ["CPUExecutionProvider"]
         if self.device.startswith("cuda") and "CUDAExecutionProvider" in ort.get_available_providers():
             providers.insert(0, "CUDAExecutionProvider")
-        self._session = ort.InferenceSession(onnx_bytes, sess_options=opts, providers=providers)
-        self._input_name = self._session.get_inputs()[0].name
+        return ort.InferenceSession(onnx_bytes, sess_options=opts, providers=providers)
+
+    def _build_onnx(self) -> None:
+        from models.export import OUTPUT_NAME, UINT8_INPUT_NAME, add_uint8_input, export_checkpoint
+
+        started = time.perf_counter()
+        self._onnx_float = export_checkpoint(self.checkpoint)
+        self._session = self._new_session(add_uint8_input(self._onnx_float, self.spec))
+        # Bound once: the session reads the reused image buffer and writes the reused output.
+        import onnxruntime as ort
+        self._output = np.zeros((1, 1), np.float32)
+        self._binding = self._session.io_binding()
+        self._binding.bind_cpu_input(UINT8_INPUT_NAME, self._frames.batch)
+        self._binding.bind_ortvalue_output(OUTPUT_NAME, ort.OrtValue.ortvalue_from_numpy(self._output))
         log.debug("ONNX export + session in %.2f s", time.perf_counter() - started)
 
     def warm_up(self, iterations: int = 3) -> None:
         h, w = self.spec.input_hw
-        x = np.zeros((1, 3, h, w), dtype=np.float32)
         for _ in range(iterations):
-            self.infer(x)
+            self._infer_model_image(np.zeros((1, h, w, 3), np.uint8))
 
     def infer(self, x: np.ndarray | torch.Tensor) -> float:
-        """Raw model output for one normalized (1, 3, h, w) input."""
+        """Raw model output for one normalized (1, 3, h, w) input (to_input_tensor's output)."""
         if self._session is not None:
+            if self._float_session is None:
+                self._float_session = self._new_session(self._onnx_float)
             arr = x.numpy() if isinstance(x, torch.Tensor) else x
-            out = self._session.run(None, {self._input_name: np.ascontiguousarray(arr, dtype=np.float32)})[0]
+            name = self._float_session.get_inputs()[0].name
+            out = self._float_session.run(None, {name: np.ascontiguousarray(arr, dtype=np.float32)})[0]
             return float(out.reshape(-1)[0])
         t = torch.as_tensor(x).to(self.device)
         if self.device == "cpu":
@@ -124,11 +143,20 @@ class Pilot:
         with torch.inference_mode():
             return float(self.model(t).reshape(-1)[0])
 
+    def _infer_model_image(self, image: np.ndarray) -> float:
+        """Raw model output for uint8 (1, h, w, 3) model images (crop_resize's output)."""
+        if self._session is None:
+            return self.infer(to_input_tensor(image, self.spec))
+        if image is not self._frames.batch:
+            self._frames.batch[...] = image
+        self._session.run_with_iobinding(self._binding)
+        return float(self._output[0, 0])
+
     def predict_frame(self, rgb: np.ndarray) -> float:
         """Clamped steering for one decoded 160x320x3 uint8 RGB camera frame: the same
         preprocessing and inference as predict_jpeg, after the decode (models.closedloop feeds
         it synthesized views)."""
-        raw = self.infer(to_input_tensor(crop_resize(rgb, self.spec), self.spec))
+        raw = self._infer_model_image(crop_resize(rgb, self.spec)[None])
         if not math.isfinite(raw):
             raise FloatingPointError(f"model output is not finite: {raw!r}")
         return clamp_steering(raw)
@@ -139,11 +167,18 @@ class Pilot:
         Raises models.preprocess.ImageDecodeError for bytes that are not a 320x160 image.
         """
         t0 = time.perf_counter()
-        rgb = decode_jpeg(jpeg)
-        t1 = time.perf_counter()
-        x = to_input_tensor(crop_resize(rgb, self.spec), self.spec)
-        t2 = time.perf_counter()
-        raw = self.infer(x)
+        if self._session is not None:      # decode to BGR, crop, resize, convert the small image
+            bgr = self._frames.decode(jpeg)
+            t1 = time.perf_counter()
+            image = self._frames.fill(bgr)
+            t2 = time.perf_counter()
+            raw = self._infer_model_image(image)
+        else:
+            rgb = decode_jpeg(jpeg)
+            t1 = time.perf_counter()
+            x = to_input_tensor(crop_resize(rgb, self.spec), self.spec)
+            t2 = time.perf_counter()
+            raw = self.infer(x)
         t3 = time.perf_counter()
         if not math.isfinite(raw):
             raise FloatingPointError(f"model output is not finite: {raw!r}")

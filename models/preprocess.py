@@ -133,3 +133,41 @@ def to_input_tensor(images: np.ndarray | torch.Tensor, spec: PreprocessSpec) -> 
 def jpeg_to_input(data: bytes, spec: PreprocessSpec) -> torch.Tensor:
     """The whole chain for one frame: JPEG bytes -> (1, 3, h, w) model input."""
     return to_input_tensor(crop_resize(decode_jpeg(data), spec), spec)
+
+
+class FrameToModelImage:
+    """decode_jpeg + crop_resize for one spec, fast and into a reused buffer.
+
+    decode() keeps OpenCV's BGR frame; fill() crops and resizes it and converts the color of the
+    small result only, into `batch` (uint8 (1, h, w, 3), reused for every frame). Cropping and
+    INTER_AREA resizing work on each channel alike, so converting after them gives the same bytes
+    as crop_resize(decode_jpeg(data), spec) (tests/test_export.py checks it on real frames).
+    """
+
+    def __init__(self, spec: PreprocessSpec):
+        self.spec = spec
+        h, w = spec.input_hw
+        self.batch = np.empty((1, h, w, 3), np.uint8)
+        self._resized = np.empty((h, w, 3), np.uint8) if spec.resize_height is not None else None
+        self._code = cv2.COLOR_BGR2RGB if spec.color_space == "rgb" else cv2.COLOR_BGR2YUV
+
+    def decode(self, data: bytes) -> np.ndarray:
+        """The BGR frame of a 320x160 JPEG (ImageDecodeError otherwise, as decode_jpeg)."""
+        if not data:
+            raise ImageDecodeError("empty image")
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ImageDecodeError(f"not a decodable image ({len(data)} bytes)")
+        check_frame(bgr)
+        return bgr
+
+    def fill(self, bgr: np.ndarray) -> np.ndarray:
+        """batch, holding the model image of this BGR frame."""
+        s = self.spec
+        img = bgr[s.crop_top:s.crop_bottom, s.crop_left:s.crop_right]
+        if self._resized is not None:
+            img = cv2.resize(img, (s.resize_width, s.resize_height), dst=self._resized, interpolation=cv2.INTER_AREA)
+        out = cv2.cvtColor(img, self._code, dst=self.batch[0])
+        if out is not self.batch[0] and not np.shares_memory(out, self.batch):
+            self.batch[0] = out
+        return self.batch

@@ -80,3 +80,46 @@ def test_export_leaves_the_callers_model_as_it_was():
     assert model.training                                      # not switched to eval
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     assert next(model.parameters()).device.type == "cpu"
+
+
+YUV_SIDE_CROP = dict(crop_top=60, crop_bottom=140, crop_left=10, crop_right=310, resize_height=66,
+                     resize_width=200, color_space="yuv", mean=(100.0, 120.0, 130.0), std=(50.0, 60.0, 70.0))
+
+
+@pytest.mark.parametrize("arch, spec_kw", [("laksnet", None), ("nvidia", None), ("laksnet", YUV_SIDE_CROP)])
+def test_fast_frame_path_equals_the_torch_path(tmp_path, fixture_frames, arch, spec_kw):
+    """The ONNX path (BGR decode, crop, resize, small color conversion, uint8 into a graph that
+    normalizes) against plain torch on models.preprocess's chain: 1e-5 on real frames."""
+    import torch
+
+    from models.checkpoint import save_checkpoint
+    from models.preprocess import FrameToModelImage, PreprocessSpec, crop_resize, decode_jpeg
+    from models.registry import create_model, get_preprocess
+
+    torch.manual_seed(3)
+    spec = PreprocessSpec(**spec_kw) if spec_kw else get_preprocess(arch)
+    path = save_checkpoint(tmp_path / "m.pt", create_model(arch), arch, {}, spec, {"test": True})
+    fast, plain = Pilot(path, device="cpu", runtime="onnx"), Pilot(path, device="cpu", runtime="torch")
+    frames = FrameToModelImage(spec)
+    for jpeg in fixture_frames[:25]:
+        assert np.array_equal(frames.fill(frames.decode(jpeg))[0], crop_resize(decode_jpeg(jpeg), spec))
+    a = np.array([fast.predict_jpeg(j).raw_steering for j in fixture_frames[:25]])
+    b = np.array([plain.predict_jpeg(j).raw_steering for j in fixture_frames[:25]])
+    assert np.abs(a - b).max() < 1e-5 and np.std(b) > 0
+    rgb = decode_jpeg(fixture_frames[7])
+    assert fast.predict_frame(rgb) == pytest.approx(plain.predict_frame(rgb), abs=1e-5)
+    x = torch.as_tensor(np.zeros((1, 3, *spec.input_hw), np.float32))
+    assert fast.infer(x) == pytest.approx(plain.infer(x), abs=1e-5)      # the normalized-input entry
+
+
+def test_fast_path_reuses_its_buffers_and_leaves_torch_threads_alone(checkpoint_path, fixture_frames):
+    import torch
+
+    before = torch.get_num_threads()
+    pilot = Pilot(checkpoint_path, device="cpu", runtime="onnx", threads=1)
+    assert torch.get_num_threads() == before
+    buffer = pilot._frames.batch
+    first = pilot.predict_jpeg(fixture_frames[0]).raw_steering
+    pilot.predict_jpeg(fixture_frames[1])
+    assert pilot._frames.batch is buffer
+    assert pilot.predict_jpeg(fixture_frames[0]).raw_steering == first
