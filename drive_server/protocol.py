@@ -1,6 +1,6 @@
 """The Udacity simulator's wire format: pure parsing and formatting, no I/O.
 
-See ../shared/docs/simulator-protocol.md. The simulator sends `telemetry` with string values
+See docs/simulator-protocol.md. The simulator sends `telemetry` with string values
 formatted by C# ``ToString("N4")`` in the machine's culture (``"12.3456"`` or ``"12,3456"``),
 the wheel angle in degrees, speed in mph and a base64 320x160 JPEG. It expects ``steer`` with
 ``steering_angle`` and ``throttle`` as JSON *strings* (a JSON number makes its handler throw

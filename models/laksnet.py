@@ -2,7 +2,7 @@
 
 4 unpadded stride-1 convs (3x3, 3x3, 3x3, 5x5; 16, 32, 64, 64 filters), each followed by
 ReLU and 2x2 max-pool; dropout after the last conv block and after FC1; FC 576 -> 256 -> 1.
-On a 66x200 input the feature map is 64x1x9 = 576 (see ../shared/docs/design.md).
+On a 66x200 input the feature map is 64x1x9 = 576 (derivation in docs/models.md).
 """
 from __future__ import annotations
 

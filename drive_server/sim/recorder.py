@@ -1,7 +1,7 @@
 """Recording mode: the expert drives, and the run is written exactly like the Unity simulator.
 
 Output folder layout and CSV format as the Unity recorder writes them (see
-../shared/docs/simulator-protocol.md, "Recording mode"):
+docs/simulator-protocol.md, "Recordings"):
 
     OUT/driving_log.csv     no header; one row per sample at 15 Hz of simulated time:
                             center,left,right,steering,throttle,brake,speed
