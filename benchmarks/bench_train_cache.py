@@ -101,7 +101,7 @@ def bench_arch(arch: str, samples, aug, args, cache_root: Path) -> dict:
 
 
 def to_markdown(res: dict) -> str:
-    lines = [f"# Training input: disk cache vs in-memory cache vs decode per sample",
+    lines = ["# Training input: disk cache vs in-memory cache vs decode per sample",
              "", f"{res['created_utc']}, {res['machine']}; data {', '.join(res['data'])} "
              f"({res['rows']} rows, center + side cameras), augmentation {res['augmentation']}, batch "
              f"{res['batch_size']}, {res['threads']} torch thread(s), medians of {res['repeats']} epochs; load average "

@@ -41,7 +41,7 @@ import numpy as np
 
 from models import preprocess
 from models.preprocess import ImageDecodeError
-from models.recordings import CAMERAS, RecordingError, frame_timestamp_s, read_recording
+from models.recordings import RecordingError, frame_timestamp_s, read_recording
 
 log = logging.getLogger("models.data")
 

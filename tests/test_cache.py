@@ -208,7 +208,7 @@ def _load_in_child(args):
 def test_two_processes_at_once_decode_each_frame_once(rec_dir, tmp_path):
     paths = [str(p) for p in _paths(rec_dir, 12)]
     root = str(tmp_path / "cache")
-    with multiprocessing.get_context("fork").Pool(2) as pool:
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
         results = pool.map(_load_in_child, [(root, paths)] * 2)
     assert sorted(r[0] for r in results) == [0, 36]       # one decoded, the other waited and read
     assert all(r[1] for r in results) and results[0][2] == results[1][2]
