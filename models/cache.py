@@ -30,8 +30,11 @@ Safety:
   files). Frames are written in shards of `shard_frames`, so an interrupted first build keeps
   what it finished.
 - Several processes (torchrun ranks, two trainings): every scan, check and write happens under
-  an exclusive `flock` on `<spec key>/.lock`; the first process decodes, the others wait and then
-  find the frames present. The hash database is SQLite (transactions, a busy timeout).
+  an exclusive `flock` on `<spec key>/.lock`. Missing frames are split into chunks of
+  `shard_frames`; a process claims a chunk under the lock (a `claim-*.json` naming its pid),
+  decodes it without the lock and commits it under the lock, so ranks decode different chunks in
+  parallel and never the same frame twice; a claim whose process has died is removed. The hash
+  database is SQLite (transactions, a busy timeout).
 - Verified on open: a shard is used only if its index parses, its format, spec key and shape
   match and the data file has exactly the right size; with verify="full" (the default) the
   CRC-32 of the whole data file must match too (about 2 GB/s). A shard that fails is logged,
@@ -46,7 +49,9 @@ import hashlib
 import json
 import logging
 import os
+import socket
 import sqlite3
+import time
 import uuid
 import zlib
 from pathlib import Path
@@ -69,6 +74,8 @@ CACHE_FORMAT = 1
 DEFAULT_SHARD_FRAMES = 8192
 VERIFY_MODES = ("full", "quick")
 _CHUNK = 64 << 20
+CLAIM_STALE_S = 3600.0     # a claim older than this is ignored (its process hung or lives on another host)
+CLAIM_POLL_S = 0.25
 _VERIFIED: dict[tuple, dict] = {}     # shards this process has checked (keyed by inode, size, mtime)
 
 
@@ -99,6 +106,16 @@ def _read_bytes(path: Path) -> bytes:
     """Every JPEG read of this module goes through here (tests count the calls)."""
     with open(path, "rb") as f:
         return f.read()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _crc32_file(path: Path) -> int:
@@ -344,7 +361,7 @@ class FrameCache:
                 p.unlink()
 
     def _clean_leftovers(self) -> None:
-        """Under the lock: nobody is writing, so temporary files and data without an index are debris."""
+        """Under the lock: every write happens under it, so temporary files and data without an index are debris."""
         for p in self.dir.iterdir():
             if p.name.startswith(".tmp-") or (p.suffix == ".u8" and not p.with_suffix(".json").exists()):
                 log.warning("frame cache: removing leftover %s (an interrupted write)", p.name)
@@ -394,11 +411,12 @@ class FrameCache:
                 tmp.unlink()
         self.stats["shards_written"] += 1
 
-    def _build(self, todo: list[tuple[str, Path]], progress: bool) -> None:
+    def _decode_chunk(self, todo: list[tuple[str, Path]], bar) -> tuple[list[str], list[np.ndarray], dict[str, str]]:
+        """Decode outside the lock: (hashes, frames, failures) of one claimed chunk."""
         hashes: list[str] = []
         frames: list[np.ndarray] = []
         failed: dict[str, str] = {}
-        for h, path in tqdm(todo, desc="decoding frames", unit="img", disable=not progress):
+        for h, path in todo:
             try:
                 frame = preprocess.crop_resize(preprocess.decode_jpeg(_read_bytes(path)), self.spec)
             except ImageDecodeError as exc:
@@ -407,33 +425,92 @@ class FrameCache:
                 self.stats["failed"] += 1
             except OSError as exc:       # vanished since it was hashed: not remembered
                 log.warning("skipping %s: %s", path, exc)
-                continue
             else:
                 hashes.append(h)
                 frames.append(frame)
                 self.stats["decoded"] += 1
-            if len(hashes) >= self.shard_frames:
-                self._write_shard(hashes, frames, failed)
-                hashes, frames, failed = [], [], {}
-        if hashes or failed:
-            self._write_shard(hashes, frames, failed)
+            bar.update(1)
+        return hashes, frames, failed
+
+    # ------------------------------------------------------------------ claims
+    def _live_claims(self) -> set[str]:
+        """Under the lock: hashes other processes are decoding now; claims of dead processes are removed."""
+        claimed: set[str] = set()
+        host = socket.gethostname()
+        for p in self.dir.glob("claim-*.json"):
+            try:
+                c = json.loads(p.read_text())
+                fresh = time.time() - float(c["created"]) < CLAIM_STALE_S
+                alive = fresh and (_pid_alive(int(c["pid"])) if c.get("host") == host else True)
+            except (OSError, ValueError, KeyError, TypeError):
+                alive = False
+            if not alive:
+                log.warning("frame cache: removing the claim %s of a process that is gone", p.name)
+                with contextlib.suppress(OSError):
+                    p.unlink()
+                continue
+            claimed.update(c.get("hashes", []))
+        return claimed
+
+    def _claim(self, hashes: list[str]) -> Path:
+        path = self.dir / f"claim-{os.getpid()}-{uuid.uuid4().hex[:12]}.json"
+        _write_atomic(path, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                        "created": time.time(), "hashes": hashes}).encode())
+        return path
 
     # ------------------------------------------------------------------ public
     def load(self, paths, progress: bool = False) -> tuple[FrameStore, np.ndarray]:
-        """Frames of `paths` (in order) and an ok mask; decodes only what the cache lacks."""
+        """Frames of `paths` (in order) and an ok mask; decodes only what the cache lacks.
+
+        Missing frames are decoded in chunks of `shard_frames`: a process claims a chunk under
+        the lock, decodes it without the lock, and commits it as one shard under the lock, so
+        several processes (torchrun ranks) decode different chunks at the same time and a job
+        that needs other frames is not held up.
+        """
         paths = [Path(p) for p in paths]
         hashes = self._hashes(paths, progress)
+        first: dict[str, Path] = {}
+        for h, p in zip(hashes, paths):
+            if h is not None and h not in first:
+                first[h] = p
+        decoded_here: set[str] = set()
+        bar = None
         with self._locked():
             _write_atomic(self.dir / "spec.json", json.dumps(_spec_identity(self.spec), indent=1).encode())
             self._clean_leftovers()
-            shards, where, failed = self._scan()
-            todo: dict[str, Path] = {}
-            for h, p in zip(hashes, paths):
-                if h is not None and h not in where and h not in failed and h not in todo:
-                    todo[h] = p
-            if todo:
-                self._build(list(todo.items()), progress)
-                shards, where, failed = self._scan()
+        try:
+            while True:
+                with self._locked():
+                    shards, where, failed = self._scan()
+                    missing = [h for h in first if h not in where and h not in failed]
+                    if not missing:
+                        break
+                    claimed = self._live_claims()
+                    free = [h for h in missing if h not in claimed][:self.shard_frames]
+                    claim = self._claim(free) if free else None
+                if bar is None:
+                    bar = tqdm(total=len(missing), desc="decoding frames", unit="img", disable=not progress)
+                if claim is None:        # the rest is being decoded by another process: wait for it
+                    time.sleep(CLAIM_POLL_S)
+                    continue
+                try:
+                    done, frames, bad = self._decode_chunk([(h, first[h]) for h in free], bar)
+                    with self._locked():
+                        if done or bad:
+                            self._write_shard(done, frames, bad)
+                        decoded_here.update(done)
+                        decoded_here.update(bad)
+                        claim.unlink()
+                finally:
+                    with contextlib.suppress(FileNotFoundError):
+                        claim.unlink()
+                if len(done) + len(bad) < len(free):   # files vanished since hashing: do not loop on them
+                    gone = set(free) - set(done) - set(bad)
+                    first = {h: p for h, p in first.items() if h not in gone}
+        finally:
+            if bar is not None:
+                bar.close()
+        todo = decoded_here
         ok = np.array([h is not None and h in where for h in hashes], bool)
         self.stats["unreadable"] = sum(h is None for h in hashes)
         self.stats["from_cache"] = sum(1 for h, o in zip(hashes, ok) if o and h not in todo)

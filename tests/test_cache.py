@@ -5,6 +5,10 @@ import json
 import multiprocessing
 import pickle
 import shutil
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -199,21 +203,40 @@ def test_store_pickles_without_its_frames(rec_dir, tmp_path):
 
 
 def _load_in_child(args):
-    root, paths = args
-    cache = FrameCache(root, LAKSNET_PREPROCESS)
+    root, paths, shard_frames = args
+    cache = FrameCache(root, LAKSNET_PREPROCESS, shard_frames=shard_frames)
     store, ok = cache.load(paths)
     return cache.stats["decoded"], bool(ok.all()), store.to_array().sum(dtype=np.int64)
 
 
-def test_two_processes_at_once_decode_each_frame_once(rec_dir, tmp_path):
-    paths = [str(p) for p in _paths(rec_dir, 12)]
+@pytest.mark.parametrize("shard_frames", [8192, 4])
+def test_two_processes_at_once_decode_each_frame_once(rec_dir, tmp_path, shard_frames):
+    paths = [str(p) for p in _paths(rec_dir, 40)]
     root = str(tmp_path / "cache")
     with multiprocessing.get_context("spawn").Pool(2) as pool:
-        results = pool.map(_load_in_child, [(root, paths)] * 2)
-    assert sorted(r[0] for r in results) == [0, 36]       # one decoded, the other waited and read
+        results = pool.map(_load_in_child, [(root, paths, shard_frames)] * 2)
+    # one chunk: one process decodes it, the other waits; small chunks: they may share the work,
+    # but no frame is decoded twice and both get every frame
+    assert sum(r[0] for r in results) == 120
+    if shard_frames == 8192:
+        assert sorted(r[0] for r in results) == [0, 120]
     assert all(r[1] for r in results) and results[0][2] == results[1][2]
-    metas = [json.loads(p.read_text()) for p in (Path(root) / spec_key(LAKSNET_PREPROCESS)).glob("shard-*.json")]
-    assert sum(len(m["hashes"]) for m in metas) == 36
+    d = Path(root) / spec_key(LAKSNET_PREPROCESS)
+    metas = [json.loads(p.read_text()) for p in d.glob("shard-*.json")]
+    assert sum(len(m["hashes"]) for m in metas) == 120 and not list(d.glob("claim-*"))
+
+
+def test_a_claim_left_by_a_dead_process_does_not_block(rec_dir, tmp_path, counters):
+    paths = _paths(rec_dir, 4)
+    root = tmp_path / "cache"
+    cache = FrameCache(root, LAKSNET_PREPROCESS)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    hashes = [cache_mod.file_sha1(p.read_bytes()) for p in paths]
+    (cache.dir / "claim-dead.json").write_text(json.dumps(
+        {"pid": dead.pid, "host": socket.gethostname(), "created": time.time(), "hashes": hashes}))
+    store, ok = cache.load(paths)
+    assert ok.all() and counters["decode"] == 12 and not list(cache.dir.glob("claim-*"))
 
 
 def test_training_with_a_disk_cache(tmp_path):
