@@ -23,6 +23,7 @@ import eventlet
 import eventlet.wsgi
 import socketio
 
+from drive_server.dashboard import Dashboard
 from drive_server.httpguard import OriginGuard
 from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
@@ -71,7 +72,8 @@ class DriveServer:
         self.sio.on("connect", self.on_connect)
         self.sio.on("disconnect", self.on_disconnect)
         self.sio.on("telemetry", self.on_telemetry)
-        self.http_guard = OriginGuard(socketio.WSGIApp(self.sio, status_app(self.status_snapshot)),
+        self.dashboard = Dashboard(self)      # GET /: keeps references on the frame path, works on request
+        self.http_guard = OriginGuard(socketio.WSGIApp(self.sio, status_app(self.status_snapshot, self.dashboard)),
                                       allowed_origins=tuple(allowed_origins))
         self.wsgi_app = self.http_guard
 
@@ -131,12 +133,16 @@ class DriveServer:
         """Answer one telemetry. Never raises: every telemetry gets exactly one reply."""
         t0 = time.perf_counter()
         conn = self._connection(sid)
-        self._send(conn, self.frame_handler.handle(conn.state, args, t0), t0)
+        reply = self.frame_handler.handle(conn.state, args, t0)
+        self._send(conn, reply, t0)
+        self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
 
     def answer_broken_packet(self, sid: str, error: str) -> None:
         t0 = time.perf_counter()
         conn = self._connection(sid)
-        self._send(conn, self.frame_handler.handle_unparseable(conn.state, error, t0), t0)
+        reply = self.frame_handler.handle_unparseable(conn.state, error, t0)
+        self._send(conn, reply, t0)
+        self.dashboard.observe(sid, None, reply.record)
 
     def _connection(self, sid: str) -> "Connection":
         conn = self.connections.get(sid)

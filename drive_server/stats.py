@@ -133,6 +133,12 @@ class RunStats:
             return 0.0
         return self.last_time_s - self.first_time_s
 
+    def recent_latencies_ms(self, n: int = RECENT_FRAMES) -> list[float]:
+        """The last n latencies (oldest first), a copy (the dashboard's sparkline)."""
+        with self._lock:
+            recent = list(self.recent_latency_ms)
+        return recent[-n:] if n > 0 else []
+
     def snapshot(self) -> dict:
         """Live counters (the status page's keys), a consistent copy."""
         with self._lock:

@@ -1,4 +1,5 @@
-"""The status page of a running drive server: GET / (HTML) and GET /status (JSON).
+"""The status pages of a running drive server: GET / (the live dashboard, drive_server.dashboard;
+or JSON when asked for), GET /status (JSON) and GET /counters (the plain HTML table of counters).
 
 What it shows comes from the server's snapshot function (DriveServer.status_snapshot): the
 server-wide drive_server.stats.RunStats, the connections, and the static facts (model, runtime).
@@ -19,8 +20,9 @@ def render_html(snapshot: dict) -> str:
             f"<table>{rows}</table><p>JSON: <a href='/status'>/status</a></p></body></html>")
 
 
-def status_app(snapshot: Callable[[], dict]):
-    """The Flask app of GET / (HTML, or JSON when asked for) and GET /status (JSON)."""
+def status_app(snapshot: Callable[[], dict], dashboard=None):
+    """The Flask app of GET / (HTML, or JSON when asked for), GET /status (JSON), GET /counters
+    (HTML table); with a drive_server.dashboard.Dashboard, GET / is its page and its routes."""
     from flask import Flask, jsonify, request
 
     # Explicit paths: Flask's own lookup fails when the package comes from an editable
@@ -32,8 +34,13 @@ def status_app(snapshot: Callable[[], dict]):
         snap = snapshot()
         if request.accept_mimetypes.best == "application/json":
             return jsonify(snap)
+        if dashboard is not None:
+            return dashboard.page()
         return render_html(snap)
 
     app.add_url_rule("/", "index", index)
     app.add_url_rule("/status", "status", lambda: jsonify(snapshot()))
+    app.add_url_rule("/counters", "counters", lambda: render_html(snapshot()))
+    if dashboard is not None:
+        dashboard.register(app)
     return app

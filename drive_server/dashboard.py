@@ -1,0 +1,291 @@
+"""The live dashboard of a running drive server: GET / (the page) and what it polls.
+
+    GET /                      the page (drive_server/dashboard_page.py: HTML, its CSS and JS)
+    GET /dashboard.json        the numbers: steering, speed, throttle and the controller's terms,
+                               latency (recent p50/p99 and the last LATENCY_POINTS values), frames/s,
+                               errors and the last error text, run time, connections, checkpoint
+    GET /dashboard/camera.jpg?seq=N   frame N's image exactly as the simulator sent it
+    GET /dashboard/input.png?seq=N    frame N as the network sees it: models.preprocess
+                                      decode_jpeg + crop_resize (the pilot's own preprocessing)
+
+Cost to the control loop (docs/server.md, "Dashboard"): on every frame the server calls
+observe() **after** the reply has been sent; it keeps references (the telemetry dict and the
+FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
+when a page asks: a JSON poll reads the run statistics; an image request base64-decodes the
+frame it names, and the model input is decoded, preprocessed and PNG-encoded in a native thread
+(eventlet.tpool: OpenCV releases the GIL), so the hub that answers the simulator never waits for
+it; each picture is made once per frame however many pages watch. The page polls (why polling and
+not SSE or a Socket.IO namespace: docs/server.md).
+
+Safety: everything sits behind the same drive_server.httpguard.OriginGuard as the Socket.IO
+path (loopback Host, same-machine Origin); the page is static, fills in every value with
+textContent (client-sent text never becomes markup) and is served with a Content-Security-Policy
+that allows only its own script and style.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from typing import TYPE_CHECKING
+
+import cv2
+
+from drive_server import protocol
+from drive_server.dashboard_page import PAGE_CSS, PAGE_HTML, PAGE_JS
+from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, crop_resize, decode_jpeg
+from models.vehicle import MAX_STEER_ANGLE_DEG
+
+if TYPE_CHECKING:
+    from drive_server.server import DriveServer
+
+log = logging.getLogger("drive_server")
+
+#: How often the page asks for the numbers (ms); it asks again only once an answer came back.
+POLL_MS = 100
+#: Latency values in the sparkline.
+LATENCY_POINTS = 150
+#: Frames a page may still ask for by number (the ones it was told about most recently).
+PINNED_FRAMES = 8
+#: The page is "watching" while it polled within this many seconds.
+WATCH_TIMEOUT_S = 2.0
+
+CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; connect-src 'self'; "
+       "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+COMMON_HEADERS = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
+                  "Referrer-Policy": "no-referrer", "X-Frame-Options": "DENY"}
+
+
+def _r(value, digits: int = 4):
+    return None if value is None else round(float(value), digits)
+
+
+def model_input_png(jpeg: bytes, spec) -> bytes:
+    """The model's input image of one frame, as PNG: decode_jpeg + crop_resize, the functions the
+    pilot's preprocessing is made of. A YUV model's planes are shown as R, G, B (what it sees)."""
+    img = crop_resize(decode_jpeg(jpeg), spec)
+    ok, png = cv2.imencode(".png", img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return png.tobytes()
+
+
+def _image_type(data: bytes) -> str:
+    return "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
+
+
+class Dashboard:
+    """The page's view of one DriveServer (its pilot, totals and connections)."""
+
+    def __init__(self, server: "DriveServer", *, offload=None):
+        self.server = server
+        self.seq = 0                    # frames observed
+        self._latest = None             # (seq, sid, FrameRecord) of the last answered frame
+        self._image = None              # (seq, sid, telemetry dict) of the last frame that was steered on
+        self._pinned: collections.OrderedDict = collections.OrderedDict()   # seq -> (sid, dict)
+        self._input_png: tuple[int, bytes] | None = None
+        self._camera: tuple[int, bytes] | None = None
+        self._render_lock = threading.Lock()
+        self._fps_samples: collections.deque = collections.deque(maxlen=64)
+        self.renders = 0                # model inputs decoded + preprocessed + encoded for pages
+        self.camera_served = 0          # camera images handed out (base64-decoded, never re-encoded)
+        self.polls = 0
+        self.last_poll_s: float | None = None
+        if offload is None:
+            from eventlet import tpool
+            offload = tpool.execute
+        self._offload = offload
+
+    # ------------------------------------------------------------------ the frame path
+    def observe(self, sid: str, args, rec) -> None:
+        """Called once per answered telemetry, after its reply went out: references only."""
+        self.seq += 1
+        self._latest = (self.seq, sid, rec)
+        if args and rec.event == "steer" and not rec.error:
+            self._image = (self.seq, sid, args[0])
+
+    @property
+    def watching(self) -> bool:
+        return self.last_poll_s is not None and time.monotonic() - self.last_poll_s < WATCH_TIMEOUT_S
+
+    # ------------------------------------------------------------------ what a poll returns
+    def state(self) -> dict:
+        srv = self.server
+        now = time.monotonic()
+        self.polls += 1
+        self.last_poll_s = now
+        totals = srv.totals.snapshot()
+        fps = self._frames_per_s(now, totals["telemetry_total"])
+        latest, image = self._latest, self._image
+        if image is not None:
+            self._pin(image)
+        rec = latest[2] if latest else None
+        conn = srv.connections.get(latest[1]) if latest else None
+        pilot = srv.pilot
+        spec = pilot.spec
+        h, w = spec.input_hw
+        reported = rec.telemetry_steering_deg if rec is not None else None
+        out = {
+            "server": {"listening": f"{srv.bound_host}:{srv.bound_port}", "uptime_s": totals["uptime_s"],
+                       "target_speed_mph": srv.target_speed_mph, "poll_ms": POLL_MS},
+            "model": {"checkpoint": str(pilot.checkpoint.path), "arch": pilot.arch, "runtime": pilot.runtime,
+                      "device": pilot.device, "threads": getattr(pilot, "threads", None),
+                      "input": [w, h], "color_space": spec.color_space,
+                      "crop": {"top": spec.crop_top, "bottom": spec.crop_bottom, "left": spec.crop_left,
+                               "right": spec.crop_right}, "frame": [FRAME_WIDTH, FRAME_HEIGHT]},
+            "totals": {k: totals[k] for k in ("telemetry_total", "steer_replies", "manual_replies", "errors_total")},
+            "connections_total": srv.connections_total,
+            "frames_per_s": _r(fps, 1),
+            "errors": totals["errors_total"],
+            "last_error": totals["last_error"],
+            "latency_ms": {"p50": totals["latency_ms_p50_recent"], "p99": totals["latency_ms_p99_recent"],
+                           "recent": [round(v, 3) for v in srv.totals.recent_latencies_ms(LATENCY_POINTS)]},
+            "frame": None,
+            "image_seq": image[0] if image else None,
+            "connections": [self._connection(c) for c in list(srv.connections.values())],
+            "dashboard": {"renders": self.renders, "camera_served": self.camera_served, "polls": self.polls},
+        }
+        if rec is not None:
+            out["frame"] = {
+                "seq": latest[0], "sid": latest[1], "event": rec.event, "time_s": _r(rec.time_s, 3),
+                "error": rec.error,
+                "steering": {"predicted": _r(rec.predicted_steering), "sent": _r(rec.sent_steering),
+                             "reported": _r(reported / MAX_STEER_ANGLE_DEG) if reported is not None else None,
+                             "reported_deg": _r(reported, 3)},
+                "speed_mph": _r(rec.speed_mph, 3),
+                "throttle": {"sent": _r(rec.sent_throttle), "p_term": _r(rec.p_term), "i_term": _r(rec.i_term),
+                             "reported": _r(rec.telemetry_throttle)},
+                "latency_ms": _r(rec.latency_ms, 3),
+                "stages_ms": {"decode": _r(rec.decode_ms, 3), "preprocess": _r(rec.preprocess_ms, 3),
+                              "inference": _r(rec.inference_ms, 3)},
+                "run_time_s": self._run_time(conn) if conn is not None else None,
+            }
+        return out
+
+    def _connection(self, conn) -> dict:
+        st = conn.stats
+        return {"sid": conn.sid, "client": conn.remote_addr, "frames": st.frames, "errors": st.errors,
+                "run_time_s": self._run_time(conn), "stuck": st.stuck.stuck_at_s is not None,
+                "run_dir": str(conn.runlog.dir) if conn.runlog is not None else ""}
+
+    @staticmethod
+    def _run_time(conn) -> float:
+        """How long this connection's car has driven: to the stall when it got stuck (RunStats)."""
+        st = conn.stats
+        if st.stuck.stuck_at_s is not None and st.first_time_s is not None:
+            return round(st.stuck.stuck_at_s - st.first_time_s, 3)
+        return round(st.duration_s, 3)
+
+    def _frames_per_s(self, now: float, frames: int) -> float | None:
+        samples = self._fps_samples
+        samples.append((now, frames))
+        while len(samples) > 2 and now - samples[1][0] >= 1.0:   # keep >= 1 s of history, no more
+            samples.popleft()
+        t0, f0 = samples[0]
+        if now - t0 < 0.2:
+            return None
+        return (frames - f0) / (now - t0)
+
+    def _pin(self, image) -> None:
+        seq, sid, data = image
+        if seq not in self._pinned:
+            self._pinned[seq] = (sid, data)
+            while len(self._pinned) > PINNED_FRAMES:
+                self._pinned.popitem(last=False)
+
+    def _frame_bytes(self, seq: int | None) -> tuple[int, bytes] | None:
+        """(seq, the JPEG as received) of pinned frame seq, else of the latest usable frame."""
+        entry = self._pinned.get(seq) if seq is not None else None
+        if entry is None:
+            if self._image is None:
+                return None
+            seq, _, data = self._image
+        else:
+            data = entry[1]
+        try:
+            return seq, protocol.parse_telemetry(data).jpeg
+        except protocol.ProtocolError:       # it was steered on, so it parsed once; be safe anyway
+            return None
+
+    # ------------------------------------------------------------------ images, on request only
+    def camera(self, seq: int | None) -> tuple[int, bytes] | None:
+        cached = self._camera
+        if cached is not None and cached[0] == seq:
+            return cached
+        found = self._frame_bytes(seq)
+        if found is not None:
+            self._camera = found
+            self.camera_served += 1
+        return found
+
+    def model_input(self, seq: int | None) -> tuple[int, bytes] | None:
+        cached = self._input_png
+        if cached is not None and cached[0] == seq:
+            return cached
+        found = self._frame_bytes(seq)
+        if found is None:
+            return None
+        seq, jpeg = found
+        png = self._offload(self._render, seq, jpeg)
+        if png is None:
+            return None
+        self._input_png = (seq, png)
+        return self._input_png
+
+    def _render(self, seq: int, jpeg: bytes) -> bytes | None:
+        """In a native thread: one render per frame, however many pages ask at once."""
+        with self._render_lock:
+            cached = self._input_png
+            if cached is not None and cached[0] == seq:
+                return cached[1]
+            try:
+                png = model_input_png(jpeg, self.server.pilot.spec)
+            except Exception:  # noqa: BLE001 - a page must never take the server down
+                log.warning("dashboard: could not render frame %d", seq, exc_info=True)
+                return None
+            self.renders += 1
+            return png
+
+    # ------------------------------------------------------------------ Flask routes
+    def register(self, app) -> None:
+        from flask import Response, jsonify, request
+
+        def respond(body, mimetype: str, **extra) -> Response:
+            resp = Response(body, mimetype=mimetype)
+            resp.headers.update(COMMON_HEADERS)
+            resp.headers.update(extra)
+            return resp
+
+        def seq_arg() -> int | None:
+            try:
+                return int(request.args["seq"])
+            except (KeyError, ValueError):
+                return None
+
+        def image(found) -> Response:
+            if found is None:
+                return respond(b"no frame yet\n", "text/plain", **{"X-Frame-Seq": ""}), 404
+            seq, data = found
+            return respond(data, _image_type(data), **{"X-Frame-Seq": str(seq)})
+
+        def state():
+            resp = jsonify(self.state())
+            resp.headers.update(COMMON_HEADERS)
+            return resp
+
+        app.add_url_rule("/dashboard.json", "dashboard_json", state)
+        app.add_url_rule("/dashboard.js", "dashboard_js",
+                         lambda: respond(PAGE_JS, "text/javascript"))
+        app.add_url_rule("/dashboard.css", "dashboard_css",
+                         lambda: respond(PAGE_CSS, "text/css"))
+        app.add_url_rule("/dashboard/camera.jpg", "dashboard_camera", lambda: image(self.camera(seq_arg())))
+        app.add_url_rule("/dashboard/input.png", "dashboard_input", lambda: image(self.model_input(seq_arg())))
+
+    def page(self):
+        from flask import Response
+
+        resp = Response(PAGE_HTML, mimetype="text/html")
+        resp.headers.update(COMMON_HEADERS)
+        resp.headers["Content-Security-Policy"] = CSP
+        return resp

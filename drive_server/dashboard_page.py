@@ -1,0 +1,359 @@
+"""The dashboard page (drive_server.dashboard): static HTML, CSS and JS, no client text in them.
+
+The page polls /dashboard.json every POLL_MS and, when a new frame is there and the previous
+pictures have arrived, fetches /dashboard/camera.jpg and /dashboard/input.png for that frame.
+Every value goes into the page with textContent or setAttribute on numbers: text from a client
+(error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
+"""
+
+PAGE_HTML = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>drive server dashboard</title>
+<link rel="stylesheet" href="/dashboard.css">
+<script src="/dashboard.js" defer></script>
+</head><body data-updates="0">
+<header>
+  <h1>LaksNet drive server</h1>
+  <span id="status" class="pill wait">connecting</span>
+  <span class="facts"><span id="model-arch">–</span> · <span id="model-runtime">–</span> ·
+    <span id="model-checkpoint" class="path">–</span> · listening <span id="listening">–</span></span>
+</header>
+<main>
+  <section class="card wide">
+    <h2>Camera, as received <small>(yellow box: the model's crop)</small></h2>
+    <div class="frame"><img id="camera" alt="latest camera frame"><div id="crop"></div></div>
+    <p class="caption">frame <span id="frame-seq">–</span> · t <span id="frame-time">–</span> s ·
+      <span id="frame-event">–</span> · <span id="frame-sid" class="path">–</span></p>
+  </section>
+  <section class="card wide">
+    <h2>Model input <small>(what the network sees)</small></h2>
+    <div class="input"><img id="input" alt="model input of the latest frame"></div>
+    <p class="caption"><span id="input-size">–</span> · <span id="input-color">–</span> ·
+      rows <span id="input-rows">–</span>, columns <span id="input-cols">–</span> · decode
+      <span id="stage-decode">–</span> · preprocess <span id="stage-preprocess">–</span> · inference
+      <span id="stage-inference">–</span> ms</p>
+  </section>
+  <section class="card">
+    <h2>Steering</h2>
+    <svg id="gauge" viewBox="0 0 200 118" role="img" aria-label="steering gauge">
+      <path class="arc" d="M 12 100 A 88 88 0 0 1 188 100"></path>
+      <line class="tick" x1="100" y1="100" x2="100" y2="8"></line>
+      <line class="tick" x1="100" y1="100" x2="12" y2="100"></line>
+      <line class="tick" x1="100" y1="100" x2="188" y2="100"></line>
+      <text x="4" y="114">-25°</text><text x="92" y="114">0</text><text x="172" y="114">+25°</text>
+      <line id="needle-reported" class="needle reported" x1="100" y1="100" x2="100" y2="16"></line>
+      <line id="needle-sent" class="needle sent" x1="100" y1="100" x2="100" y2="22"></line>
+      <line id="needle-predicted" class="needle predicted" x1="100" y1="100" x2="100" y2="30"></line>
+      <circle cx="100" cy="100" r="5" class="hub"></circle>
+    </svg>
+    <table class="legend">
+      <tr><td><i class="sw predicted"></i>predicted</td><td id="steer-predicted">–</td></tr>
+      <tr><td><i class="sw sent"></i>sent</td><td id="steer-sent">–</td></tr>
+      <tr><td><i class="sw reported"></i>simulator's wheel</td><td id="steer-reported">–</td></tr>
+    </table>
+  </section>
+  <section class="card">
+    <h2>Speed</h2>
+    <p class="big"><span id="speed">–</span> <small>mph, target <span id="target">–</span></small></p>
+    <div class="track"><div id="speed-bar" class="fill speed"></div><div id="target-mark" class="mark"></div></div>
+    <div class="scale"><span>0</span><span>15</span><span>30 mph</span></div>
+    <h2>Throttle</h2>
+    <p class="big"><span id="throttle">–</span> <small>sent (simulator had <span id="throttle-reported">–</span>)</small></p>
+    <div class="track centered"><div id="throttle-bar" class="fill throttle"></div></div>
+    <table class="legend">
+      <tr><td>P term</td><td><div class="track centered small"><div id="p-bar" class="fill p"></div></div></td><td id="p-term">–</td></tr>
+      <tr><td>I term</td><td><div class="track centered small"><div id="i-bar" class="fill i"></div></div></td><td id="i-term">–</td></tr>
+    </table>
+  </section>
+  <section class="card">
+    <h2>Latency <small>(telemetry in → reply sent, recent frames)</small></h2>
+    <p class="big">p50 <span id="lat-p50">–</span> <small>ms</small> · p99 <span id="lat-p99">–</span> <small>ms</small></p>
+    <svg id="spark" viewBox="0 0 300 70" preserveAspectRatio="none" role="img" aria-label="latency of recent frames">
+      <polyline id="spark-line" points=""></polyline>
+    </svg>
+    <p class="caption">last <span id="spark-n">0</span> frames, top of the plot <span id="spark-max">–</span> ms</p>
+    <div class="kv">
+      <div><span class="k">frames/s</span><span id="fps" class="v">–</span></div>
+      <div><span class="k">run time</span><span id="run-time" class="v">–</span></div>
+      <div><span class="k">server up</span><span id="uptime" class="v">–</span></div>
+    </div>
+  </section>
+  <section class="card">
+    <h2>Errors</h2>
+    <p class="big"><span id="errors">–</span> <small>frames with an error</small></p>
+    <p class="k">last error</p>
+    <pre id="last-error" class="error">–</pre>
+    <p class="k">this frame</p>
+    <pre id="frame-error" class="error">–</pre>
+  </section>
+  <section class="card wide">
+    <h2>Simulators <small>(<span id="n-connections">0</span> connected, <span id="connections-total">0</span> since start)</small></h2>
+    <table class="conns"><thead><tr><th>client</th><th>sid</th><th>frames</th><th>errors</th><th>run time</th><th>run log</th></tr></thead>
+      <tbody id="connections"></tbody></table>
+    <table class="counters"><tr>
+      <th>telemetry</th><td data-k="telemetry_total">–</td>
+      <th>steer replies</th><td data-k="steer_replies">–</td>
+      <th>manual replies</th><td data-k="manual_replies">–</td>
+      <th>errors</th><td data-k="errors_total">–</td></tr></table>
+  </section>
+</main>
+<footer>page updates/s <span id="updates-rate">–</span> · <a href="/dashboard.json">/dashboard.json</a> ·
+  <a href="/status">/status</a> · <a href="/counters">/counters</a></footer>
+</body></html>
+"""
+
+PAGE_CSS = """
+:root { --bg:#11151c; --card:#1a2029; --fg:#e6e9ee; --dim:#8d97a5; --line:#2c3542;
+  --pred:#4ea1ff; --sent:#3ddc84; --rep:#ffb020; --bad:#ff5d5d; }
+* { box-sizing: border-box; }
+body { margin:0; background:var(--bg); color:var(--fg); font:14px/1.35 system-ui, sans-serif; }
+header { display:flex; flex-wrap:wrap; align-items:baseline; gap:12px; padding:10px 16px;
+  border-bottom:1px solid var(--line); }
+h1 { font-size:18px; margin:0; }
+h2 { font-size:13px; margin:0 0 6px; color:var(--dim); font-weight:600; text-transform:uppercase; letter-spacing:.04em; }
+h2 small { text-transform:none; letter-spacing:0; font-weight:400; }
+.facts { color:var(--dim); }
+.path { font-family:ui-monospace, monospace; font-size:12px; word-break:break-all; }
+.pill { padding:2px 10px; border-radius:10px; font-weight:600; font-size:12px; }
+.pill.live { background:#174d2e; color:#6ff0a4; } .pill.wait { background:#3b3415; color:#ffd65c; }
+.pill.down { background:#4d1717; color:#ff8c8c; }
+main { display:grid; grid-template-columns:repeat(auto-fill, minmax(300px, 1fr)); gap:12px; padding:12px 16px; }
+.card { background:var(--card); border:1px solid var(--line); border-radius:8px; padding:10px 12px; min-width:0; }
+.card.wide { grid-column:span 2; }
+@media (max-width: 700px) { .card.wide { grid-column:span 1; } }
+.frame { position:relative; width:100%; aspect-ratio:2/1; background:#000; }
+.frame img, .input img { position:absolute; inset:0; width:100%; height:100%; }
+#crop { position:absolute; border:2px solid #ffe14d; box-shadow:0 0 0 9999px rgba(0,0,0,.28); pointer-events:none; }
+.input { position:relative; width:100%; aspect-ratio:200/66; background:#000; }
+.input img { image-rendering:pixelated; }
+.caption { color:var(--dim); margin:6px 0 0; font-size:12px; }
+svg text { fill:var(--dim); font-size:10px; }
+#gauge { width:100%; max-height:170px; }
+.arc { fill:none; stroke:var(--line); stroke-width:10; }
+.tick { stroke:var(--line); stroke-width:1; }
+.needle { stroke-width:4; stroke-linecap:round; }
+.needle.predicted { stroke:var(--pred); } .needle.sent { stroke:var(--sent); } .needle.reported { stroke:var(--rep); }
+.hub { fill:var(--fg); }
+.legend { width:100%; border-collapse:collapse; }
+.legend td { padding:2px 4px; } .legend td:last-child { text-align:right; font-variant-numeric:tabular-nums; }
+.sw { display:inline-block; width:10px; height:10px; border-radius:2px; margin-right:6px; }
+.sw.predicted { background:var(--pred); } .sw.sent { background:var(--sent); } .sw.reported { background:var(--rep); }
+.big { font-size:24px; margin:2px 0 6px; font-variant-numeric:tabular-nums; }
+.big small { font-size:12px; color:var(--dim); }
+.track { position:relative; height:14px; background:#0d1117; border:1px solid var(--line); border-radius:3px; margin:4px 0; }
+.track.small { height:8px; min-width:120px; }
+.track.centered::after { content:""; position:absolute; left:50%; top:-2px; bottom:-2px; width:1px; background:var(--dim); }
+.fill { position:absolute; top:0; bottom:0; left:0; width:0; }
+.fill.speed { background:var(--pred); } .fill.throttle { background:var(--sent); }
+.fill.p { background:#b48cff; } .fill.i { background:#ff8cc6; }
+.mark { position:absolute; top:-4px; bottom:-4px; width:3px; background:var(--rep); left:0; }
+.scale { display:flex; justify-content:space-between; color:var(--dim); font-size:11px; margin-bottom:10px; }
+#spark { width:100%; height:70px; background:#0d1117; border:1px solid var(--line); border-radius:3px; }
+#spark-line { fill:none; stroke:var(--pred); stroke-width:1.5; vector-effect:non-scaling-stroke; }
+.kv { display:grid; grid-template-columns:repeat(3, 1fr); gap:6px; margin-top:8px; }
+.kv div { display:flex; flex-direction:column; } .k { color:var(--dim); font-size:12px; margin:4px 0 2px; }
+.v { font-size:18px; font-variant-numeric:tabular-nums; }
+pre.error { white-space:pre-wrap; word-break:break-all; margin:0 0 6px; padding:6px; background:#0d1117;
+  border-radius:4px; min-height:1.6em; font-size:12px; color:var(--bad); }
+pre.error.none { color:var(--dim); }
+table.conns { width:100%; border-collapse:collapse; font-size:12px; }
+.conns th, .conns td { text-align:left; padding:3px 6px; border-bottom:1px solid var(--line); }
+.conns td { font-family:ui-monospace, monospace; word-break:break-all; }
+table.counters { margin-top:10px; font-size:12px; color:var(--dim); }
+.counters th { font-weight:400; padding-right:4px; } .counters td { padding-right:14px; color:var(--fg); }
+footer { color:var(--dim); font-size:12px; padding:0 16px 14px; }
+a { color:var(--pred); }
+"""
+
+PAGE_JS = r"""
+"use strict";
+(function () {
+  const $ = (id) => document.getElementById(id);
+  let pollMs = 100;
+  let shownSeq = null;        // frame whose pictures are on the page
+  let imagesBusy = false;     // pictures of a frame are being fetched
+  let lastFrameSeq = null, lastFrameChange = 0;
+  const updateTimes = [];
+  const blobUrls = {};
+
+  function num(v, digits) {
+    return (v === null || v === undefined || !Number.isFinite(Number(v))) ? "–" : Number(v).toFixed(digits);
+  }
+  function setText(id, text) {
+    const el = $(id);
+    const t = String(text);
+    if (el.textContent !== t) el.textContent = t;     // textContent only: never markup
+  }
+  function duration(s) {
+    if (s === null || s === undefined) return "–";
+    const m = Math.floor(s / 60);
+    return m > 0 ? m + " min " + (s - 60 * m).toFixed(1) + " s" : Number(s).toFixed(1) + " s";
+  }
+  function clamp(v, lo, hi) { return Math.max(lo, Math.min(hi, v)); }
+  function needle(id, value) {
+    const el = $(id);
+    if (value === null || value === undefined) { el.setAttribute("visibility", "hidden"); return; }
+    el.setAttribute("visibility", "visible");
+    el.setAttribute("transform", "rotate(" + (clamp(Number(value), -1, 1) * 90).toFixed(2) + " 100 100)");
+  }
+  function centeredBar(id, value) {          // value in [-1, 1] around the middle of the track
+    const el = $(id);
+    const v = (value === null || value === undefined) ? 0 : clamp(Number(value), -1, 1);
+    el.style.left = (50 + Math.min(0, v) * 50) + "%";
+    el.style.width = (Math.abs(v) * 50) + "%";
+  }
+  function steer(v, deg) {
+    if (v === null || v === undefined) return "–";
+    return num(v, 3) + "  (" + num(deg !== undefined ? deg : v * 25, 1) + "°)";
+  }
+
+  function setStatus(kind, text) {
+    const el = $("status");
+    el.className = "pill " + kind;
+    setText("status", text);
+  }
+
+  function fetchImage(url, imgId) {
+    return fetch(url, { cache: "no-store" }).then((r) => {
+      if (!r.ok) throw new Error("HTTP " + r.status);
+      return r.blob();
+    }).then((blob) => {
+      const u = URL.createObjectURL(blob);
+      const img = $(imgId);
+      return new Promise((resolve) => {
+        img.onload = img.onerror = () => resolve();
+        img.src = u;
+        if (blobUrls[imgId]) URL.revokeObjectURL(blobUrls[imgId]);
+        blobUrls[imgId] = u;
+      });
+    });
+  }
+
+  function loadPictures(seq) {
+    if (imagesBusy || seq === null || seq === shownSeq) return;
+    imagesBusy = true;
+    Promise.all([fetchImage("/dashboard/camera.jpg?seq=" + seq, "camera"),
+                 fetchImage("/dashboard/input.png?seq=" + seq, "input")])
+      .then(() => { shownSeq = seq; document.body.dataset.imageSeq = String(seq); })
+      .catch(() => {})
+      .finally(() => { imagesBusy = false; });
+  }
+
+  function render(s) {
+    pollMs = (s.server && s.server.poll_ms) || pollMs;
+    const m = s.model;
+    setText("model-arch", m.arch);
+    setText("model-runtime", m.runtime + " on " + m.device + (m.threads ? ", " + m.threads + " thread(s)" : ""));
+    setText("model-checkpoint", m.checkpoint);
+    setText("listening", s.server.listening);
+    const crop = $("crop"), fw = m.frame[0], fh = m.frame[1];
+    crop.style.left = (100 * m.crop.left / fw) + "%";
+    crop.style.top = (100 * m.crop.top / fh) + "%";
+    crop.style.width = (100 * (m.crop.right - m.crop.left) / fw) + "%";
+    crop.style.height = (100 * (m.crop.bottom - m.crop.top) / fh) + "%";
+    $("input").parentElement.style.aspectRatio = m.input[0] + " / " + m.input[1];
+    setText("input-size", m.input[0] + "×" + m.input[1]);
+    setText("input-color", m.color_space === "rgb" ? "RGB" : m.color_space.toUpperCase() + " planes shown as R, G, B");
+    setText("input-rows", m.crop.top + "–" + m.crop.bottom);
+    setText("input-cols", m.crop.left + "–" + m.crop.right);
+
+    const f = s.frame;
+    if (f) {
+      setText("frame-seq", f.seq);
+      setText("frame-time", num(f.time_s, 2));
+      setText("frame-event", f.event);
+      setText("frame-sid", f.sid);
+      needle("needle-predicted", f.steering.predicted);
+      needle("needle-sent", f.steering.sent);
+      needle("needle-reported", f.steering.reported);
+      setText("steer-predicted", steer(f.steering.predicted));
+      setText("steer-sent", steer(f.steering.sent));
+      setText("steer-reported", steer(f.steering.reported, f.steering.reported_deg));
+      setText("speed", num(f.speed_mph, 1));
+      $("speed-bar").style.width = clamp(100 * (f.speed_mph || 0) / 30, 0, 100) + "%";
+      setText("throttle", num(f.throttle.sent, 3));
+      setText("throttle-reported", num(f.throttle.reported, 3));
+      centeredBar("throttle-bar", f.throttle.sent);
+      centeredBar("p-bar", f.throttle.p_term);
+      centeredBar("i-bar", f.throttle.i_term);
+      setText("p-term", num(f.throttle.p_term, 3));
+      setText("i-term", num(f.throttle.i_term, 3));
+      setText("stage-decode", num(f.stages_ms.decode, 2));
+      setText("stage-preprocess", num(f.stages_ms.preprocess, 2));
+      setText("stage-inference", num(f.stages_ms.inference, 2));
+      setText("run-time", duration(f.run_time_s));
+      setText("frame-error", f.error || "none");
+      $("frame-error").classList.toggle("none", !f.error);
+      if (f.seq !== lastFrameSeq) { lastFrameSeq = f.seq; lastFrameChange = performance.now(); }
+    }
+    setText("target", num(s.server.target_speed_mph, 1));
+    $("target-mark").style.left = clamp(100 * s.server.target_speed_mph / 30, 0, 100) + "%";
+    setText("lat-p50", num(s.latency_ms.p50, 2));
+    setText("lat-p99", num(s.latency_ms.p99, 2));
+    const pts = s.latency_ms.recent;
+    setText("spark-n", pts.length);
+    if (pts.length > 1) {
+      const sorted = pts.slice().sort((a, b) => a - b);
+      const top = Math.max(0.5, sorted[Math.floor(0.99 * (sorted.length - 1))] * 1.25);
+      const coords = pts.map((v, i) => (300 * i / (pts.length - 1)).toFixed(1) + "," +
+                                       (70 - 68 * Math.min(v, top) / top).toFixed(1));
+      $("spark-line").setAttribute("points", coords.join(" "));
+      setText("spark-max", num(top, 2));
+    }
+    setText("fps", num(s.frames_per_s, 0));
+    setText("uptime", duration(s.server.uptime_s));
+    setText("errors", s.errors);
+    setText("last-error", s.last_error || "none");
+    $("last-error").classList.toggle("none", !s.last_error);
+    setText("n-connections", s.connections.length);
+    setText("connections-total", s.connections_total);
+    document.querySelectorAll("[data-k]").forEach((el) => {
+      const v = s.totals[el.dataset.k];
+      const t = (v === undefined || v === null) ? "–" : String(v);
+      if (el.textContent !== t) el.textContent = t;
+    });
+    const rows = s.connections.map((c) => {
+      const tr = document.createElement("tr");
+      for (const v of [c.client, c.sid, c.frames, c.errors, duration(c.run_time_s), c.run_dir || "off"]) {
+        const td = document.createElement("td");
+        td.textContent = String(v);
+        tr.appendChild(td);
+      }
+      return tr;
+    });
+    $("connections").replaceChildren(...rows);
+
+    if (!s.connections.length) setStatus("wait", "waiting for a simulator");
+    else if (performance.now() - lastFrameChange < 1500) setStatus("live", "live");
+    else setStatus("wait", "connected, no new frame");
+    loadPictures(s.image_seq);
+  }
+
+  function counted() {
+    const now = performance.now();
+    updateTimes.push(now);
+    while (updateTimes.length && now - updateTimes[0] > 2000) updateTimes.shift();
+    document.body.dataset.updates = String(Number(document.body.dataset.updates) + 1);
+    if (updateTimes.length > 1) {
+      const rate = (updateTimes.length - 1) / ((now - updateTimes[0]) / 1000);
+      setText("updates-rate", rate.toFixed(1));
+      document.body.dataset.rate = rate.toFixed(2);
+    }
+  }
+
+  async function poll() {
+    const t0 = performance.now();
+    try {
+      const r = await fetch("/dashboard.json", { cache: "no-store" });
+      if (!r.ok) throw new Error("HTTP " + r.status);
+      render(await r.json());
+      counted();
+    } catch (e) {
+      setStatus("down", "server unreachable");
+    }
+    setTimeout(poll, Math.max(0, pollMs - (performance.now() - t0)));
+  }
+  poll();
+})();
+"""

@@ -1,0 +1,270 @@
+"""The live dashboard (drive_server/dashboard.py) of a real drive server process, fed real
+Unity frames (tests/fixtures/lake_a_40) by the Unity-like client; the page itself in headless
+Chromium (Debian's `chromium` + `chromium-driver`, driven by Selenium)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drive_server import protocol
+from drive_server.simclient import SimulatorClient
+
+from conftest import start_server, wait_for
+
+HOSTILE = "<img src=x onerror=alert(1)>"
+
+
+class FrameStream(threading.Thread):
+    """Plays the fixture frames in a loop like a simulator would, paced at `fps`: speed follows
+    the throttle sent back (a simple car), the reported wheel angle follows the steering sent."""
+
+    def __init__(self, host: str, port: int, frames: list[bytes], fps: float = 30.0):
+        super().__init__(daemon=True)
+        self.host, self.port, self.frames, self.fps = host, port, frames, fps
+        self.stop_event = threading.Event()
+        self.sent = 0
+        self.error: BaseException | None = None
+        self.extra: list[dict] = []       # telemetry to send next, as is (e.g. hostile fields)
+        self.connected = threading.Event()
+
+    def run(self) -> None:
+        speed_mph, steering_deg, throttle = 0.0, 0.0, 0.0
+        try:
+            with SimulatorClient(self.host, self.port, timeout_s=20) as sim:
+                self.connected.set()
+                next_t = time.monotonic()
+                while not self.stop_event.is_set():
+                    if self.extra:
+                        sim.send_telemetry(self.extra.pop(0))
+                    else:
+                        jpeg = self.frames[self.sent % len(self.frames)]
+                        sim.send_telemetry(protocol.format_telemetry(steering_deg, throttle, speed_mph, jpeg))
+                    event, data = sim.receive_command()
+                    self.sent += 1
+                    if event == "steer":
+                        steering, throttle = protocol.parse_steer(data)
+                        steering_deg = 25.0 * steering
+                        accel = 6.0 * throttle if throttle > 0 else 12.0 * throttle
+                        speed_mph = max(0.0, speed_mph + (accel - 0.4) / self.fps)
+                    next_t += 1.0 / self.fps
+                    time.sleep(max(0.0, next_t - time.monotonic()))
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def dash_server(checkpoint_path, tmp_path_factory):
+    sp = start_server(checkpoint_path, tmp_path_factory.mktemp("dash_runs"))
+    yield sp
+    sp.stop()
+
+
+def get(sp, path: str, headers: dict | None = None):
+    req = urllib.request.Request(f"http://{sp.host}:{sp.port}{path}", headers=headers or {})
+    return urllib.request.urlopen(req, timeout=10)
+
+
+def state(sp) -> dict:
+    return json.loads(get(sp, "/dashboard.json").read())
+
+
+@pytest.fixture
+def stream(dash_server, fixture_frames):
+    fs = FrameStream(dash_server.host, dash_server.port, fixture_frames, fps=40)
+    fs.start()
+    assert fs.connected.wait(20), fs.error
+    wait_for(lambda: fs.sent >= 5 or fs.error, timeout_s=20, what="frames flowing")
+    yield fs
+    fs.stop()
+    assert fs.error is None, fs.error
+
+
+def test_no_frame_is_decoded_or_encoded_while_nobody_asks_for_a_picture(dash_server, stream):
+    before = state(dash_server)["dashboard"]
+    sent = stream.sent
+    wait_for(lambda: stream.sent >= sent + 20, timeout_s=20, what="20 more frames")
+    for _ in range(3):           # polling the numbers makes no picture either
+        s = state(dash_server)
+        time.sleep(0.1)
+    assert s["dashboard"]["renders"] == before["renders"]
+    assert s["dashboard"]["camera_served"] == before["camera_served"]
+    assert s["totals"]["telemetry_total"] >= sent + 20
+
+
+def test_json_has_every_number_of_the_live_frame(dash_server, stream):
+    s1 = state(dash_server)
+    time.sleep(0.4)
+    s = state(dash_server)
+    f = s["frame"]
+    assert f["seq"] > s1["frame"]["seq"] and f["event"] == "steer" and f["error"] == ""
+    assert -1 <= f["steering"]["predicted"] <= 1 and f["steering"]["sent"] == f["steering"]["predicted"]
+    assert f["steering"]["reported"] is not None and f["steering"]["reported_deg"] is not None
+    assert f["speed_mph"] is not None and s["server"]["target_speed_mph"] == 10.0
+    assert f["throttle"]["sent"] is not None and f["throttle"]["p_term"] is not None
+    assert f["throttle"]["i_term"] is not None
+    assert f["run_time_s"] > 0 and f["latency_ms"] > 0
+    assert s["frames_per_s"] > 5                       # 40 frames/s sent
+    lat = s["latency_ms"]
+    assert lat["p50"] > 0 and lat["p99"] >= lat["p50"] and 0 < len(lat["recent"]) <= 150
+    assert s["model"]["arch"] == "laksnet" and s["model"]["runtime"] in ("onnx", "torch")
+    assert s["model"]["crop"] == {"top": 65, "bottom": 135, "left": 0, "right": 320}
+    assert s["model"]["input"] == [200, 66]
+    assert len(s["connections"]) == 1 and s["connections"][0]["frames"] >= 1
+    assert s["server"]["listening"] == f"127.0.0.1:{dash_server.port}"
+
+
+def test_pictures_are_the_received_frame_and_the_pilots_model_input(dash_server, stream, fixture_frames):
+    from models.checkpoint import load_checkpoint
+    from models.preprocess import crop_resize, decode_jpeg
+
+    s = state(dash_server)
+    seq = s["image_seq"]
+    cam = get(dash_server, f"/dashboard/camera.jpg?seq={seq}")
+    jpeg = cam.read()
+    assert cam.headers["X-Frame-Seq"] == str(seq) and cam.headers["Content-Type"] == "image/jpeg"
+    assert jpeg in fixture_frames                      # exactly the bytes the simulator sent
+    before = state(dash_server)["dashboard"]["renders"]
+    png = get(dash_server, f"/dashboard/input.png?seq={seq}").read()
+    png2 = get(dash_server, f"/dashboard/input.png?seq={seq}").read()
+    assert png == png2 and state(dash_server)["dashboard"]["renders"] == before + 1   # made once
+    shown = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    spec = load_checkpoint(Path(s["model"]["checkpoint"])).preprocess
+    np.testing.assert_array_equal(shown, crop_resize(decode_jpeg(jpeg), spec))
+
+
+def test_other_origins_and_hosts_are_refused(dash_server):
+    for path in ("/", "/dashboard.json", "/dashboard.js", "/dashboard/camera.jpg", "/dashboard/input.png"):
+        for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"}, {"Host": "evil.example"}):
+            with pytest.raises(urllib.error.HTTPError) as err:
+                get(dash_server, path, headers)
+            assert err.value.code == 403, (path, headers)
+    assert get(dash_server, "/dashboard.json", {"Origin": f"http://localhost:{dash_server.port}"}).status == 200
+
+
+def test_client_text_never_becomes_markup(dash_server, stream):
+    from drive_server.dashboard_page import PAGE_HTML, PAGE_JS
+
+    stream.extra.append({"steering_angle": "0", "throttle": "0", "speed": HOSTILE, "image": "x"})
+    wait_for(lambda: HOSTILE in state(dash_server)["last_error"], timeout_s=20, what="the hostile error")
+    page = get(dash_server, "/")
+    html = page.read().decode()
+    assert HOSTILE not in html and html == PAGE_HTML          # the page is static
+    csp = page.headers["Content-Security-Policy"]
+    assert "script-src 'self'" in csp and "unsafe-inline" not in csp and "frame-ancestors 'none'" in csp
+    assert page.headers["X-Content-Type-Options"] == "nosniff"
+    for sink in ("innerHTML", "outerHTML", "insertAdjacentHTML", "document.write", "eval(", "new Function"):
+        assert sink not in PAGE_JS, sink
+    counters = get(dash_server, "/counters").read().decode()
+    assert HOSTILE not in counters and "&lt;img src=x" in counters
+
+
+def test_observe_keeps_references_only():
+    """The frame path's one call: it must not read the telemetry (no decode, no copy)."""
+    from drive_server.dashboard import Dashboard
+    from drive_server.runlog import FrameRecord
+
+    class Untouchable(dict):
+        def __getitem__(self, key):
+            raise AssertionError("observe read the telemetry")
+
+        get = __getitem__
+
+    dash = Dashboard(server=None, offload=lambda fn, *a: fn(*a))
+    data = Untouchable()
+    rec = FrameRecord(time_s=0.0, event="steer", sent_steering=0.1)
+    dash.observe("sid", (data,), rec)
+    dash.observe("sid", None, FrameRecord(time_s=0.05, event="steer", error="protocol: broken"))
+    assert dash.seq == 2 and dash._image[2] is data and dash._latest[2].error == "protocol: broken"
+    assert dash.renders == 0 and dash.camera_served == 0
+
+
+# ---------------------------------------------------------------------- the page in a browser
+def find_browser() -> tuple[str, str] | None:
+    browser = next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome"))
+                    if p), None)
+    driver = shutil.which("chromedriver")
+    return (browser, driver) if browser and driver else None
+
+
+def open_chromium(width: int = 1400, height: int = 1000):
+    """Headless Chromium through Selenium, or pytest.skip saying what is missing."""
+    found = find_browser()
+    if found is None:
+        pytest.skip("no Chromium + chromedriver installed (Debian: apt-get install chromium chromium-driver)")
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        pytest.skip("selenium is not installed (pip install selenium)")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = found[0]
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                f"--window-size={width},{height}", "--force-device-scale-factor=1"):
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(executable_path=found[1]), options=opts)
+
+
+def page_values(driver) -> dict:
+    return driver.execute_script("""
+        const t = (id) => document.getElementById(id).textContent;
+        const cam = document.getElementById('camera'), inp = document.getElementById('input');
+        return {updates: Number(document.body.dataset.updates), rate: Number(document.body.dataset.rate || 0),
+                imageSeq: document.body.dataset.imageSeq || null,
+                cam: [cam.naturalWidth, cam.naturalHeight], inp: [inp.naturalWidth, inp.naturalHeight],
+                frameSeq: t('frame-seq'), telemetry: t('n-connections') && document.querySelector('[data-k=telemetry_total]').textContent,
+                speed: t('speed'), p50: t('lat-p50'), fps: t('fps'), steer: t('steer-predicted'),
+                status: t('status'), lastError: t('last-error'), rows: document.querySelectorAll('#connections tr').length,
+                spark: document.getElementById('spark-line').getAttribute('points').split(' ').length,
+                injected: document.querySelectorAll('img[src="x"]').length};
+    """)
+
+
+def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixture_frames, tmp_path):
+    driver = open_chromium()
+    fs = FrameStream(dash_server.host, dash_server.port, fixture_frames, fps=30)
+    try:
+        fs.start()
+        assert fs.connected.wait(20), fs.error
+        driver.get(f"http://{dash_server.host}:{dash_server.port}/")
+        first = wait_for(lambda: (lambda v: v if v["cam"] == [320, 160] and v["inp"] == [200, 66] else None)(
+            page_values(driver)), timeout_s=30, what="both pictures on the page")
+        time.sleep(2.5)
+        later = page_values(driver)
+        assert later["imageSeq"] != first["imageSeq"], "the pictures did not change while frames flowed"
+        assert int(later["frameSeq"]) > int(first["frameSeq"])
+        assert int(later["telemetry"]) > int(first["telemetry"])
+        assert later["rate"] >= 5, f"only {later['rate']} updates/s"
+        assert later["updates"] - first["updates"] >= 12                   # >= 5/s over 2.5 s
+        assert later["status"] == "live" and later["rows"] == 1 and later["spark"] > 10
+        for key in ("speed", "p50", "fps", "steer"):
+            assert later[key] not in ("", "–"), (key, later)
+        driver.save_screenshot(str(tmp_path / "dashboard.png"))
+        if os.environ.get("DASHBOARD_SCREENSHOT"):
+            driver.save_screenshot(os.environ["DASHBOARD_SCREENSHOT"])
+
+        # client-sent text shows as text, never as markup
+        fs.extra.append({"steering_angle": "0", "throttle": "0", "speed": HOSTILE, "image": "x"})
+        shown = wait_for(lambda: (lambda v: v if HOSTILE in v["lastError"] else None)(page_values(driver)),
+                         timeout_s=20, what="the error text on the page")
+        assert shown["injected"] == 0
+        assert driver.execute_script("return document.getElementById('last-error').children.length") == 0
+        logs = driver.get_log("browser") if hasattr(driver, "get_log") else []
+        assert not [e for e in logs if e.get("level") == "SEVERE" and "favicon" not in e.get("message", "")], logs
+    finally:
+        fs.stop()
+        driver.quit()
+    assert fs.error is None, fs.error
