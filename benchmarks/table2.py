@@ -53,9 +53,11 @@ def train(arch: str, data: list[str], out: Path, args) -> float:
            "--log-level", "WARNING"]
     if args.time_limit_min:
         cmd += ["--time-limit-min", str(args.time_limit_min)]
+    cmd += list(getattr(args, "train_extra", []))     # e.g. table2_real.py's --rows-every
     t0 = time.monotonic()
+    # the wall-time limit is checked after each epoch: allow a slow epoch on a loaded machine
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
-                          timeout=max(600, 120 + 60 * 3 * (args.time_limit_min or 10)))
+                          timeout=max(3600, 120 + 60 * 3 * (args.time_limit_min or 10)))
     if proc.returncode != 0:
         raise RuntimeError(f"training {arch} failed: {proc.stderr[-2000:]}")
     return time.monotonic() - t0

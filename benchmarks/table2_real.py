@@ -43,7 +43,8 @@ def _median(values):
 
 def markdown(rows: list[dict], cfg: dict) -> str:
     recs = sorted({r["recording"] for r in rows})
-    out = [f"Trained on {', '.join(Path(d).name for d in cfg['data'])}; {cfg['epochs']} epochs at most, "
+    out = [f"Trained on {', '.join(Path(d).name for d in cfg['data'])} (one row in {cfg.get('rows_every', 1)}); "
+           f"{cfg['epochs']} epochs at most, "
            f"{cfg['time_limit_min']} min wall-time limit, seed {cfg['train_seed']}. Closed loop on "
            f"{', '.join(recs)} (intervention: |offset| > 1 m or |heading| > 0.2 rad).", "",
            "| model | parameters | epochs | train min | median first intervention s | median autonomy % | "
@@ -78,10 +79,12 @@ def main() -> int:
     ap.add_argument("--time-limit-min", type=float, default=2.0)
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--rows-every", type=int, default=1, help="train on every N-th row (passed to models.train)")
     ap.add_argument("--reuse", action="store_true", help="reuse checkpoints already in the checkpoint folder")
     ap.add_argument("--ckpt-dir", default=None)
     ap.add_argument("--out", default="benchmarks/results/table2_real")
     args = ap.parse_args()
+    args.train_extra = ["--rows-every", str(args.rows_every)]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     out = Path(args.out)
     ckpt_dir = Path(args.ckpt_dir or ROOT / "data" / f"{out.name}_ckpt")
@@ -108,7 +111,7 @@ def main() -> int:
             rows.append({**r, "model": name, "parameters": "" if name in ("zero", "bias") else f"{params:,}",
                          "epochs_trained": "" if name in ("zero", "bias") else epochs_trained,
                          "train_min": "" if train_s is None or name in ("zero", "bias") else round(train_s / 60, 1)})
-        cfg = {"data": args.data, "eval_data": args.eval_data, "epochs": args.epochs,
+        cfg = {"data": args.data, "eval_data": args.eval_data, "epochs": args.epochs, "rows_every": args.rows_every,
                "time_limit_min": args.time_limit_min, "train_seed": args.train_seed, "threads": args.threads}
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps({"config": cfg, "rows": rows}, indent=2, allow_nan=False) + "\n")
