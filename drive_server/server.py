@@ -57,8 +57,8 @@ class DriveServer:
         self.log_dir = Path(log_dir)
         self.record_frames = record_frames
         self.write_logs = write_logs
-        self.frame_handler = FrameHandler(pilot, target_speed_mph=self.target_speed_mph, fixed_dt_s=fixed_dt_s,
-                                   record_frames=record_frames)
+        self.frame_handler = FrameHandler(pilot, target_speed_mph=self.target_speed_mph,
+                                          fixed_dt_s=fixed_dt_s, record_frames=record_frames)
         self.connections: dict[str, Connection] = {}
         self.closed_runs: list[Path] = []
         self.totals = RunStats("server", keep_all=False)   # every frame of every connection

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import math
 import socket
+import time
 import urllib.error
 import urllib.request
 
@@ -18,6 +18,14 @@ from drive_server.runlog import CSV_COLUMNS, read_rows
 from drive_server.simclient import SimulatorClient
 
 from conftest import wait_for
+
+
+@pytest.fixture(autouse=True)
+def server_survives(server):
+    """After every test of this module, on its own: the server is up and never printed a traceback."""
+    yield
+    assert server.alive(), server.stderr_text()[-2000:]
+    assert "Traceback" not in server.stderr_text(), server.stderr_text()[-2000:]
 
 TOL = 1e-5   # reply strings carry 6 decimals; ONNX Runtime vs torch differ by ~1e-7
 
@@ -170,19 +178,28 @@ def test_decimal_comma_telemetry_is_parsed_and_answered_in_kind(server, fixture_
     assert float(row["telemetry_steering_deg"]) == pytest.approx(-2.5)
 
 
+def _listen_until(sim, done, timeout_s: float = 20.0) -> None:
+    """Receive (answering and counting engine packets) until done() or the timeout; no event may arrive."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        assert time.monotonic() < deadline, (sim.pings_sent, sim.pongs_received)
+        with pytest.raises(TimeoutError):
+            sim.receive_command(timeout_s=0.1)       # PONGs are counted and skipped, no event
+
+
 def test_engine_pings_are_answered(server):
     with SimulatorClient(server.host, server.port, timeout_s=5) as sim:
-        # connect() sent one PING already; send another and wait for both PONGs
+        # connect() sent one PING already; send another: every PING gets exactly one PONG
         sim.send_ping()
-        with pytest.raises(TimeoutError):
-            sim.receive_command(timeout_s=1.0)       # PONGs are skipped, no event arrives
-        assert sim.pongs_received == 2
+        _listen_until(sim, lambda: sim.pongs_received >= 2)
+        assert (sim.pings_sent, sim.pongs_received) == (2, 2)
         # and it keeps pinging like the Unity client's ping thread (every 25 s; faster here), or
         # engineio 3 would drop the session after 30 s without a ping
-        sim.ping_interval_s = 0.2
-        with pytest.raises(TimeoutError):
-            sim.receive_command(timeout_s=1.1)
-        assert sim.pings_sent >= 5 and sim.pongs_received >= 5
+        sim.ping_interval_s = 0.05
+        _listen_until(sim, lambda: sim.pings_sent >= 6)
+        sim.ping_interval_s = 60.0
+        _listen_until(sim, lambda: sim.pongs_received >= sim.pings_sent)
+        assert sim.pongs_received == sim.pings_sent >= 6
 
 
 def test_reply_goes_only_to_the_asking_client(server, fixture_frames):
@@ -280,12 +297,6 @@ def test_default_bind_is_loopback(server):
     if lan_ip and not lan_ip.startswith("127."):
         with pytest.raises(OSError):
             socket.create_connection((lan_ip, server.port), timeout=2).close()
-
-
-def test_server_survived_everything(server):
-    assert server.alive()
-    assert "Traceback" not in server.stderr_text()
-    assert math.isfinite(server.port)
 
 
 @pytest.mark.parametrize("raw", ["", "9", "4", "42", "4x", "41", "2probe", "40/nope,"])

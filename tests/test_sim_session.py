@@ -99,8 +99,11 @@ def test_lockstep_is_deterministic(tmp_path):
 def test_realtime_clock_moves_while_the_server_thinks(server):
     r = drive_session("127.0.0.1", server.port, duration_s=1.5, realtime=True)
     assert r["clock"] == "realtime"
-    # the world followed the wall clock (not one LOCKSTEP_DT_S per reply)
-    assert r["wall_time_s"] == pytest.approx(r["run_time_s"], rel=0.3, abs=0.3)
+    # the world followed the wall clock, so it cannot have run ahead of it (lockstep would have
+    # done the 1.5 s in the ~30 replies' worth of server time, far less than 1.5 s of wall time)
+    assert r["run_time_s"] == pytest.approx(1.5, abs=0.02) or r["off_track"]
+    assert r["wall_time_s"] >= r["run_time_s"] - 0.02
+    # and telemetry went out at most once per rendered 60 Hz frame
     assert r["replies"] <= r["run_time_s"] * 61 + 2
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from drive_server.sim import PHYSICS_DT_S
 # the Unity car's units (steering ±1 = ±25°) and steering response, shared with models.closedloop
-from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S, STEER_TAU_S  # noqa: F401
+from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S, STEER_TAU_S, clamp_steering  # noqa: F401
 
 MAX_SPEED_MPH = 30.0
 WHEELBASE_M = 2.6
@@ -86,7 +86,7 @@ class Car:
         [-1, 1] (negative: foot brake)."""
         if not (math.isfinite(steering) and math.isfinite(throttle)):
             raise ValueError(f"non-finite command steering={steering} throttle={throttle}")
-        self.steering_cmd = min(1.0, max(-1.0, float(steering)))
+        self.steering_cmd = clamp_steering(steering)
         self.throttle_cmd = min(1.0, max(-1.0, float(throttle)))
 
     def step(self) -> None:
