@@ -71,3 +71,20 @@ def test_channel_order_mistake_would_be_caught():
     x, _ = _training_inputs(spec)
     assert not torch.equal(x, x.flip(1))
     assert float((x - x.flip(1)).abs().mean()) > 0.01
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_onnx_frame_path_feeds_the_training_image_bit_for_bit(name, tmp_path):
+    """The default ONNX path feeds the uint8 model image (normalized inside the graph, by the
+    same operations as to_input_tensor): that image equals training's, bit for bit."""
+    spec = SPECS[name]
+    arch = "nvidia" if name == "nvidia" else "laksnet"
+    rows = read_recording(FIXTURE).rows[:12]
+    ds = SteeringDataset(make_samples(rows, side_cameras=False), spec)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "m.pt", create_model(arch), arch, {}, spec, {"test": True})
+    pilot = Pilot(ckpt, device="cpu", runtime="onnx")
+    for i, sample in enumerate(ds.samples):
+        telemetry = parse_telemetry(format_telemetry(0.0, 0.0, 10.0, sample.path.read_bytes()))
+        pilot.predict_jpeg(telemetry.jpeg)
+        assert np.array_equal(pilot._frames.batch[0], ds[i][0].numpy()), f"frame {i}"
