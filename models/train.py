@@ -212,9 +212,10 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
     if not train_samples:
         raise ValueError("no training samples (check --data and --val-fraction)")
     if ctx.is_main:
-        log.info("%d training rows -> %d samples (side cameras %s, correction %.3f); %d validation frames",
-                 len(train_rows), len(train_samples), config.side_cameras, config.steering_correction,
-                 len(val_samples))
+        side = (f"geometric labels, return within {config.augment.return_distance_m:g} m"
+                if config.side_labels == "geometric" else f"correction {config.steering_correction:.3f}")
+        log.info("%d training rows -> %d samples (side cameras %s, %s); %d validation frames",
+                 len(train_rows), len(train_samples), config.side_cameras, side, len(val_samples))
     train_ds = SteeringDataset(train_samples, spec, config.augment, seed=config.seed, cache=config.cache,
                                progress=show, cache_dir=config.cache_dir)
     val_ds = SteeringDataset(val_samples, spec, None, cache=config.cache, progress=show,
