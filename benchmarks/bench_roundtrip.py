@@ -1,6 +1,7 @@
 """Round trip per frame: our drive server vs a Udacity-style drive.py, side by side in one run.
 
     nice python benchmarks/bench_roundtrip.py [--model checkpoints/laksnet.pt] [--frames 500] [--rounds 3]
+    nice python benchmarks/bench_roundtrip.py --dashboard [--watcher page|browser] [--rounds 6]
 
 Every server runs as its own process on an ephemeral loopback port; a simulator-like client
 (drive_server.simclient: raw WebSocket, no CONNECT, N4 strings, real 320x160 JPEGs from
@@ -9,6 +10,13 @@ round after round, so that load from other programs hits them alike; the numbers
 medians over rounds. Also prints the per-stage split (transport / decode / preprocess /
 inference): for our server from its own run log, for the baseline measured in this process on
 the same frames with the baseline's code path.
+
+--dashboard measures what the live dashboard costs the control loop instead: one server of ours,
+rounds with the page closed and open in turn (ABBA order, so drift hits both alike). "Open" is
+a watcher doing what the page does (--watcher page, the default: a separate process that polls
+/dashboard.json every 100 ms after each answer and fetches camera.jpg + input.bmp for every new
+frame, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
+puts the browser's own CPU use on the machine).
 """
 from __future__ import annotations
 
@@ -82,6 +90,168 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
     return out
 
 
+def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
+    """What dashboard.js does, in a separate process, while `watching` is set: poll the numbers
+    every POLL_MS after each answer; for every new frame, fetch its two pictures (one pair in
+    flight at a time). counts: [polls, picture pairs]."""
+    import http.client
+    from urllib.parse import urlsplit
+
+    from drive_server.dashboard import POLL_MS
+
+    u = urlsplit(base_url)
+    conn = http.client.HTTPConnection(u.hostname, u.port, timeout=10)   # keep-alive, as a browser
+
+    def fetch(path: str) -> bytes:
+        conn.request("GET", path)
+        resp = conn.getresponse()
+        return resp.read()
+
+    shown = None
+    while not stop.is_set():
+        if not watching.wait(0.05):
+            continue
+        t0 = time.perf_counter()
+        seq = json.loads(fetch("/dashboard.json")).get("image_seq")
+        counts[0] += 1
+        if seq is not None and seq != shown:
+            fetch(f"/dashboard/camera.jpg?seq={seq}")
+            fetch(f"/dashboard/input.bmp?seq={seq}")
+            counts[1] += 1
+            shown = seq
+        time.sleep(max(0.0, POLL_MS / 1e3 - (time.perf_counter() - t0)))
+    conn.close()
+
+
+def _browser():
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_dashboard import find_browser
+    found = find_browser()
+    if found is None:
+        raise SystemExit("--watcher browser: no chromium + chromedriver installed")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = found[0]
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu", "--window-size=1400,1000"):
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(executable_path=found[1]), options=opts)
+
+
+def cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, all threads) of a process so far, from /proc (Linux)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def dashboard_cost(args, model: Path, frames, tmp: Path, env: dict) -> int:
+    """Round trip of our default server with the dashboard closed and open, same process."""
+    import multiprocessing as mp
+
+    cmd = [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0", "--log-level", "WARNING",
+           "--log-dir", str(tmp / "runs_dash")]
+    proc = start_process(cmd, env=env, timeout_s=120)
+    base_url = f"http://127.0.0.1:{proc.port}"
+    ctx = mp.get_context("spawn")
+    driver = _browser() if args.watcher == "browser" else None
+    watching = stop = counts = watcher = None
+    if driver is None:        # started once, before the rounds: its start-up is not timed
+        watching, stop, counts = ctx.Event(), ctx.Event(), ctx.Array("l", 2)
+        watcher = ctx.Process(target=watch_like_the_page, args=(base_url, watching, stop, counts), daemon=True)
+        watcher.start()
+    results: dict[str, list[dict]] = {"page closed": [], "page open": []}
+
+    def server_counts() -> dict:
+        import urllib.request
+        return json.loads(urllib.request.urlopen(base_url + "/dashboard.json", timeout=10).read())["dashboard"]
+
+    try:
+        for rnd in range(args.rounds):
+            order = ("page closed", "page open") if rnd % 2 == 0 else ("page open", "page closed")
+            for mode in order:
+                if mode == "page open":
+                    before = server_counts()
+                    if driver is not None:
+                        driver.get(base_url + "/")
+                    else:
+                        watching.set()
+                    deadline = time.monotonic() + 60      # the page is up and polling before the round
+                    while server_counts()["polls"] < before["polls"] + 4 and time.monotonic() < deadline:
+                        time.sleep(0.1)
+                before = server_counts()
+                runs_before = set((tmp / "runs_dash").glob("*/"))
+                cpu0 = cpu_s(proc.proc.pid)
+                t0 = time.perf_counter()
+                try:
+                    res = replay(frames, "127.0.0.1", proc.port, timeout_s=30,
+                                 loops=1 + args.frames // len(frames), warmup=args.warmup)
+                finally:
+                    wall = time.perf_counter() - t0
+                    cpu1 = cpu_s(proc.proc.pid)
+                    after = server_counts()
+                    if mode == "page open":
+                        if driver is not None:
+                            driver.get("about:blank")
+                        else:
+                            watching.clear()
+                        time.sleep(0.5)         # the last requests are answered before the next round
+                rtt = np.asarray(res.round_trip_ms[:args.frames])
+                # the server's own time per frame (telemetry in -> reply sent), from its run log
+                run = None
+                deadline = time.monotonic() + 10
+                while run is None and time.monotonic() < deadline:
+                    new = [d for d in (tmp / "runs_dash").glob("*/") if d not in runs_before
+                           and (d / "summary.json").exists()]
+                    run = json.loads((new[0] / "summary.json").read_text()) if new else None
+                    time.sleep(0.05)
+                handler = run["latency_ms"] if run else {"p50": float("nan"), "p99": float("nan")}
+                cpu_ms = (cpu1 - cpu0) * 1e3 / res.replies if cpu0 is not None and cpu1 is not None else float("nan")
+                polls = (after["polls"] - before["polls"] - 1) / wall
+                renders = (after["renders"] - before["renders"]) / wall
+                results[mode].append({"p50": float(np.median(rtt)), "p90": float(np.percentile(rtt, 90)),
+                                      "p99": float(np.percentile(rtt, 99)), "fps": res.replies / res.wall_s,
+                                      "n": int(rtt.size), "handler_p50": handler["p50"],
+                                      "handler_p99": handler["p99"], "server_cpu_ms_per_frame": cpu_ms,
+                                      "page_polls_per_s": round(polls, 2),
+                                      "model_inputs_per_s": round(renders, 2)})
+                r = results[mode][-1]
+                print(f"round {rnd + 1} {mode:12s} p50 {r['p50']:6.3f} ms  p90 {r['p90']:6.3f} ms  "
+                      f"p99 {r['p99']:6.3f} ms  {r['fps']:4.0f} fps | server: handler p50 {r['handler_p50']:.3f} "
+                      f"p99 {r['handler_p99']:.3f} ms, CPU {cpu_ms:.3f} ms/frame | page: {polls:4.1f} polls/s, "
+                      f"{renders:4.1f} pictures/s", flush=True)
+    finally:
+        if driver is not None:
+            driver.quit()
+        if watcher is not None:
+            stop.set()
+            watcher.join(timeout=10)
+        proc.stop(timeout_s=15)
+    keys = ("p50", "p90", "p99", "fps", "handler_p50", "handler_p99", "server_cpu_ms_per_frame",
+            "page_polls_per_s", "model_inputs_per_s")
+    med = {mode: {k: statistics.median(r[k] for r in rs) for k in keys} for mode, rs in results.items() if rs}
+    closed, opened = med["page closed"], med["page open"]
+    ratio = opened["p50"] / closed["p50"]
+    print(f"\nmedians over {args.rounds} rounds of {args.frames} frames, watcher: {args.watcher}")
+    print("| dashboard | round trip p50 ms | p90 ms | p99 ms | frames/s | server handler p50 / p99 ms | "
+          "server CPU ms/frame | page polls/s | pictures/s |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for mode, m in med.items():
+        print(f"| {mode} | {m['p50']:.3f} | {m['p90']:.3f} | {m['p99']:.3f} | {m['fps']:.0f} | "
+              f"{m['handler_p50']:.3f} / {m['handler_p99']:.3f} | {m['server_cpu_ms_per_frame']:.3f} | "
+              f"{m['page_polls_per_s']:.1f} | {m['model_inputs_per_s']:.1f} |")
+    print(f"\nround trip p50 open/closed: {ratio:.3f} (goal <= 1.05: {'met' if ratio <= 1.05 else 'NOT met'}); "
+          f"p99 open/closed: {opened['p99'] / closed['p99']:.3f}; server handler p50 open/closed: "
+          f"{opened['handler_p50'] / closed['handler_p50']:.3f}; server CPU per frame open/closed: "
+          f"{opened['server_cpu_ms_per_frame'] / closed['server_cpu_ms_per_frame']:.3f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"watcher": args.watcher, "frames": args.frames, "rounds": results,
+                                               "medians": med, "p50_ratio_open_closed": ratio}, indent=2) + "\n")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=str(REPO / "checkpoints" / "laksnet.pt"),
@@ -91,6 +261,11 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", default=None, help="write all numbers here")
     ap.add_argument("--no-torch-variant", action="store_true", help="skip our server with --runtime torch")
+    ap.add_argument("--dashboard", action="store_true",
+                    help="measure the live dashboard's cost: our server with the page closed vs open")
+    ap.add_argument("--watcher", choices=("page", "browser"), default="page",
+                    help="with --dashboard: who watches (page: a process doing the page's requests; "
+                         "browser: the page in headless Chromium)")
     ap.add_argument("--before", default=None, metavar="DIR",
                     help="also run the server of another checkout (e.g. `git worktree add DIR REV`), "
                          "as 'ours before', to compare two versions in the same run")
@@ -115,6 +290,8 @@ def main() -> int:
 
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     py = sys.executable
+    if args.dashboard:
+        return dashboard_cost(args, model, frames, tmp, env)
     ours_cmd = [py, "-m", "drive_server", "--model", str(model), "--port", "0", "--log-level", "WARNING"]
     servers = {OURS: (ours_cmd + ["--log-dir", str(tmp / "runs_onnx")], 0.0)}
     cwd = {}

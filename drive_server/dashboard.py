@@ -5,14 +5,15 @@
                                latency (recent p50/p99 and the last LATENCY_POINTS values), frames/s,
                                errors and the last error text, run time, connections, checkpoint
     GET /dashboard/camera.jpg?seq=N   frame N's image exactly as the simulator sent it
-    GET /dashboard/input.png?seq=N    frame N as the network sees it: models.preprocess
+    GET /dashboard/input.bmp?seq=N    frame N as the network sees it: models.preprocess
                                       decode_jpeg + crop_resize (the pilot's own preprocessing)
 
 Cost to the control loop (docs/server.md, "Dashboard"): on every frame the server calls
 observe() **after** the reply has been sent; it keeps references (the telemetry dict and the
 FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
 when a page asks: a JSON poll reads the run statistics; an image request base64-decodes the
-frame it names, and the model input is decoded, preprocessed and PNG-encoded in a native thread
+frame it names, and the model input is decoded, preprocessed and written as a BMP (lossless, no compression:
+0.08 ms against 1.3 ms for PNG here) in a native thread
 (eventlet.tpool: OpenCV releases the GIL), so the hub that answers the simulator never waits for
 it; each picture is made once per frame however many pages watch. The page polls (why polling and
 not SSE or a Socket.IO namespace: docs/server.md).
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import socket
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -61,17 +63,29 @@ def _r(value, digits: int = 4):
     return None if value is None else round(float(value), digits)
 
 
-def model_input_png(jpeg: bytes, spec) -> bytes:
-    """The model's input image of one frame, as PNG: decode_jpeg + crop_resize, the functions the
-    pilot's preprocessing is made of. A YUV model's planes are shown as R, G, B (what it sees)."""
+def model_input_bmp(jpeg: bytes, spec) -> bytes:
+    """The model's input image of one frame, as an uncompressed BMP (lossless and nearly free to
+    write): decode_jpeg + crop_resize, the functions the pilot's preprocessing is made of. A YUV
+    model's planes are shown as R, G, B (what it sees)."""
     img = crop_resize(decode_jpeg(jpeg), spec)
-    ok, png = cv2.imencode(".png", img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, bmp = cv2.imencode(".bmp", img[..., ::-1])
     if not ok:
-        raise ValueError("PNG encoding failed")
-    return png.tobytes()
+        raise ValueError("BMP encoding failed")
+    return bmp.tobytes()
+
+
+def _no_delay(environ) -> None:
+    """TCP_NODELAY on this HTTP connection (as transport.py does for WebSockets): a 40 KB picture
+    written in two pieces otherwise waits ~40 ms for the browser's delayed ACK (Nagle)."""
+    try:
+        environ["eventlet.input"].get_socket().setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    except (KeyError, AttributeError, OSError):
+        pass
 
 
 def _image_type(data: bytes) -> str:
+    if data[:2] == b"BM":
+        return "image/bmp"
     return "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
 
 
@@ -84,7 +98,7 @@ class Dashboard:
         self._latest = None             # (seq, sid, FrameRecord) of the last answered frame
         self._image = None              # (seq, sid, telemetry dict) of the last frame that was steered on
         self._pinned: collections.OrderedDict = collections.OrderedDict()   # seq -> (sid, dict)
-        self._input_png: tuple[int, bytes] | None = None
+        self._input_img: tuple[int, bytes] | None = None
         self._camera: tuple[int, bytes] | None = None
         self._render_lock = threading.Lock()
         self._fps_samples: collections.deque = collections.deque(maxlen=64)
@@ -220,32 +234,32 @@ class Dashboard:
         return found
 
     def model_input(self, seq: int | None) -> tuple[int, bytes] | None:
-        cached = self._input_png
+        cached = self._input_img
         if cached is not None and cached[0] == seq:
             return cached
         found = self._frame_bytes(seq)
         if found is None:
             return None
         seq, jpeg = found
-        png = self._offload(self._render, seq, jpeg)
-        if png is None:
+        img = self._offload(self._render, seq, jpeg)
+        if img is None:
             return None
-        self._input_png = (seq, png)
-        return self._input_png
+        self._input_img = (seq, img)
+        return self._input_img
 
     def _render(self, seq: int, jpeg: bytes) -> bytes | None:
         """In a native thread: one render per frame, however many pages ask at once."""
         with self._render_lock:
-            cached = self._input_png
+            cached = self._input_img
             if cached is not None and cached[0] == seq:
                 return cached[1]
             try:
-                png = model_input_png(jpeg, self.server.pilot.spec)
+                img = model_input_bmp(jpeg, self.server.pilot.spec)
             except Exception:  # noqa: BLE001 - a page must never take the server down
                 log.warning("dashboard: could not render frame %d", seq, exc_info=True)
                 return None
             self.renders += 1
-            return png
+            return img
 
     # ------------------------------------------------------------------ Flask routes
     def register(self, app) -> None:
@@ -264,12 +278,14 @@ class Dashboard:
                 return None
 
         def image(found) -> Response:
+            _no_delay(request.environ)
             if found is None:
                 return respond(b"no frame yet\n", "text/plain", **{"X-Frame-Seq": ""}), 404
             seq, data = found
             return respond(data, _image_type(data), **{"X-Frame-Seq": str(seq)})
 
         def state():
+            _no_delay(request.environ)
             resp = jsonify(self.state())
             resp.headers.update(COMMON_HEADERS)
             return resp
@@ -280,7 +296,7 @@ class Dashboard:
         app.add_url_rule("/dashboard.css", "dashboard_css",
                          lambda: respond(PAGE_CSS, "text/css"))
         app.add_url_rule("/dashboard/camera.jpg", "dashboard_camera", lambda: image(self.camera(seq_arg())))
-        app.add_url_rule("/dashboard/input.png", "dashboard_input", lambda: image(self.model_input(seq_arg())))
+        app.add_url_rule("/dashboard/input.bmp", "dashboard_input", lambda: image(self.model_input(seq_arg())))
 
     def page(self):
         from flask import Response

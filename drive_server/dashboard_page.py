@@ -1,7 +1,7 @@
 """The dashboard page (drive_server.dashboard): static HTML, CSS and JS, no client text in them.
 
 The page polls /dashboard.json every POLL_MS and, when a new frame is there and the previous
-pictures have arrived, fetches /dashboard/camera.jpg and /dashboard/input.png for that frame.
+pictures have arrived, fetches /dashboard/camera.jpg and /dashboard/input.bmp for that frame.
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
 """
@@ -234,7 +234,7 @@ PAGE_JS = r"""
     if (imagesBusy || seq === null || seq === shownSeq) return;
     imagesBusy = true;
     Promise.all([fetchImage("/dashboard/camera.jpg?seq=" + seq, "camera"),
-                 fetchImage("/dashboard/input.png?seq=" + seq, "input")])
+                 fetchImage("/dashboard/input.bmp?seq=" + seq, "input")])
       .then(() => { shownSeq = seq; document.body.dataset.imageSeq = String(seq); })
       .catch(() => {})
       .finally(() => { imagesBusy = false; });

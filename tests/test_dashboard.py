@@ -138,16 +138,18 @@ def test_pictures_are_the_received_frame_and_the_pilots_model_input(dash_server,
     assert cam.headers["X-Frame-Seq"] == str(seq) and cam.headers["Content-Type"] == "image/jpeg"
     assert jpeg in fixture_frames                      # exactly the bytes the simulator sent
     before = state(dash_server)["dashboard"]["renders"]
-    png = get(dash_server, f"/dashboard/input.png?seq={seq}").read()
-    png2 = get(dash_server, f"/dashboard/input.png?seq={seq}").read()
-    assert png == png2 and state(dash_server)["dashboard"]["renders"] == before + 1   # made once
-    shown = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    inp = get(dash_server, f"/dashboard/input.bmp?seq={seq}")
+    bmp = inp.read()
+    assert inp.headers["Content-Type"] == "image/bmp" and inp.headers["X-Frame-Seq"] == str(seq)
+    assert get(dash_server, f"/dashboard/input.bmp?seq={seq}").read() == bmp
+    assert state(dash_server)["dashboard"]["renders"] == before + 1          # made once per frame
+    shown = cv2.imdecode(np.frombuffer(bmp, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     spec = load_checkpoint(Path(s["model"]["checkpoint"])).preprocess
     np.testing.assert_array_equal(shown, crop_resize(decode_jpeg(jpeg), spec))
 
 
 def test_other_origins_and_hosts_are_refused(dash_server):
-    for path in ("/", "/dashboard.json", "/dashboard.js", "/dashboard/camera.jpg", "/dashboard/input.png"):
+    for path in ("/", "/dashboard.json", "/dashboard.js", "/dashboard/camera.jpg", "/dashboard/input.bmp"):
         for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"}, {"Host": "evil.example"}):
             with pytest.raises(urllib.error.HTTPError) as err:
                 get(dash_server, path, headers)
@@ -200,16 +202,23 @@ def find_browser() -> tuple[str, str] | None:
     return (browser, driver) if browser and driver else None
 
 
+def no_browser(reason: str):
+    """Skip (locally), or fail where the browser test must run (.ci/run sets LAKSNET_REQUIRE_BROWSER)."""
+    if os.environ.get("LAKSNET_REQUIRE_BROWSER"):
+        pytest.fail(reason + ", and LAKSNET_REQUIRE_BROWSER is set")
+    pytest.skip(reason)
+
+
 def open_chromium(width: int = 1400, height: int = 1000):
-    """Headless Chromium through Selenium, or pytest.skip saying what is missing."""
+    """Headless Chromium through Selenium, or a skip saying what is missing."""
     found = find_browser()
     if found is None:
-        pytest.skip("no Chromium + chromedriver installed (Debian: apt-get install chromium chromium-driver)")
+        no_browser("no Chromium + chromedriver installed (Debian: apt-get install chromium chromium-driver)")
     try:
         from selenium import webdriver
         from selenium.webdriver.chrome.service import Service
     except ImportError:
-        pytest.skip("selenium is not installed (pip install selenium)")
+        no_browser("selenium is not installed (pip install selenium)")
     opts = webdriver.ChromeOptions()
     opts.binary_location = found[0]
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
