@@ -14,8 +14,8 @@ the same frames with the baseline's code path.
 --dashboard measures what the live dashboard costs the control loop instead: one server of ours,
 rounds with the page closed and open in turn (ABBA order, so drift hits both alike). "Open" is
 a watcher doing what the page does (--watcher page, the default: a separate process that polls
-/dashboard.json every 100 ms after each answer and fetches camera.jpg + input.bmp for every new
-frame, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
+/dashboard.json?pictures=SEQ every 100 ms after each answer, getting the pictures of every new
+frame in the answer, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
 puts the browser's own CPU use on the machine).
 """
 from __future__ import annotations
@@ -92,8 +92,8 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
 
 def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
     """What dashboard.js does, in a separate process, while `watching` is set: poll the numbers
-    every POLL_MS after each answer; for every new frame, fetch its two pictures (one pair in
-    flight at a time). counts: [polls, picture pairs]."""
+    every POLL_MS after each answer, saying which frame's pictures it has (the answer then
+    carries the pictures of a newer frame). counts: [polls, picture pairs]."""
     import http.client
     from urllib.parse import urlsplit
 
@@ -112,13 +112,11 @@ def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
         if not watching.wait(0.05):
             continue
         t0 = time.perf_counter()
-        seq = json.loads(fetch("/dashboard.json")).get("image_seq")
+        pictures = json.loads(fetch(f"/dashboard.json?pictures={shown or 'none'}")).get("pictures")
         counts[0] += 1
-        if seq is not None and seq != shown:
-            fetch(f"/dashboard/camera.jpg?seq={seq}")
-            fetch(f"/dashboard/input.bmp?seq={seq}")
+        if pictures:
             counts[1] += 1
-            shown = seq
+            shown = pictures["seq"]
         time.sleep(max(0.0, POLL_MS / 1e3 - (time.perf_counter() - t0)))
     conn.close()
 

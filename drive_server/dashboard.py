@@ -4,6 +4,8 @@
     GET /dashboard.json        the numbers: steering, speed, throttle and the controller's terms,
                                latency (recent p50/p99 and the last LATENCY_POINTS values), frames/s,
                                errors and the last error text, run time, connections, checkpoint
+        ?pictures=SEQ|none     ... and, when the latest frame is not SEQ, its two pictures as data
+                               URLs (what the page asks: one request per update)
     GET /dashboard/camera.jpg?seq=N   frame N's image exactly as the simulator sent it
     GET /dashboard/input.bmp?seq=N    frame N as the network sees it: models.preprocess
                                       decode_jpeg + crop_resize (the pilot's own preprocessing)
@@ -11,8 +13,8 @@
 Cost to the control loop (docs/server.md, "Dashboard"): on every frame the server calls
 observe() **after** the reply has been sent; it keeps references (the telemetry dict and the
 FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
-when a page asks: a JSON poll reads the run statistics; an image request base64-decodes the
-frame it names, and the model input is decoded, preprocessed and written as a BMP (lossless, no compression:
+when a page asks: a JSON poll reads the run statistics; the camera picture is the frame's own
+base64 text from the telemetry (or its bytes, base64-decoded), never re-encoded; the model input is decoded, preprocessed and written as a BMP (lossless, no compression:
 0.08 ms against 1.3 ms for PNG here) in a native thread
 (eventlet.tpool: OpenCV releases the GIL), so the hub that answers the simulator never waits for
 it; each picture is made once per frame however many pages watch. The page polls (why polling and
@@ -25,6 +27,7 @@ that allows only its own script and style.
 """
 from __future__ import annotations
 
+import base64
 import collections
 import logging
 import socket
@@ -50,10 +53,8 @@ POLL_MS = 100
 LATENCY_POINTS = 150
 #: Frames a page may still ask for by number (the ones it was told about most recently).
 PINNED_FRAMES = 8
-#: The page is "watching" while it polled within this many seconds.
-WATCH_TIMEOUT_S = 2.0
 
-CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob:; connect-src 'self'; "
+CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
        "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 COMMON_HEADERS = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
                   "Referrer-Policy": "no-referrer", "X-Frame-Options": "DENY"}
@@ -99,13 +100,13 @@ class Dashboard:
         self._image = None              # (seq, sid, telemetry dict) of the last frame that was steered on
         self._pinned: collections.OrderedDict = collections.OrderedDict()   # seq -> (sid, dict)
         self._input_img: tuple[int, bytes] | None = None
+        self._input_b64: tuple[int, str] | None = None
         self._camera: tuple[int, bytes] | None = None
         self._render_lock = threading.Lock()
         self._fps_samples: collections.deque = collections.deque(maxlen=64)
         self.renders = 0                # model inputs decoded + preprocessed + encoded for pages
         self.camera_served = 0          # camera images handed out (base64-decoded, never re-encoded)
         self.polls = 0
-        self.last_poll_s: float | None = None
         if offload is None:
             from eventlet import tpool
             offload = tpool.execute
@@ -119,16 +120,13 @@ class Dashboard:
         if args and rec.event == "steer" and not rec.error:
             self._image = (self.seq, sid, args[0])
 
-    @property
-    def watching(self) -> bool:
-        return self.last_poll_s is not None and time.monotonic() - self.last_poll_s < WATCH_TIMEOUT_S
-
     # ------------------------------------------------------------------ what a poll returns
-    def state(self) -> dict:
+    def state(self, pictures_shown: str | None = None) -> dict:
+        """The numbers; with pictures_shown (the seq of the pictures the page has, or 'none'),
+        also the pictures of the latest frame as data URLs when it is another frame."""
         srv = self.server
         now = time.monotonic()
         self.polls += 1
-        self.last_poll_s = now
         totals = srv.totals.snapshot()
         fps = self._frames_per_s(now, totals["telemetry_total"])
         latest, image = self._latest, self._image
@@ -175,7 +173,24 @@ class Dashboard:
                               "inference": _r(rec.inference_ms, 3)},
                 "run_time_s": self._run_time(conn) if conn is not None else None,
             }
+        if pictures_shown is not None and image is not None and pictures_shown != str(image[0]):
+            out["pictures"] = self.pictures(image)
         return out
+
+    def pictures(self, image) -> dict | None:
+        """Frame `image`'s camera picture (the telemetry's own base64: no decode, no encode) and
+        its model input (rendered once, in a native thread), as data URLs."""
+        seq, _, data = image
+        camera_b64 = data["image"]
+        rendered = self.model_input(seq)
+        if rendered is None:
+            return None
+        if self._input_b64 is None or self._input_b64[0] != seq:
+            self._input_b64 = (seq, base64.b64encode(rendered[1]).decode("ascii"))
+        self.camera_served += 1
+        head = base64.b64decode(camera_b64[:12])
+        return {"seq": seq, "camera": f"data:{_image_type(head)};base64,{camera_b64}",
+                "input": f"data:image/bmp;base64,{self._input_b64[1]}"}
 
     def _connection(self, conn) -> dict:
         st = conn.stats
@@ -286,7 +301,7 @@ class Dashboard:
 
         def state():
             _no_delay(request.environ)
-            resp = jsonify(self.state())
+            resp = jsonify(self.state(request.args.get("pictures")))
             resp.headers.update(COMMON_HEADERS)
             return resp
 

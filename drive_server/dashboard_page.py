@@ -1,7 +1,8 @@
 """The dashboard page (drive_server.dashboard): static HTML, CSS and JS, no client text in them.
 
-The page polls /dashboard.json every POLL_MS and, when a new frame is there and the previous
-pictures have arrived, fetches /dashboard/camera.jpg and /dashboard/input.bmp for that frame.
+The page polls /dashboard.json?pictures=SEQ every POLL_MS (after each answer); SEQ is the frame
+whose pictures it shows, and the answer carries the latest frame's two pictures (data URLs) only
+when that is another frame: one request per update.
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
 """
@@ -172,10 +173,8 @@ PAGE_JS = r"""
   const $ = (id) => document.getElementById(id);
   let pollMs = 100;
   let shownSeq = null;        // frame whose pictures are on the page
-  let imagesBusy = false;     // pictures of a frame are being fetched
   let lastFrameSeq = null, lastFrameChange = 0;
   const updateTimes = [];
-  const blobUrls = {};
 
   function num(v, digits) {
     return (v === null || v === undefined || !Number.isFinite(Number(v))) ? "–" : Number(v).toFixed(digits);
@@ -214,30 +213,14 @@ PAGE_JS = r"""
     setText("status", text);
   }
 
-  function fetchImage(url, imgId) {
-    return fetch(url, { cache: "no-store" }).then((r) => {
-      if (!r.ok) throw new Error("HTTP " + r.status);
-      return r.blob();
-    }).then((blob) => {
-      const u = URL.createObjectURL(blob);
-      const img = $(imgId);
-      return new Promise((resolve) => {
-        img.onload = img.onerror = () => resolve();
-        img.src = u;
-        if (blobUrls[imgId]) URL.revokeObjectURL(blobUrls[imgId]);
-        blobUrls[imgId] = u;
-      });
-    });
-  }
-
-  function loadPictures(seq) {
-    if (imagesBusy || seq === null || seq === shownSeq) return;
-    imagesBusy = true;
-    Promise.all([fetchImage("/dashboard/camera.jpg?seq=" + seq, "camera"),
-                 fetchImage("/dashboard/input.bmp?seq=" + seq, "input")])
-      .then(() => { shownSeq = seq; document.body.dataset.imageSeq = String(seq); })
-      .catch(() => {})
-      .finally(() => { imagesBusy = false; });
+  function showPictures(p) {
+    // data: URLs the server made (image types it chose, base64 it checked): a property, not markup
+    if (!p || typeof p.camera !== "string" || !p.camera.startsWith("data:image/") ||
+        typeof p.input !== "string" || !p.input.startsWith("data:image/bmp;base64,")) return;
+    $("camera").src = p.camera;
+    $("input").src = p.input;
+    shownSeq = p.seq;
+    document.body.dataset.imageSeq = String(p.seq);
   }
 
   function render(s) {
@@ -327,7 +310,7 @@ PAGE_JS = r"""
     if (!s.connections.length) setStatus("wait", "waiting for a simulator");
     else if (performance.now() - lastFrameChange < 1500) setStatus("live", "live");
     else setStatus("wait", "connected, no new frame");
-    loadPictures(s.image_seq);
+    showPictures(s.pictures);
   }
 
   function counted() {
@@ -345,7 +328,8 @@ PAGE_JS = r"""
   async function poll() {
     const t0 = performance.now();
     try {
-      const r = await fetch("/dashboard.json", { cache: "no-store" });
+      const r = await fetch("/dashboard.json?pictures=" + (shownSeq === null ? "none" : shownSeq),
+                            { cache: "no-store" });
       if (!r.ok) throw new Error("HTTP " + r.status);
       render(await r.json());
       counted();

@@ -148,6 +148,28 @@ def test_pictures_are_the_received_frame_and_the_pilots_model_input(dash_server,
     np.testing.assert_array_equal(shown, crop_resize(decode_jpeg(jpeg), spec))
 
 
+def test_the_page_gets_both_pictures_in_its_poll_only_for_a_new_frame(dash_server, stream, fixture_frames):
+    import base64
+
+    from models.checkpoint import load_checkpoint
+    from models.preprocess import crop_resize, decode_jpeg
+
+    s = json.loads(get(dash_server, "/dashboard.json?pictures=none").read())
+    p = s["pictures"]
+    assert p["seq"] == s["image_seq"]
+    assert p["camera"].startswith("data:image/jpeg;base64,") and p["input"].startswith("data:image/bmp;base64,")
+    jpeg = base64.b64decode(p["camera"].split(",", 1)[1], validate=True)
+    assert jpeg in fixture_frames                      # the simulator's own bytes
+    shown = cv2.imdecode(np.frombuffer(base64.b64decode(p["input"].split(",", 1)[1]), np.uint8),
+                         cv2.IMREAD_COLOR)[..., ::-1]
+    spec = load_checkpoint(Path(s["model"]["checkpoint"])).preprocess
+    np.testing.assert_array_equal(shown, crop_resize(decode_jpeg(jpeg), spec))
+    stream.stop()                                      # no new frame: no pictures in the answer
+    last = state(dash_server)["image_seq"]
+    assert "pictures" not in json.loads(get(dash_server, f"/dashboard.json?pictures={last}").read())
+    assert "pictures" not in state(dash_server)        # numbers only, unless asked
+
+
 def test_other_origins_and_hosts_are_refused(dash_server):
     for path in ("/", "/dashboard.json", "/dashboard.js", "/dashboard/camera.jpg", "/dashboard/input.bmp"):
         for headers in ({"Origin": "http://evil.example"}, {"Origin": "null"}, {"Host": "evil.example"}):
