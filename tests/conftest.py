@@ -1,12 +1,22 @@
 """Shared test fixtures: small seeded checkpoints, real fixture frames, real server processes."""
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import pytest
+
+# Training run by the tests (and their subprocesses) keeps its frame cache in a folder of its own,
+# never in the user's ~/.cache (models.cache.default_cache_dir reads this variable).
+_TEST_CACHE = tempfile.mkdtemp(prefix="laksnet-test-frame-cache-")
+os.environ["LAKSNET_CACHE_DIR"] = _TEST_CACHE
+atexit.register(shutil.rmtree, _TEST_CACHE, True)
 
 from drive_server.launch import ServerProcess, server_env, start_drive_server
 
