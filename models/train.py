@@ -58,6 +58,8 @@ class TrainConfig:
     out: str = "checkpoints/model.pt"
     seed: int = 0
     val_data: list[str] = field(default_factory=list)
+    fold: str | None = None                  # "I/K": k-fold by recording, recordings I, I+K, ... of
+                                             # `data` validate (whole recordings: drivers not trained on)
     val_fraction: float = 0.2
     block_rows: int = 100
     guard_rows: int = 5
@@ -181,6 +183,10 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
     # ---- data
     recs = read_recordings(config.data)
     val_recs = read_recordings(config.val_data) if config.val_data else []
+    if config.fold:
+        fold_i, fold_k = parse_fold(config.fold, len(recs))
+        val_recs = [r for j, r in enumerate(recs) if j % fold_k == fold_i]
+        recs = [r for j, r in enumerate(recs) if j % fold_k != fold_i]
     train_rows, val_rows = [], []
     # Optional label smoothing is per recording, before the split; validation keeps recorded steering.
     if val_recs:
@@ -188,7 +194,8 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
             train_rows += smooth_rows(r.rows, config.label_smooth_window)
         for r in val_recs:
             val_rows += r.rows
-        split = {"method": "val-data", "val_data": _recording_info(val_recs)}
+        split = {"method": f"k-fold by recording, fold {config.fold}" if config.fold else "val-data",
+                 "val_data": _recording_info(val_recs)}
     else:
         for r in recs:
             tr, va = split_by_time(r.rows, config.val_fraction, config.block_rows, config.guard_rows)
@@ -345,6 +352,19 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
     return out
 
 
+def parse_fold(text: str, n_recordings: int) -> tuple[int, int]:
+    """'I/K' -> (I, K), checked against the number of recordings."""
+    try:
+        i, k = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--fold wants I/K (e.g. 0/4), got {text!r}") from None
+    if not (k >= 2 and 0 <= i < k):
+        raise ValueError(f"--fold {text}: need K >= 2 and 0 <= I < K")
+    if n_recordings < k:
+        raise ValueError(f"--fold {text}: {n_recordings} recordings cannot make {k} folds")
+    return i, k
+
+
 def _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx) -> dict:
     """This epoch's model through the real-frame closed loop on config.loop_data (main process;
     the others wait): interventions per minute and autonomy over all those recordings."""
@@ -419,6 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--val-data", nargs="+", default=[], help="validation recordings (instead of a split)")
+    g.add_argument("--fold", default=None, metavar="I/K",
+                   help="k-fold by recording: recordings I, I+K, I+2K, ... of --data validate, whole")
     g.add_argument("--val-fraction", type=float, default=d.val_fraction,
                    help="share of each recording held out, in contiguous time blocks")
     p.add_argument("--block-rows", type=int, default=d.block_rows, help="rows per time block of the split")
@@ -477,7 +499,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         data=args.data, arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
         weight_decay=args.weight_decay, grad_clip_norm=args.grad_clip_norm, out=args.out, seed=args.seed, val_data=args.val_data,
-        val_fraction=0.0 if args.val_data else args.val_fraction, block_rows=args.block_rows,
+        fold=args.fold, val_fraction=0.0 if (args.val_data or args.fold) else args.val_fraction, block_rows=args.block_rows,
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
