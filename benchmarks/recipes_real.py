@@ -47,6 +47,18 @@ RECIPES: dict[str, list[str]] = {
 }
 
 
+def score_checkpoint(ckpt, recordings, baselines=()) -> list[dict]:
+    """Offline metrics (models.evaluate) and the real-frame closed loop for one checkpoint on
+    each recording: one dict per recording (baselines, if asked, as extra entries)."""
+    offline = {Path(r["recording"]).name: r for r in evaluate([ckpt], recordings)["results"]}
+    rows = []
+    for r in evaluate_closed_loop([ckpt], recordings, baselines=baselines, threads=1):
+        o = offline.get(r["recording"]) if r["checkpoint"] == str(ckpt) else None
+        rows.append({**r, **{k: (o[k] if o else None) for k in ("mse", "zero_mse", "mse_vs_zero", "pearson_r",
+                                                                "pearson_r_smoothed")}})
+    return rows
+
+
 def train(recipe: str, args, out: Path) -> float:
     cmd = ["nice", "-n", str(max(0, 10 - os.nice(0))), sys.executable, "-m", "models.train",
            "--data", *args.data, "--arch", args.arch, "--epochs", str(args.epochs), "--out", str(out),
@@ -100,11 +112,7 @@ def main() -> int:
         ckpt = ckpt_dir / f"{args.arch}_{recipe}.pt"
         if not (args.reuse and ckpt.exists()):
             log.info("training %s: %.0f s", recipe, train(recipe, args, ckpt))
-        offline = {Path(r["recording"]).name: r for r in evaluate([ckpt], args.eval_data)["results"]}
-        for r in evaluate_closed_loop([ckpt], args.eval_data, baselines=(), threads=1):
-            o = offline[r["recording"]]
-            rows.append({"recipe": recipe, **r, **{k: o[k] for k in ("mse", "zero_mse", "mse_vs_zero", "pearson_r",
-                                                                       "pearson_r_smoothed")}})
+        rows += [{"recipe": recipe, **r} for r in score_checkpoint(ckpt, args.eval_data)]
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps({"config": cfg, "recipes": {k: RECIPES[k] for k in args.recipes},
                                                         "rows": rows}, indent=2, allow_nan=False) + "\n")
