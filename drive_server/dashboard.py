@@ -14,11 +14,11 @@ Cost to the control loop (docs/server.md, "Dashboard"): on every frame the serve
 observe() **after** the reply has been sent; it keeps references (the telemetry dict and the
 FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
 when a page asks: a JSON poll reads the run statistics; the camera picture is the frame's own
-base64 text from the telemetry (or its bytes, base64-decoded), never re-encoded; the model input is decoded, preprocessed and written as a BMP (lossless, no compression:
-0.08 ms against 1.3 ms for PNG here) in a native thread
-(eventlet.tpool: OpenCV releases the GIL), so the hub that answers the simulator never waits for
-it; each picture is made once per frame however many pages watch. The page polls (why polling and
-not SSE or a Socket.IO namespace: docs/server.md).
+base64 text from the telemetry (or its bytes, base64-decoded), never re-encoded; the model input
+is decoded, preprocessed and written as a BMP (lossless, no compression: 0.08 ms against 1.3 ms
+for PNG here) in a native thread (eventlet.tpool: OpenCV releases the GIL), so the hub that
+answers the simulator never waits for it; each picture is made once per frame however many pages
+watch. The page polls (why polling and not SSE or a Socket.IO namespace: docs/server.md).
 
 Safety: everything sits behind the same drive_server.httpguard.OriginGuard as the Socket.IO
 path (loopback Host, same-machine Origin); the page is static, fills in every value with
@@ -183,7 +183,7 @@ class Dashboard:
         seq, _, data = image
         camera_b64 = data["image"]
         rendered = self.model_input(seq)
-        if rendered is None:
+        if rendered is None or rendered[0] != seq:
             return None
         if self._input_b64 is None or self._input_b64[0] != seq:
             self._input_b64 = (seq, base64.b64encode(rendered[1]).decode("ascii"))
