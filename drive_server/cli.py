@@ -135,7 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     from drive_server.httpguard import is_loopback
 
     if not is_loopback(server.bound_host):
-        log.warning("listening on %s: other machines can connect", server.bound_host)
+        origins = ", ".join(args.allow_origin) or "none"
+        log.warning("listening on %s:%s beyond this machine: any program that can reach this address can "
+                    "drive the car (the WebSocket) and read the status page, dashboard and camera frames; "
+                    "there is no authentication. Browser pages are let in only from this machine and "
+                    "--allow-origin (%s)", server.bound_host, server.bound_port, origins)
 
     if session_fn is None:
         reason = server.serve(sock)

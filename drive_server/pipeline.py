@@ -137,6 +137,7 @@ class FrameHandler:
         frozen (a frame we could not steer on must not wind it up), and only a braking output is
         sent: the car never accelerates blind.
         """
+        error = protocol.printable(error, 300)     # client text: one line in the log and the CSV
         if not quiet:
             log.warning("%s: unusable frame, safe command sent: %s", conn.name, error)
         throttle = 0.0
@@ -153,7 +154,7 @@ def _readable_speed(data: object) -> float | None:
     """The speed of a telemetry that is otherwise unusable, when it can still be read."""
     if isinstance(data, dict) and "speed" in data:
         try:
-            return protocol.parse_number(data["speed"])[0]
+            return protocol.parse_field("speed", data["speed"])[0]
         except protocol.ProtocolError:
             return None
     return None

@@ -24,6 +24,12 @@ MAX_SPEED_MPH = 30.0
 
 TELEMETRY_FIELDS = ("steering_angle", "throttle", "speed", "image")
 
+#: Physical ranges of the telemetry numbers; a value outside is refused (a safe reply), never
+#: used: the car's top speed is 30 mph, its wheel turns 25 degrees, its throttle input is -1..1.
+#: The bounds are generous (a modified simulator may go faster), and keep every number the run
+#: log integrates or summarizes finite (1.7e308 mph would make summary.json hold Infinity).
+TELEMETRY_RANGES = {"speed": (-200.0, 200.0), "steering_angle": (-90.0, 90.0), "throttle": (-2.0, 2.0)}
+
 # Engine.IO / Socket.IO packet prefixes used on this wire (EIO 3 framing, Socket.IO 2 packets).
 EIO_OPEN = "0"
 EIO_CLOSE = "1"
@@ -36,6 +42,26 @@ EVENT_PREFIX = EIO_MESSAGE + SIO_EVENT  # "42"
 
 class ProtocolError(ValueError):
     """A message that does not follow the simulator's wire format (the text says what is wrong)."""
+
+
+_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029\\]")
+
+
+def printable(text: object, limit: int = 200) -> str:
+    """Client text made safe for one log line or CSV cell: control characters (newlines
+    included), backslashes and Unicode line separators escaped as \\xNN / \\uNNNN, cut to
+    `limit` characters (marked with ...). The one helper for text a client chose."""
+    text = text if isinstance(text, str) else repr(text)
+    cut = len(text) > limit
+    text = _UNPRINTABLE.sub(_escape_char, text[:limit])
+    return text + "..." if cut else text
+
+
+def _escape_char(m: "re.Match[str]") -> str:
+    c = m.group(0)
+    if c == "\\":
+        return "\\\\"
+    return f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}"
 
 
 @dataclass(frozen=True)
@@ -95,6 +121,19 @@ def parse_number(value: object) -> tuple[float, bool]:
     return number, comma
 
 
+def parse_field(key: str, value: object) -> tuple[float, bool]:
+    """parse_number for the telemetry field `key`, refusing values outside TELEMETRY_RANGES;
+    the ProtocolError names the field."""
+    try:
+        number, comma = parse_number(value)
+    except ProtocolError as exc:
+        raise ProtocolError(f"field {key!r}: {exc}") from None
+    low, high = TELEMETRY_RANGES[key]
+    if not low <= number <= high:
+        raise ProtocolError(f"field {key!r}: {number:.6g} is outside the physical range [{low:g}, {high:g}]")
+    return number, comma
+
+
 def is_empty_telemetry(data: object) -> bool:
     """The simulator sends {} while the user drives with the keyboard: answer `manual`."""
     return isinstance(data, dict) and not data
@@ -114,10 +153,7 @@ def parse_telemetry(data: object) -> Telemetry:
     values = {}
     comma = False
     for key in ("steering_angle", "throttle", "speed"):
-        try:
-            values[key], c = parse_number(data[key])
-        except ProtocolError as exc:
-            raise ProtocolError(f"field {key!r}: {exc}") from None
+        values[key], c = parse_field(key, data[key])
         comma = comma or c
     image = data["image"]
     if not isinstance(image, str) or not image:

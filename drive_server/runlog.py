@@ -151,11 +151,27 @@ class RunLog:
         return summary
 
 
+def strict_json_data(value):
+    """value with every non-finite float (NaN, Infinity) replaced by None, so that it can be
+    written as strict JSON (json.dump(..., allow_nan=False) never raises on it)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json_data(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json_data(v) for v in value]
+    return value
+
+
 def write_summary(run_dir: str | Path, summary: dict) -> Path:
+    """summary.json, atomically, strict JSON (a non-finite number is written as null)."""
     path = Path(run_dir) / "summary.json"
     tmp = path.with_name("summary.json.tmp")
+    data = strict_json_data(summary)
+    if data != summary:
+        log.warning("%s: non-finite numbers in the summary written as null", run_dir)
     with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(summary, f, indent=2, sort_keys=False)
+        json.dump(data, f, indent=2, sort_keys=False, allow_nan=False)
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())

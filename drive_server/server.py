@@ -29,7 +29,8 @@ from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
 from drive_server.stats import RunStats
 from drive_server.status import status_app
-from drive_server.transport import DEFAULT_MAX_MESSAGE_BYTES, SimulatorSocketServer, TransportSettings
+from drive_server.transport import (DEFAULT_MAX_MESSAGE_BYTES, SimulatorSocketServer, TransportSettings,
+                                    http_protocol_class)
 from models.pilot import Pilot
 
 log = logging.getLogger("drive_server")
@@ -67,8 +68,12 @@ class DriveServer:
         self.bound_port = 0
         self._stop_requested = False
         self.stop_reason = ""
+        self.closing = False          # set when stopping: no new connection, no new frame
+        self._in_flight = 0           # telemetries being answered right now
+        self.frames_refused_closing = 0
         self.transport = TransportSettings(max_message_bytes=int(max_message_bytes), fast_unmask=fast_unmask)
-        self.sio = SimulatorSocketServer(self.transport, on_unparseable_telemetry=self.answer_broken_packet)
+        self.sio = SimulatorSocketServer(self.transport, on_unparseable_telemetry=self.answer_broken_packet,
+                                         on_websocket_open=self.on_websocket_open)
         self.sio.on("connect", self.on_connect)
         self.sio.on("disconnect", self.on_disconnect)
         self.sio.on("telemetry", self.on_telemetry)
@@ -91,8 +96,21 @@ class DriveServer:
 
     # ------------------------------------------------------------------ Socket.IO side
     def on_connect(self, sid, environ):
+        """Socket.IO's connect: at the engine handshake, before any WebSocket is up (a run log
+        then waits for on_websocket_open), or a client joining '/' again on its open WebSocket."""
+        if sid not in self.connections and self.sio.websocket_is_open(sid):
+            self._open_connection(sid, environ)
+        return True
+
+    def on_websocket_open(self, sid, environ):
+        """The WebSocket of sid is up: its connection and run log begin."""
+        self._open_connection(sid, environ)
+
+    def _open_connection(self, sid, environ) -> "Connection | None":
         if sid in self.connections:     # a client that does send CONNECT gets here twice
-            return True
+            return self.connections[sid]
+        if self.closing:
+            return None
         remote = f"{environ.get('REMOTE_ADDR', '?')}:{environ.get('REMOTE_PORT', '?')}"
         runlog = None
         stats = RunStats(sid)
@@ -109,7 +127,7 @@ class DriveServer:
         self.connections_total += 1
         log.info("simulator connected: %s (sid %s), run log %s", remote, sid,
                  runlog.dir if runlog else "off")
-        return True
+        return self.connections[sid]
 
     def on_disconnect(self, sid):
         conn = self.connections.pop(sid, None)
@@ -125,7 +143,13 @@ class DriveServer:
                  summary["end_reason"], summary["frames"], summary["duration_s"], summary["distance_m"],
                  summary["latency_ms"]["p50"])
 
-    def close_all(self, end_reason: str) -> None:
+    def close_all(self, end_reason: str, drain_s: float = 2.0) -> None:
+        """Stop taking frames, let the ones being answered finish (each lands in its run log),
+        then close every run log."""
+        self.closing = True
+        deadline = time.monotonic() + drain_s
+        while self._in_flight and time.monotonic() < deadline:
+            eventlet.sleep(0.001)
         for sid in list(self.connections):
             self._close_connection(self.connections.pop(sid), end_reason)
 
@@ -133,6 +157,8 @@ class DriveServer:
         """Answer one telemetry. Never raises: every telemetry gets exactly one reply."""
         t0 = time.perf_counter()
         conn = self._connection(sid)
+        if conn is None:
+            return
         reply = self.frame_handler.handle(conn.state, args, t0)
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
@@ -140,21 +166,31 @@ class DriveServer:
     def answer_broken_packet(self, sid: str, error: str) -> None:
         t0 = time.perf_counter()
         conn = self._connection(sid)
+        if conn is None:
+            return
         reply = self.frame_handler.handle_unparseable(conn.state, error, t0)
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, None, reply.record)
 
-    def _connection(self, sid: str) -> "Connection":
+    def _connection(self, sid: str) -> "Connection | None":
+        """The connection of sid; None when stopping (the run logs are closing: a frame now
+        would be answered but logged nowhere, so it gets no reply)."""
+        if self.closing:
+            self.frames_refused_closing += 1
+            return None
         conn = self.connections.get(sid)
         if conn is None:      # an event before connect (e.g. after a '41' left the namespace)
-            self.on_connect(sid, self.sio.environ.get(sid, {}))
-            conn = self.connections[sid]
+            conn = self._open_connection(sid, self.sio.environ.get(sid, {}))
         return conn
 
     def _send(self, conn: "Connection", reply: Reply, t0: float) -> None:
-        self._reply(conn.sid, reply.event, reply.payload)
-        reply.record.latency_ms = (time.perf_counter() - t0) * 1e3
-        self._account(conn, reply.record)
+        self._in_flight += 1       # close_all waits for it: an answered frame is always logged
+        try:
+            self._reply(conn.sid, reply.event, reply.payload)
+            reply.record.latency_ms = (time.perf_counter() - t0) * 1e3
+            self._account(conn, reply.record)
+        finally:
+            self._in_flight -= 1
 
     def _reply(self, sid: str, event: str, payload: dict) -> None:
         try:
@@ -198,9 +234,13 @@ class DriveServer:
         # keep it out of the garbage collector's scans, which otherwise add pauses to frames.
         gc.collect()
         gc.freeze()
-        pool = eventlet.GreenPool(64)
+        # Sized on purpose (TransportSettings): max_connections served, the rest refused with 503;
+        # the HTTP phase has timeouts, a WebSocket engineio's ping timeout (docs/server.md, Limits).
+        settings = self.transport
+        pool = eventlet.GreenPool(settings.pool_size)
         server_gt = eventlet.spawn(eventlet.wsgi.server, sock, self.wsgi_app, log=wsgi_log,
-                                   log_output=False, custom_pool=pool, socket_timeout=None, debug=False)
+                                   log_output=False, custom_pool=pool, socket_timeout=settings.socket_timeout_s,
+                                   protocol=http_protocol_class(settings), debug=False)
         try:
             while not self._stop_requested:
                 if until is not None and until():
@@ -211,6 +251,11 @@ class DriveServer:
                     break
                 eventlet.sleep(poll_s)
         finally:
+            self.closing = True
+            try:                   # no new connection from here on
+                sock.close()
+            except OSError:
+                pass
             self.close_all(end_reason=f"server stopped ({self.stop_reason or 'exception'})")
         # eventlet.wsgi.server waits for open connections when it exits: end them first.
         with eventlet.Timeout(2.0, False):

@@ -16,18 +16,39 @@ patching a library for the whole process:
   message, fragments included (eventlet only caps single frames). An oversize message closes
   that one connection with status 1009.
 - TCP_NODELAY on every WebSocket: a reply is one small packet that must not wait for Nagle.
+- Limits against hostile or broken clients (docs/server.md, "Limits"): a cap on the fragments of
+  one message; engine packets engineio cannot decode (binary frames, deep JSON, bad base64) are
+  dropped before engineio sees them, so they never end the connection or make eventlet write an
+  HTTP 500 into the open WebSocket; Socket.IO packets are decoded here with every exception
+  caught (RecursionError included), binary packets (`45`/`46`) are refused instead of waiting
+  for attachments that would swallow the next packets, and a broken packet that may be a
+  telemetry is answered wherever its event name is. GuardedHttpProtocol bounds the connections
+  served at once and the time a client may take to send its request head; the WebSocket
+  sessions are capped, and a new one displaces the one whose last telemetry is oldest (a
+  streaming simulator is never the one), so idle squatters cannot lock the simulator out.
+- A WebSocket open hook (on_websocket_open): the server opens a run log only once a WebSocket
+  is really up, never at the engine handshake.
 """
 from __future__ import annotations
 
+import json
 import logging
+import re
 import socket
 from dataclasses import dataclass
 from typing import Callable
 
+import eventlet
+import eventlet.wsgi
 import numpy as np
 import socketio
+from engineio import packet as _eio_packet
 from engineio.async_drivers import eventlet as _eio_eventlet
+from eventlet import greenio
 from eventlet import websocket as _ews
+from socketio import packet as _sio_packet
+
+from drive_server.protocol import printable
 
 log = logging.getLogger("drive_server")
 
@@ -37,15 +58,35 @@ DEFAULT_MAX_MESSAGE_BYTES = 1 << 20   # 1 MiB: ~35x a real 320x160 frame, 1 % of
 eventlet_apply_mask = _ews.RFC6455WebSocket.__dict__["_apply_mask"].__func__
 
 
+#: The Unity client's WebSocket library (websocket-sharp) sends a message in fragments of 1016
+#: bytes: a 30 KB telemetry is ~30 fragments, a 1 MiB message ~1,030.
+DEFAULT_MAX_FRAGMENTS = 2048
+#: Log the first few refused packets of a connection, then only count them.
+LOGGED_REFUSALS = 5
+
+
 @dataclass(frozen=True)
 class TransportSettings:
-    """Limits of one server's transport."""
-    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES   # a whole WebSocket message, and a polling POST
+    """Limits of one server's transport (docs/server.md, "Limits")."""
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES   # a whole WebSocket message, fragments included
     fast_unmask: bool = True                             # False: eventlet's per-byte unmasking (benchmarks)
+    max_fragments: int = DEFAULT_MAX_FRAGMENTS           # frames of one WebSocket message
+    max_connections: int = 128       # TCP connections served at once (HTTP and WebSocket); more: 503
+    max_websockets: int = 16         # WebSocket sessions at once; more: the least recently driving one goes
+    header_timeout_s: float = 10.0   # a request line and its headers must arrive within this
+    socket_timeout_s: float = 10.0   # any read or write of the HTTP phase waiting longer closes it
 
     def __post_init__(self) -> None:
-        if self.max_message_bytes <= 0:
-            raise ValueError("max_message_bytes must be positive")
+        for name in ("max_message_bytes", "max_fragments", "max_connections", "max_websockets"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive")
+        if not (self.header_timeout_s > 0 and self.socket_timeout_s > 0):
+            raise ValueError("timeouts must be positive")
+
+    @property
+    def pool_size(self) -> int:
+        """eventlet's green thread pool: the connections served, plus room to refuse more."""
+        return self.max_connections + 16
 
 
 def fast_apply_mask(data, mask, length=None, offset=0) -> bytes:
@@ -79,48 +120,201 @@ class CappedWebSocket(_ews.RFC6455WebSocket):
             return fast_apply_mask(data, mask, length, offset)
         return eventlet_apply_mask(data, mask, length, offset)
 
+    refused_packets = 0
+
     def _recv_frame(self, message=None):
         # eventlet checks each frame against max_frame_length before reading it; here the size
-        # of the whole message is checked after each fragment, adding only the new chunks.
+        # of the whole message and its number of fragments are checked after each frame, adding
+        # only the new chunks (linear in the message).
         message = super()._recv_frame(message)
         if not message.opcode & 8:
             counted = getattr(message, "_chunks_counted", 0)
             total = getattr(message, "_bytes_counted", 0) + sum(len(c) for c in message.data[counted:])
             message._chunks_counted, message._bytes_counted = len(message.data), total
+            message._fragments = fragments = getattr(message, "_fragments", 0) + 1
             limit = self.settings.max_message_bytes
             if total > limit:
                 raise _ews.FailedConnectionError(
                     1009, f"Incoming message of {total} bytes is above the limit of {limit} bytes.")
+            if fragments > self.settings.max_fragments:
+                raise _ews.FailedConnectionError(
+                    1009, f"Incoming message in more than {self.settings.max_fragments} fragments.")
         return message
+
+    def wait(self):
+        """The next message engineio can decode (None when the connection ended). Others are
+        dropped here, with a warning: engineio decodes a packet outside its error handling, so
+        one such packet would end the connection and make eventlet write an HTTP 500 into it."""
+        while True:
+            message = super().wait()
+            if message is None:
+                return None
+            problem = engine_packet_problem(message)
+            if not problem:
+                return message
+            self.refused_packets += 1
+            if self.refused_packets <= LOGGED_REFUSALS:
+                log.warning("%s: engine packet dropped (%s)%s", self.environ.get("REMOTE_ADDR", "?"), problem,
+                            "; further ones are only counted" if self.refused_packets == LOGGED_REFUSALS else "")
+
+
+def engine_packet_problem(message) -> str:
+    """Why engineio could not decode this WebSocket message as an engine packet ('' if it can).
+
+    The simulator sends text packets only: a digit (the packet type) and a text (`42[...]`).
+    engineio decodes the text after the type as JSON when it can, so `4[[[[...` raises
+    RecursionError there; a binary frame that is not UTF-8 raises UnicodeDecodeError; `b4...`
+    is base64. Those are tried here with every exception caught."""
+    if isinstance(message, (bytes, bytearray, memoryview)):
+        return f"binary frame of {len(message)} bytes (the simulator sends text frames only)"
+    if not message:
+        return "empty frame"
+    if message[0] != "b" and (len(message) == 1 or "0" <= message[1] <= "9"):
+        return ""          # type + a digit-led text (e.g. 42[...]): engineio's JSON attempt cannot nest
+    try:
+        _eio_packet.Packet(encoded_packet=message)
+    except Exception as exc:  # noqa: BLE001 - RecursionError, binascii.Error, ...: all mean "cannot decode"
+        return f"engineio cannot decode it: {type(exc).__name__}"
+    return ""
+
+
+_EVENT_NAME_AT = re.compile(r"[25](?:\d+-)?(?:/[^,\[\"]*,)?\d*\s*\[\s*\"")
+
+
+def names_telemetry(packet_text: str) -> bool:
+    """Whether a Socket.IO packet that could not be used may be a telemetry, so that it is
+    answered: an event packet (`2...` or `5...`) with a body whose event name, wherever it is,
+    is `telemetry` or cannot be read. An empty event (`2`) or another packet type is not."""
+    if packet_text[:1] not in ("2", "5") or len(packet_text) < 2:
+        return False
+    m = _EVENT_NAME_AT.match(packet_text)
+    if m is None:
+        return True                        # a body, but no readable name: it may be one
+    try:
+        name, _ = json.decoder.scanstring(packet_text, m.end())
+    except (ValueError, RecursionError):
+        return True
+    return name == "telemetry"
 
 
 def capped_websocket_class(settings: TransportSettings) -> type[CappedWebSocket]:
     return type("CappedWebSocket", (CappedWebSocket,), {"settings": settings})
 
 
-def websocket_wsgi_class(settings: TransportSettings) -> type:
+def websocket_wsgi_class(settings: TransportSettings, server: "SimulatorSocketServer | None" = None) -> type:
     """engineio's eventlet WebSocket WSGI handler for one server: frame cap, CappedWebSocket,
-    TCP_NODELAY."""
+    TCP_NODELAY; with `server`, its WebSocket admission and open/close hooks."""
     ws_class = capped_websocket_class(settings)
 
     class CappedWebSocketWSGI(_eio_eventlet.WebSocketWSGI):
         def __init__(self, handler, *args, **kwargs):
             kwargs["max_frame_length"] = settings.max_message_bytes
-            super().__init__(handler, *args, **kwargs)
+            sid = getattr(getattr(handler, "__self__", None), "sid", None)   # engineio's Socket
+            self._upgraded = False
+
+            def run(ws):
+                if server is not None and sid is not None and not server.websocket_opened(sid, ws):
+                    ws.close(close_data=(1013, "too many sessions; try again later"))
+                    return []
+                try:
+                    return handler(ws)
+                finally:
+                    if server is not None and sid is not None:
+                        server.websocket_closed(sid)
+
+            super().__init__(run, *args, **kwargs)
 
         def __call__(self, environ, start_response):
             try:
                 environ["eventlet.input"].get_socket().setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             except (KeyError, AttributeError, OSError) as exc:
                 log.debug("TCP_NODELAY not set: %s", exc)
-            return super().__call__(environ, start_response)
+            try:
+                return super().__call__(environ, start_response)
+            except Exception:  # noqa: BLE001
+                if not self._upgraded:
+                    raise               # still HTTP: an error response is right
+                # The WebSocket is up: an HTTP 500 written into it would be garbage to the client.
+                log.warning("WebSocket of %s ended on an error", environ.get("REMOTE_ADDR", "?"), exc_info=True)
+                eventlet.wsgi.WSGI_LOCAL.already_handled = True
+                return []
 
         def _handle_hybi_request(self, environ):
             ws = super()._handle_hybi_request(environ)
             ws.__class__ = ws_class      # same object and state, our receive path
+            self._upgraded = True
             return ws
 
     return CappedWebSocketWSGI
+
+
+class _HeaderTimeout(BaseException):
+    """The request head did not arrive in time (raised by GuardedHttpProtocol's timer)."""
+
+
+def http_protocol_class(settings: TransportSettings) -> type:
+    """eventlet.wsgi's HttpProtocol for one server: at most settings.max_connections served at
+    once (one more gets 503 and is closed), and a request line + headers that take longer than
+    settings.header_timeout_s (idle, half-open or drip-fed connections) close the connection."""
+
+    class GuardedHttpProtocol(eventlet.wsgi.HttpProtocol):
+        active = 0          # connections being served (class-wide: one class per server)
+        refused = 0
+        timed_out = 0
+        displaced = 0
+        waiting: dict = {}  # connections still waiting for a request head, oldest first
+        _head_timer = None
+
+        def handle(self):
+            cls = type(self)
+            if cls.active >= settings.max_connections and cls.waiting:
+                # Full: the connection that has waited longest without sending a request makes
+                # room, so that idle or half-open sockets cannot lock a simulator out.
+                oldest = next(iter(cls.waiting.values()))
+                cls.waiting.pop(id(oldest), None)
+                cls.displaced += 1
+                greenio.shutdown_safe(oldest.connection)
+            if cls.active >= settings.max_connections:
+                cls.refused += 1
+                if cls.refused <= LOGGED_REFUSALS or cls.refused % 1000 == 0:
+                    log.warning("%d connections already: %s refused (%d so far)", cls.active,
+                                self.client_address[0] if self.client_address else "?", cls.refused)
+                try:
+                    self.connection.sendall(b"HTTP/1.1 503 Service Unavailable\r\nConnection: close\r\n"
+                                            b"Content-Length: 0\r\n\r\n")
+                except OSError:
+                    pass
+                self.close_connection = True
+                return
+            cls.active += 1
+            try:
+                super().handle()
+            finally:
+                cls.active -= 1
+
+        def handle_one_request(self):
+            cls = type(self)
+            self._head_timer = eventlet.Timeout(settings.header_timeout_s, _HeaderTimeout())
+            cls.waiting[id(self)] = self
+            try:
+                super().handle_one_request()
+            except _HeaderTimeout:
+                cls.timed_out += 1
+                log.debug("%s: no complete request head in %.0f s; closed", self.client_address,
+                          settings.header_timeout_s)
+                self.close_connection = True
+            finally:
+                self._head_timer.cancel()
+                cls.waiting.pop(id(self), None)
+
+        def get_environ(self):
+            if self._head_timer is not None:
+                self._head_timer.cancel()      # the head is complete: the response may take its time
+            type(self).waiting.pop(id(self), None)
+            return super().get_environ()
+
+    GuardedHttpProtocol.waiting = {}
+    return GuardedHttpProtocol
 
 
 class SimulatorSocketServer(socketio.Server):
@@ -128,32 +322,93 @@ class SimulatorSocketServer(socketio.Server):
 
     Handlers run synchronously (async_handlers=False: no greenlet per frame). A handler that
     raised would make engineio drop the connection, so handlers must not raise.
+    on_unparseable_telemetry(sid, error): a packet that may be a telemetry but cannot be used.
+    on_websocket_open(sid, environ): a WebSocket is up for sid (admitted under max_websockets).
     """
 
     def __init__(self, settings: TransportSettings,
-                 on_unparseable_telemetry: Callable[[str, str], None] | None = None):
+                 on_unparseable_telemetry: Callable[[str, str], None] | None = None,
+                 on_websocket_open: Callable[[str, dict], None] | None = None):
         super().__init__(async_mode="eventlet", async_handlers=False, logger=False,
                          engineio_logger=False, cors_allowed_origins="*",  # the HTTP guard decides
-                         max_http_buffer_size=settings.max_message_bytes, allow_upgrades=True)
+                         max_http_buffer_size=settings.max_message_bytes, allow_upgrades=False)
         self.settings = settings
         self.on_unparseable_telemetry = on_unparseable_telemetry
+        self.on_websocket_open = on_websocket_open
+        self.websockets: dict[str, CappedWebSocket] = {}    # open WebSockets, oldest first
+        self.last_telemetry: dict[str, int] = {}            # sid -> sequence number of its last telemetry
+        self._telemetry_seq = 0
+        self.displaced = 0
         # engineio keeps its driver table shared between servers: give this one its own copy.
-        self.eio._async = dict(self.eio._async, websocket=websocket_wsgi_class(settings))
+        self.eio._async = dict(self.eio._async, websocket=websocket_wsgi_class(settings, self))
 
+    # ------------------------------------------------------------------ WebSocket sessions
+    def websocket_opened(self, sid: str, ws) -> bool:
+        """Admit a new WebSocket (False: refuse it). When max_websockets are open, the session
+        whose last telemetry is the oldest (never one first) is closed to make room."""
+        if len(self.websockets) >= self.settings.max_websockets:
+            victim = min(self.websockets, key=lambda s: self.last_telemetry.get(s, -1), default=None)
+            if victim is None:
+                return False
+            self.displaced += 1
+            log.warning("%d WebSocket sessions open: closing %s (least recently driving) for a new one",
+                        len(self.websockets), victim)
+            old = self.websockets.pop(victim)
+            greenio.shutdown_safe(old.socket)        # its reader sees the end and closes the session
+        self.websockets[sid] = ws
+        if self.on_websocket_open is not None:
+            self.on_websocket_open(sid, self.environ.get(sid) or getattr(ws, "environ", {}))
+        return True
+
+    def websocket_closed(self, sid: str) -> None:
+        self.websockets.pop(sid, None)
+        self.last_telemetry.pop(sid, None)
+
+    def websocket_is_open(self, sid: str) -> bool:
+        return sid in self.websockets
+
+    # ------------------------------------------------------------------ packets
     def _handle_event(self, sid, namespace, id, data):
         # A client that left '/' (a '41' packet) and still sends events is joined again, as at
         # connect: the simulator never sends CONNECT, and every telemetry gets a reply.
         if (namespace or "/") == "/" and not self.manager.is_connected(sid, "/") and sid in self.environ:
             log.info("%s: event outside the default namespace; joining it again", sid)
             self._handle_connect(sid, "/")
+        if data and data[0] == "telemetry":
+            self._telemetry_seq += 1
+            self.last_telemetry[sid] = self._telemetry_seq
         return super()._handle_event(sid, namespace, id, data)
 
     def _handle_eio_message(self, sid, data):
+        """socketio's dispatch, with the packet decoded here: any exception while decoding
+        (RecursionError from deep JSON included) refuses that one packet; binary packets are
+        refused (socketio would keep them waiting for attachments, and every later packet of
+        the connection would be taken for one)."""
+        if not isinstance(data, str):
+            return self._refuse(sid, data, "not a text Socket.IO packet")
+        if data[:1] in ("5", "6"):
+            return self._refuse(sid, data, "binary Socket.IO packet (the simulator sends none)")
         try:
-            return super()._handle_eio_message(sid, data)
-        except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
-            # e.g. 42["telemetry",{broken json, 42{}, 42"x": socketio raises before any handler.
-            text = data if isinstance(data, str) else repr(data)[:80]
-            log.warning("%s: unparseable Socket.IO packet (%s: %s): %.80s", sid, type(exc).__name__, exc, text)
-            if self.on_unparseable_telemetry is not None and isinstance(data, str) and "telemetry" in data[:40]:
-                self.on_unparseable_telemetry(sid, f"bad packet: {type(exc).__name__}: {exc}")
+            pkt = _sio_packet.Packet(encoded_packet=data)
+        except Exception as exc:  # noqa: BLE001 - whatever the decoder raises, the packet is unusable
+            return self._refuse(sid, data, f"{type(exc).__name__}: {str(exc)[:80]}")
+        kind = pkt.packet_type
+        if kind == _sio_packet.CONNECT:
+            self._handle_connect(sid, pkt.namespace)
+        elif kind == _sio_packet.DISCONNECT:
+            self._handle_disconnect(sid, pkt.namespace)
+        elif kind == _sio_packet.EVENT:
+            if not (isinstance(pkt.data, list) and pkt.data and isinstance(pkt.data[0], str)):
+                return self._refuse(sid, data, "event is not [name, ...]")
+            self._handle_event(sid, pkt.namespace, pkt.id, pkt.data)
+        elif kind == _sio_packet.ACK:
+            self._handle_ack(sid, pkt.namespace, pkt.id, pkt.data)
+        else:
+            self._refuse(sid, data, f"unexpected Socket.IO packet type {kind!r}")
+
+    def _refuse(self, sid, data, why: str) -> None:
+        text = data if isinstance(data, str) else ""
+        shown = printable(text, 80) if text else f"<{type(data).__name__}>"
+        log.warning("%s: unparseable Socket.IO packet (%s): %s", sid, printable(why, 120), shown)
+        if self.on_unparseable_telemetry is not None and text and names_telemetry(text):
+            self.on_unparseable_telemetry(sid, f"bad packet: {printable(why, 120)}")

@@ -37,8 +37,8 @@ def telemetry(speed: str = "5.0000") -> dict:
 
 def test_one_reply_per_telemetry_to_the_asking_sid_and_one_run_folder(tmp_path):
     server, sent = make_server(tmp_path)
-    server.on_connect("a", {"REMOTE_ADDR": "127.0.0.1", "REMOTE_PORT": 5})
-    server.on_connect("b", {})
+    server.on_websocket_open("a", {"REMOTE_ADDR": "127.0.0.1", "REMOTE_PORT": 5})
+    server.on_websocket_open("b", {})
     server.on_telemetry("a", telemetry())
     server.on_telemetry("b", {})
     server.answer_broken_packet("a", "bad packet: ValueError: x")
@@ -63,7 +63,9 @@ def test_one_reply_per_telemetry_to_the_asking_sid_and_one_run_folder(tmp_path):
 
 def test_a_second_connect_of_the_same_sid_keeps_its_run(tmp_path):
     server, _ = make_server(tmp_path)
-    server.on_connect("a", {})
+    server.on_connect("a", {})              # the engine handshake: no WebSocket yet, no run log
+    assert "a" not in server.connections and not list(tmp_path.iterdir())
+    server.on_websocket_open("a", {})       # the WebSocket is up: the run begins
     first = server.connections["a"]
     server.on_connect("a", {})              # a client that does send CONNECT
     assert server.connections["a"] is first and len(list(tmp_path.iterdir())) == 1
