@@ -2,6 +2,7 @@
 them, so loading a checkpoint never runs code."""
 from __future__ import annotations
 
+import math
 import pickle
 import struct
 import zipfile
@@ -105,15 +106,92 @@ def read_checkpoint_dict(path: str | Path) -> dict:
     return payload
 
 
+#: arch_args whose name says it points somewhere (weights_path, ...): a checkpoint carries its
+#: weights itself, and loading one never opens another file.
+_NAMES_A_FILE = ("path", "file", "url", "dir", "uri")
+
+
+def _shown(keys, n: int = 5) -> str:
+    keys = list(keys)
+    more = f" (+{len(keys) - n} more)" if len(keys) > n else ""
+    return ", ".join(repr(k) for k in keys[:n]) + more
+
+
+def check_arch_args(path, arch_args) -> None:
+    """Refuse arch_args that are not a dict of plain values, or that name a file to open."""
+    if not isinstance(arch_args, dict):
+        raise CheckpointError(f"{path}: arch_args is {type(arch_args).__name__}, expected a dict")
+    for key, value in arch_args.items():
+        if any(word in str(key).lower() for word in _NAMES_A_FILE):
+            raise CheckpointError(f"{path}: arch_args names a file to open ({key!r}); refused: a checkpoint "
+                                  "holds its weights itself")
+        if not (value is None or type(value) in (bool, int, float)):
+            raise CheckpointError(f"{path}: arch_args {key!r} is {type(value).__name__}; only numbers and "
+                                  "booleans are accepted")
+
+
+def check_state_dict(path, model: nn.Module, state) -> None:
+    """Raise CheckpointError naming the keys and shapes that do not fit the model, or the
+    tensors that hold NaN or infinite values."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: state_dict is {type(state).__name__}, expected a dict of tensors")
+    not_tensors = [k for k, v in state.items() if not isinstance(v, torch.Tensor)]
+    if not_tensors:
+        raise CheckpointError(f"{path}: state_dict entries that are not tensors: {_shown(not_tensors)}")
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    shapes = [f"{k} {tuple(state[k].shape)} (model {tuple(v.shape)})" for k, v in expected.items()
+              if k in state and tuple(state[k].shape) != tuple(v.shape)]
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"missing {_shown(missing)}")
+        if unexpected:
+            parts.append(f"unexpected {_shown(unexpected)}")
+        if shapes:
+            parts.append(f"wrong shape {_shown(shapes)}".replace("'", ""))
+        raise CheckpointError(f"{path}: its weights do not fit a {type(model).__name__}: " + "; ".join(parts))
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"{path}: weights that are NaN or infinite in {_shown(bad)}; this checkpoint "
+                              "cannot steer")
+
+
+def check_preprocess(path, spec: PreprocessSpec) -> None:
+    """A spec the model can be fed with: finite mean, std >= 1e-3 (pixel units), an input of at
+    least 8x8 pixels."""
+    values = list(spec.mean) + list(spec.std)
+    if len(spec.mean) != 3 or len(spec.std) != 3 or not all(math.isfinite(v) for v in values):
+        raise CheckpointError(f"{path}: preprocessing mean/std must be 3 finite numbers each")
+    if min(spec.std) < 1e-3:
+        raise CheckpointError(f"{path}: preprocessing std {list(spec.std)} has a value below 1e-3 "
+                              "(it would divide by ~0)")
+    h, w = spec.input_hw
+    if h < 8 or w < 8:
+        raise CheckpointError(f"{path}: preprocessing gives a {h}x{w} model input (at least 8x8 needed)")
+
+
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> LoadedCheckpoint:
-    """Load a checkpoint into its architecture, in eval mode. Raises CheckpointError."""
+    """Load a checkpoint into its architecture, in eval mode. Raises CheckpointError, which names
+    what is wrong: keys or shapes that do not fit, NaN weights, a preprocessing that cannot
+    work, arch_args that name a file (never opened)."""
     payload = read_checkpoint_dict(path)
+    check_arch_args(path, payload["arch_args"])
     try:
         preprocess = PreprocessSpec.from_dict(payload["preprocess"])
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: bad preprocessing spec: {str(exc).splitlines()[0]}") from None
+    check_preprocess(path, preprocess)
+    try:
         model = create_model(payload["arch"], **payload["arch_args"])
-        model.load_state_dict(payload["state_dict"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: cannot build its model: {str(exc).splitlines()[0]}") from None
+    check_state_dict(path, model, payload["state_dict"])
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: cannot load its weights: {str(exc).splitlines()[0]}") from None
     model.to(device).eval()
     return LoadedCheckpoint(model=model, arch=payload["arch"], arch_args=payload["arch_args"],
                             preprocess=preprocess, provenance=payload["provenance"], path=Path(path))

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from models.checkpoint import CheckpointError, load_checkpoint
-from models.preprocess import FrameToModelImage, PreprocessSpec, crop_resize, decode_jpeg, to_input_tensor
+from models.preprocess import (FrameToModelImage, PreprocessSpec, check_jpeg_header, crop_resize, decode_jpeg,
+                               to_input_tensor)
 from models.vehicle import clamp_steering
 
 log = logging.getLogger(__name__)
@@ -78,6 +79,7 @@ class Pilot:
         self.spec: PreprocessSpec = self.checkpoint.preprocess
         self.arch = self.checkpoint.arch
         self.model = self.checkpoint.model
+        check_drives(self.checkpoint, self._torch_steering)    # before any export: one clear line
         self._onnx_float = None          # the exported graph with the normalized float input
         self._session = None             # ONNX Runtime session of the uint8-input graph
         self._float_session = None       # made on first use of infer() with the ONNX runtime
@@ -94,6 +96,7 @@ class Pilot:
             torch.set_num_threads(self.threads)
             self.model = self.model.to(memory_format=torch.channels_last)
         self.warm_up()
+        check_drives(self.checkpoint, self.predict_frame)      # the runtime that will drive
         log.info("pilot: %s from %s, runtime %s on %s, %d thread(s), input %s", self.arch,
                  self.checkpoint.path, self.runtime, self.device, self.threads, self.spec.input_hw)
 
@@ -122,6 +125,12 @@ class Pilot:
         self._binding.bind_cpu_input(UINT8_INPUT_NAME, self._frames.batch)
         self._binding.bind_ortvalue_output(OUTPUT_NAME, ort.OrtValue.ortvalue_from_numpy(self._output))
         log.debug("ONNX export + session in %.2f s", time.perf_counter() - started)
+
+    def _torch_steering(self, rgb: np.ndarray) -> float:
+        """Plain torch on the checkpoint's model, before any runtime is built (start-up check)."""
+        t = to_input_tensor(crop_resize(rgb, self.spec)[None], self.spec).to(self.device)
+        with torch.inference_mode():
+            return float(self.model(t).reshape(-1)[0])
 
     def warm_up(self, iterations: int = 3) -> None:
         h, w = self.spec.input_hw
@@ -164,9 +173,11 @@ class Pilot:
     def predict_jpeg(self, jpeg: bytes) -> Prediction:
         """Decode, preprocess and predict one frame, with the time of each stage.
 
-        Raises models.preprocess.ImageDecodeError for bytes that are not a 320x160 image.
+        Raises models.preprocess.ImageDecodeError for bytes that are not a 320x160 JPEG; the
+        header is checked before anything is decoded (check_jpeg_header).
         """
         t0 = time.perf_counter()
+        check_jpeg_header(jpeg)
         if self._session is not None:      # decode to BGR, crop, resize, convert the small image
             bgr = self._frames.decode(jpeg)
             t1 = time.perf_counter()
@@ -184,6 +195,39 @@ class Pilot:
             raise FloatingPointError(f"model output is not finite: {raw!r}")
         return Prediction(steering=clamp_steering(raw), raw_steering=raw, decode_ms=(t1 - t0) * 1e3,
                           preprocess_ms=(t2 - t1) * 1e3, inference_ms=(t3 - t2) * 1e3)
+
+
+def check_frame_like_the_simulator() -> np.ndarray:
+    """A deterministic 160x320 RGB frame that looks like a simulator's: sky, a grey road
+    between grass verges, texture (the start-up check feeds it to the model)."""
+    rng = np.random.default_rng(0)
+    frame = np.empty((160, 320, 3), np.float32)
+    frame[:70] = (150, 180, 220)                              # sky
+    frame[70:] = (90, 120, 60)                                # grass
+    rows = np.arange(70, 160)[:, None]
+    half = 20 + (rows - 70) * 1.6                             # the road widens towards the car
+    cols = np.arange(320)[None, :]
+    road = np.abs(cols - 160) < half
+    frame[70:][road] = (110, 110, 112)
+    frame += rng.normal(0, 6, frame.shape)
+    return np.clip(frame, 0, 255).astype(np.uint8)
+
+
+def check_drives(checkpoint, steer) -> None:
+    """Raise CheckpointError (one line) unless steer(frame) gives a finite steering for a
+    frame that looks like the simulator's: a checkpoint that loads but cannot drive (NaN
+    weights, a preprocessing that breaks the model) is refused at start-up, not on every frame."""
+    try:
+        value = steer(check_frame_like_the_simulator())
+    except FloatingPointError as exc:
+        raise CheckpointError(f"{checkpoint.path}: the model cannot steer: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a model that raises on a real frame cannot drive
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise CheckpointError(f"{checkpoint.path}: the model fails on a simulator frame: "
+                              f"{type(exc).__name__}: {first[:200]}") from None
+    if not math.isfinite(value):
+        raise CheckpointError(f"{checkpoint.path}: the model's steering for a simulator frame is {value!r}, "
+                              "not a finite number; it cannot drive")
 
 
 def load_checkpoint_clearly(path: str | Path, device: str = "cpu"):

@@ -96,6 +96,55 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start of frame (DHT, JPG, DAC excluded)
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's frame header, read without decoding anything.
+
+    Raises ImageDecodeError when the bytes do not start like a JPEG or no frame header comes
+    before the image data. Walks the marker segments only (a few dozen bytes each)."""
+    if len(data) < 4 or data[0] != 0xFF or data[1] != 0xD8:
+        kind = "PNG" if data[:8] == b"\x89PNG\r\n\x1a\n" else "GIF" if data[:4] == b"GIF8" else \
+            "BMP" if data[:2] == b"BM" else "WebP" if data[8:12] == b"WEBP" else "not a JPEG"
+        raise ImageDecodeError(f"{kind} image: only 320x160 JPEG is accepted ({len(data)} bytes)")
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise ImageDecodeError("corrupt JPEG header (no marker where one belongs)")
+        marker = data[i + 1]
+        if marker == 0xFF:                 # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:     # markers without a length
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):
+            break                          # end of image / start of scan before any frame header
+        length = (data[i + 2] << 8) | data[i + 3]
+        if length < 2:
+            raise ImageDecodeError("corrupt JPEG header (segment length)")
+        if marker in _SOF_MARKERS:
+            if i + 9 > n or length < 7:
+                break
+            height = (data[i + 5] << 8) | data[i + 6]
+            width = (data[i + 7] << 8) | data[i + 8]
+            return width, height
+        i += 2 + length
+    raise ImageDecodeError("JPEG without a frame header before its image data")
+
+
+def check_jpeg_header(data: bytes) -> None:
+    """Raise ImageDecodeError unless data is a JPEG whose header says 320x160, before anything
+    is decoded: a small file that claims a huge picture (a decompression bomb) costs nothing."""
+    if not data:
+        raise ImageDecodeError("empty image")
+    width, height = jpeg_size(data)
+    if (width, height) != (FRAME_WIDTH, FRAME_HEIGHT):
+        raise ImageDecodeError(f"JPEG of {width}x{height}, expected {FRAME_WIDTH}x{FRAME_HEIGHT} "
+                               "(refused before decoding)")
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file and decode it with decode_jpeg (RGB uint8)."""
     return decode_jpeg(Path(path).read_bytes())
