@@ -145,7 +145,16 @@ def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | Non
     ax.set_ylabel("MSE (steering units^2)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend()
+    handles, labels = ax.get_legend_handles_labels()
+    loop = [h.get("closed_loop", {}).get("interventions_per_min") for h in history]
+    if any(v is not None for v in loop):      # epochs selected by the real-frame closed loop
+        ax2 = ax.twinx()
+        line, = ax2.plot(epochs, [np.nan if v is None else v for v in loop], "^-", color="tab:red",
+                         label="closed loop: interventions / min (held-out)")
+        ax2.set_ylabel("interventions per minute")
+        handles.append(line)
+        labels.append(line.get_label())
+    ax.legend(handles, labels, fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
