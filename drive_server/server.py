@@ -44,6 +44,7 @@ class Connection:
     stats: RunStats
     runlog: RunLog | None
     remote_addr: str = ""
+    log_pending: bool = False      # the run log opens at the first telemetry (no folder for a silent socket)
 
 
 class DriveServer:
@@ -112,22 +113,25 @@ class DriveServer:
         if self.closing:
             return None
         remote = f"{environ.get('REMOTE_ADDR', '?')}:{environ.get('REMOTE_PORT', '?')}"
-        runlog = None
-        stats = RunStats(sid)
-        if self.write_logs:
-            try:
-                runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=stats, meta={
-                    "model": str(self.pilot.checkpoint.path), "arch": self.pilot.arch,
-                    "runtime": self.pilot.runtime, "device": self.pilot.device,
-                    "target_speed_mph": self.target_speed_mph, "client": remote})
-            except OSError as exc:
-                log.error("cannot create a run log under %s: %s (driving without a log)", self.log_dir, exc)
         state = self.frame_handler.new_connection(time.perf_counter(), name=sid)
-        self.connections[sid] = Connection(sid=sid, state=state, stats=stats, runlog=runlog, remote_addr=remote)
+        self.connections[sid] = Connection(sid=sid, state=state, stats=RunStats(sid), runlog=None,
+                                           remote_addr=remote, log_pending=self.write_logs)
         self.connections_total += 1
-        log.info("simulator connected: %s (sid %s), run log %s", remote, sid,
-                 runlog.dir if runlog else "off")
+        log.info("simulator connected: %s (sid %s)", remote, sid)
         return self.connections[sid]
+
+    def _start_log(self, conn: Connection) -> None:
+        """The run log of conn, at its first telemetry."""
+        conn.log_pending = False
+        try:
+            conn.runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=conn.stats, meta={
+                "model": str(self.pilot.checkpoint.path), "arch": self.pilot.arch,
+                "runtime": self.pilot.runtime, "device": self.pilot.device,
+                "target_speed_mph": self.target_speed_mph, "client": conn.remote_addr})
+        except OSError as exc:
+            log.error("cannot create a run log under %s: %s (driving without a log)", self.log_dir, exc)
+            return
+        log.info("%s: run log %s", conn.sid, conn.runlog.dir)
 
     def on_disconnect(self, sid):
         conn = self.connections.pop(sid, None)
@@ -162,6 +166,8 @@ class DriveServer:
         reply = self.frame_handler.handle(conn.state, args, t0)
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
+        if reply.record.error:
+            self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad frames is slowed down
 
     def answer_broken_packet(self, sid: str, error: str) -> None:
         t0 = time.perf_counter()
@@ -181,6 +187,8 @@ class DriveServer:
         conn = self.connections.get(sid)
         if conn is None:      # an event before connect (e.g. after a '41' left the namespace)
             conn = self._open_connection(sid, self.sio.environ.get(sid, {}))
+        if conn is not None and conn.log_pending:
+            self._start_log(conn)
         return conn
 
     def _send(self, conn: "Connection", reply: Reply, t0: float) -> None:
@@ -194,7 +202,12 @@ class DriveServer:
 
     def _reply(self, sid: str, event: str, payload: dict) -> None:
         try:
+            if self.sio.send_event_now(sid, event, payload):
+                return                # on the wire already, before any other connection's work
             self.sio.emit(event, payload, room=sid)
+        except OSError as exc:      # the client left meanwhile (reset, broken pipe): nothing to answer
+            log.warning("%s: could not send %s: %s", sid, event, exc)
+            return
         except Exception:  # noqa: BLE001 - e.g. the client left meanwhile; nothing to answer
             log.warning("%s: could not send %s", sid, event, exc_info=True)
             return

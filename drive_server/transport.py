@@ -35,6 +35,7 @@ import json
 import logging
 import re
 import socket
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -61,6 +62,10 @@ eventlet_apply_mask = _ews.RFC6455WebSocket.__dict__["_apply_mask"].__func__
 #: The Unity client's WebSocket library (websocket-sharp) sends a message in fragments of 1016
 #: bytes: a 30 KB telemetry is ~30 fragments, a 1 MiB message ~1,030.
 DEFAULT_MAX_FRAGMENTS = 2048
+#: A message's receive loop lets the other connections run after this many fragments.
+FRAGMENTS_PER_YIELD = 32
+#: Fragments of any size a message may have; beyond, they must average min_mean_fragment_bytes.
+FREE_FRAGMENTS = 64
 #: Log the first few refused packets of a connection, then only count them.
 LOGGED_REFUSALS = 5
 
@@ -71,8 +76,9 @@ class TransportSettings:
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES   # a whole WebSocket message, fragments included
     fast_unmask: bool = True                             # False: eventlet's per-byte unmasking (benchmarks)
     max_fragments: int = DEFAULT_MAX_FRAGMENTS           # frames of one WebSocket message
+    min_mean_fragment_bytes: int = 256                   # beyond FREE_FRAGMENTS (websocket-sharp: 1016)
     max_connections: int = 128       # TCP connections served at once (HTTP and WebSocket); more: 503
-    max_websockets: int = 16         # WebSocket sessions at once; more: the least recently driving one goes
+    max_websockets: int = 32         # WebSocket sessions at once; more: the least recently driving one goes
     header_timeout_s: float = 10.0   # a request line and its headers must arrive within this
     socket_timeout_s: float = 10.0   # any read or write of the HTTP phase waiting longer closes it
 
@@ -108,6 +114,26 @@ def fast_apply_mask(data, mask, length=None, offset=0) -> bytes:
     return out.tobytes()
 
 
+class BadPacketPacer:
+    """Slows down a connection that keeps sending unusable packets: beyond `free` of them in a
+    second, each one costs the connection `pause_s` before its next packet is read. A simulator's
+    occasional bad frame costs nothing; a flood of garbage cannot crowd out the other clients
+    (their packets are read while this one waits)."""
+
+    def __init__(self, free: int = 5, pause_s: float = 0.2):
+        self.free, self.pause_s = free, pause_s
+        self._window_s = -1.0
+        self._count = 0
+
+    def bad(self) -> float:
+        """Count one unusable packet; the pause the connection owes before its next read."""
+        now = time.monotonic()
+        if now - self._window_s >= 1.0:
+            self._window_s, self._count = now, 0
+        self._count += 1
+        return self.pause_s if self._count > self.free else 0.0
+
+
 class CappedWebSocket(_ews.RFC6455WebSocket):
     """eventlet's RFC 6455 WebSocket with whole-buffer unmasking and a whole-message cap.
 
@@ -121,6 +147,13 @@ class CappedWebSocket(_ews.RFC6455WebSocket):
         return eventlet_apply_mask(data, mask, length, offset)
 
     refused_packets = 0
+    owed_pause_s = 0.0          # BadPacketPacer: waited at the next wait(), outside any handler
+    pacer: "BadPacketPacer | None" = None
+
+    def pace_bad_packet(self) -> None:
+        if self.pacer is None:
+            self.pacer = BadPacketPacer()
+        self.owed_pause_s = max(self.owed_pause_s, self.pacer.bad())
 
     def _recv_frame(self, message=None):
         # eventlet checks each frame against max_frame_length before reading it; here the size
@@ -139,6 +172,14 @@ class CappedWebSocket(_ews.RFC6455WebSocket):
             if fragments > self.settings.max_fragments:
                 raise _ews.FailedConnectionError(
                     1009, f"Incoming message in more than {self.settings.max_fragments} fragments.")
+            if fragments > FREE_FRAGMENTS and total < fragments * self.settings.min_mean_fragment_bytes:
+                # each frame costs the server ~10 us whatever its size: tiny fragments would let a
+                # client make it spin at a few bytes per frame
+                raise _ews.FailedConnectionError(
+                    1009, f"Incoming message in {fragments} fragments of {total // fragments} bytes on average "
+                          f"(at least {self.settings.min_mean_fragment_bytes} needed beyond {FREE_FRAGMENTS}).")
+            if fragments % FRAGMENTS_PER_YIELD == 0:
+                eventlet.sleep(0)       # a message in many small fragments must not hold up the others
         return message
 
     def wait(self):
@@ -146,6 +187,11 @@ class CappedWebSocket(_ews.RFC6455WebSocket):
         dropped here, with a warning: engineio decodes a packet outside its error handling, so
         one such packet would end the connection and make eventlet write an HTTP 500 into it."""
         while True:
+            if self.owed_pause_s:
+                pause, self.owed_pause_s = self.owed_pause_s, 0.0
+                eventlet.sleep(pause)
+            else:
+                eventlet.sleep(0)      # every connection's next packet waits its turn: no client goes twice in a row
             message = super().wait()
             if message is None:
                 return None
@@ -153,6 +199,7 @@ class CappedWebSocket(_ews.RFC6455WebSocket):
             if not problem:
                 return message
             self.refused_packets += 1
+            self.pace_bad_packet()      # a flood of garbage from one client must not hold up the others
             if self.refused_packets <= LOGGED_REFUSALS:
                 log.warning("%s: engine packet dropped (%s)%s", self.environ.get("REMOTE_ADDR", "?"), problem,
                             "; further ones are only counted" if self.refused_packets == LOGGED_REFUSALS else "")
@@ -367,6 +414,18 @@ class SimulatorSocketServer(socketio.Server):
     def websocket_is_open(self, sid: str) -> bool:
         return sid in self.websockets
 
+    def send_event_now(self, sid: str, event: str, payload) -> bool:
+        """Write `42["event",payload]` to sid's WebSocket right now, from the calling greenlet
+        (False when sid has no open WebSocket). emit() only queues the packet for engineio's
+        writer greenlet, and until that one runs, any other connection's work (a hostile
+        client's packets included) goes first; a small frame written here leaves at once."""
+        ws = self.websockets.get(sid)
+        if ws is None:
+            return False
+        text = _sio_packet.Packet(_sio_packet.EVENT, data=[event, payload], namespace="/").encode()
+        ws.send("4" + text)
+        return True
+
     # ------------------------------------------------------------------ packets
     def _handle_event(self, sid, namespace, id, data):
         # A client that left '/' (a '41' packet) and still sends events is joined again, as at
@@ -406,7 +465,14 @@ class SimulatorSocketServer(socketio.Server):
         else:
             self._refuse(sid, data, f"unexpected Socket.IO packet type {kind!r}")
 
+    def pace_bad_packet(self, sid: str) -> None:
+        """Count one unusable packet of sid (BadPacketPacer: a flood of them is slowed down)."""
+        ws = self.websockets.get(sid)
+        if ws is not None:
+            ws.pace_bad_packet()
+
     def _refuse(self, sid, data, why: str) -> None:
+        self.pace_bad_packet(sid)
         text = data if isinstance(data, str) else ""
         shown = printable(text, 80) if text else f"<{type(data).__name__}>"
         log.warning("%s: unparseable Socket.IO packet (%s): %s", sid, printable(why, 120), shown)

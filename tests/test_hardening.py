@@ -289,6 +289,9 @@ def test_no_run_log_before_a_websocket_is_really_up(server):
     assert status(server)["connected_clients"] == clients_before
     assert set(server.run_dirs()) == before
     half.close()
+    with SimulatorClient(server.host, server.port, timeout_s=20):     # a silent WebSocket: no run folder
+        time.sleep(0.5)
+    assert set(server.run_dirs()) == before
 
 
 def test_long_polling_is_not_served(server):
@@ -326,13 +329,13 @@ def test_idle_connections_never_lock_the_simulator_out(server, fixture_frames):
 
 
 def test_squatting_websockets_never_lock_the_simulator_out(server, fixture_frames):
-    squatters = [raw_ws(server) for _ in range(20)]            # more than max_websockets (16), all silent
+    squatters = [raw_ws(server) for _ in range(30)]            # about max_websockets (32), all silent
     try:
         with SimulatorClient(server.host, server.port, timeout_s=20) as sim:
             for i in range(5):
                 sim.send_telemetry(fields_for(fixture_frames[i]))
                 assert sim.receive_command()[0] == "steer"
-            more = [raw_ws(server) for _ in range(20)]          # new ones displace silent ones, not the simulator
+            more = [raw_ws(server) for _ in range(30)]          # new ones displace silent ones, not the simulator
             squatters += more
             for i in range(5):
                 sim.send_telemetry(fields_for(fixture_frames[i]))
@@ -343,3 +346,21 @@ def test_squatting_websockets_never_lock_the_simulator_out(server, fixture_frame
                 ws.close()
             except Exception:  # noqa: BLE001 - already closed by the server
                 pass
+
+
+def test_fragment_limits_count_frames_linearly():
+    from eventlet import websocket as ews
+
+    from test_transport import _receive, _websocket, _frame
+    from drive_server import transport
+
+    def message(n: int, size: int) -> bytes:
+        return b"".join(_frame(b"x" * size, 0 if i else 1, i == n - 1) for i in range(n))
+
+    settings = transport.TransportSettings()
+    assert _receive(_websocket(settings, message(64, 1))) == "x" * 64             # a few tiny ones: fine
+    assert len(_receive(_websocket(settings, message(300, 1016)))) == 300 * 1016  # websocket-sharp's 1016 B
+    for n, size in ((65, 1), (3000, 1), (2049, 300)):                               # tiny beyond 64; too many
+        with pytest.raises(ews.FailedConnectionError) as err:
+            _receive(_websocket(settings, message(n, size)))
+        assert err.value.status == 1009

@@ -65,7 +65,9 @@ def test_a_second_connect_of_the_same_sid_keeps_its_run(tmp_path):
     server, _ = make_server(tmp_path)
     server.on_connect("a", {})              # the engine handshake: no WebSocket yet, no run log
     assert "a" not in server.connections and not list(tmp_path.iterdir())
-    server.on_websocket_open("a", {})       # the WebSocket is up: the run begins
+    server.on_websocket_open("a", {})       # the WebSocket is up: the connection begins,
+    assert not list(tmp_path.iterdir())     # its run log with its first telemetry
+    server.on_telemetry("a", {})
     first = server.connections["a"]
     server.on_connect("a", {})              # a client that does send CONNECT
     assert server.connections["a"] is first and len(list(tmp_path.iterdir())) == 1
