@@ -242,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     res.source = str(args.path)
     print(format_report(res))
     if args.json:
-        text = json.dumps(res.to_dict(), indent=2)
+        from drive_server.runlog import strict_json_data
+        text = json.dumps(strict_json_data(res.to_dict()), indent=2, allow_nan=False)   # strict JSON
         if args.json == "-":
             print(text)
         else:
