@@ -163,7 +163,7 @@ def main() -> int:
                      "epochs_run": prov.get("epochs_run"),
                      "median_time_s": statistics.median(r["run_time_s"] for r in runs), "runs": runs})
         # OUT + suffix (not with_suffix: an OUT like table2_grip5.5 keeps its name)
-        out.with_name(out.name + ".json").write_text(json.dumps({"config": cfg, "rows": rows}, indent=2))
+        out.with_name(out.name + ".json").write_text(json.dumps({"config": cfg, "rows": rows}, indent=2, allow_nan=False))
         out.with_name(out.name + ".md").write_text(markdown(rows, cfg) + "\n")
     log.info("table 2 done in %.0f s", time.monotonic() - t_start)
     print(markdown(rows, cfg))

@@ -149,7 +149,7 @@ def main(argv=None) -> int:
     print(format_table(report))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        Path(args.json).write_text(json.dumps(report, indent=2, allow_nan=False))
     return 0
 
 
