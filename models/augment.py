@@ -29,6 +29,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, warp_model_image
+from models.vehicle import corrective_steering
+
 
 @dataclass(frozen=True)
 class AugmentConfig:
@@ -145,9 +148,6 @@ def viewpoint(img: np.ndarray, steering: float, spec, lateral_m: float, yaw_rad:
               return_distance_m: float, camera=None, wheelbase_m: float | None = None) -> tuple[np.ndarray, float]:
     """The model image seen from a pose lateral_m right / yaw_rad right of the recorded one, and
     the steering that brings the car back to the path within return_distance_m."""
-    from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, warp_model_image
-    from models.vehicle import corrective_steering
-
     cam = camera or UNITY_CAMERA
     out = warp_model_image(img, spec, cam, lateral_m, yaw_rad)
     return out, corrective_steering(steering, lateral_m, yaw_rad, wheelbase_m or UNITY_WHEELBASE_M,

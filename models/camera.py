@@ -184,26 +184,17 @@ def road_error(a: np.ndarray, b: np.ndarray, rows: tuple[int, int], blur_px: flo
     return float(np.mean(np.abs(ga - gb)))
 
 
-def load_calibration(path: str | Path = CALIBRATION_FILE) -> CameraModel:
-    data = json.loads(Path(path).read_text())
-    return CameraModel.from_dict(data["camera"])
-
-
-def _default_camera() -> CameraModel:
+def _load_defaults() -> tuple[CameraModel, float]:
+    """The package's calibration (camera, car wheelbase), read once; before the first
+    calibration: Unity's default 60 deg camera and the built-in car's 2.6 m."""
     try:
-        return load_calibration()
-    except FileNotFoundError:  # before the first calibration: Unity's default 60 deg camera
+        data = json.loads(CALIBRATION_FILE.read_text())
+        return CameraModel.from_dict(data["camera"]), float(data["car"]["wheelbase_m"])
+    except FileNotFoundError:
         return CameraModel(focal_px=FRAME_HEIGHT / 2 / math.tan(math.radians(30)), horizon_row=60.0,
-                           height_m=1.5, side_offset_m=0.9, hood_row=137)
+                           height_m=1.5, side_offset_m=0.9, hood_row=137), 2.6
 
 
-def _default_wheelbase_m() -> float:
-    try:
-        return float(json.loads(CALIBRATION_FILE.read_text())["car"]["wheelbase_m"])
-    except (FileNotFoundError, KeyError, TypeError):
-        return 2.6
-
-
-UNITY_CAMERA = _default_camera()
-#: The Unity car's effective wheelbase, measured by models.calibrate (yaw rate vs steering).
-UNITY_WHEELBASE_M = _default_wheelbase_m()
+#: The Unity camera and the car's effective wheelbase (yaw rate vs steering), measured by
+#: models.calibrate and shipped in models/unity_camera.json.
+UNITY_CAMERA, UNITY_WHEELBASE_M = _load_defaults()

@@ -44,7 +44,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from models.camera import CALIBRATION_FILE, CameraModel, ViewSynthesizer, load_calibration
+from models.camera import CALIBRATION_FILE, CameraModel, ViewSynthesizer
 from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, read_image
 from models.recordings import RecordingRow, frame_timestamp_s, read_recording
 from models.vehicle import MPS_PER_MPH, SteeringActuator
@@ -170,7 +170,7 @@ class ClosedLoop:
     def __init__(self, calibration: str | Path = CALIBRATION_FILE, config: LoopConfig = LoopConfig(),
                  rows: tuple[int, int] = (0, FRAME_HEIGHT)):
         data = json.loads(Path(calibration).read_text())
-        self.camera: CameraModel = load_calibration(calibration)
+        self.camera = CameraModel.from_dict(data["camera"])
         car = data.get("car", {})
         self.wheelbase_m = config.wheelbase_m or float(car["wheelbase_m"])
         self.delay_frames = int(config.delay_frames if config.delay_frames is not None else car.get("delay_frames", 0))
@@ -299,23 +299,18 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
 
     loop = ClosedLoop(calibration, config)
     refs = [prepare_reference(r, config.gap_s) for r in recordings]
+    baseline_policies = {"zero": constant_policy(0.0), "bias": constant_policy(bias), "human": human_policy}
+    unknown = [b for b in baselines if b not in baseline_policies]
+    if unknown:
+        raise ValueError(f"unknown baseline {unknown[0]!r} (zero, bias, human)")
+    # each checkpoint is loaded (and exported to ONNX) once, whatever the number of recordings
+    policies: list[tuple[str, Policy]] = [(b, baseline_policies[b]) for b in baselines]
+    policies += [(str(c), pilot_policy(Pilot(c, device=device, runtime=runtime, threads=threads)))
+                 for c in checkpoints]
     results = []
     video = None
     for ref in refs:
         frames = [read_image(r.center) for r in ref.rows]   # decoded once per recording
-        policies: list[tuple[str, Policy]] = []
-        for b in baselines:
-            if b == "zero":
-                policies.append(("zero", constant_policy(0.0)))
-            elif b == "bias":
-                policies.append(("bias", constant_policy(bias)))
-            elif b == "human":
-                policies.append(("human", human_policy))
-            else:
-                raise ValueError(f"unknown baseline {b!r} (zero, bias, human)")
-        for ckpt in checkpoints:
-            pilot = Pilot(ckpt, device=device, runtime=runtime, threads=threads)
-            policies.append((str(ckpt), pilot_policy(pilot)))
         for name, policy in policies:
             if video_path and video is None and name not in ("zero", "bias", "human"):
                 fps = 1.0 / float(np.median(ref.dt_s[ref.dt_s > 0])) if (ref.dt_s > 0).any() else 15.0

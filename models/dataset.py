@@ -26,8 +26,10 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from models.augment import AugmentConfig, augment
+from models.camera import UNITY_WHEELBASE_M
 from models.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
 from models.recordings import RecordingRow
+from models.vehicle import corrective_steering
 
 log = logging.getLogger(__name__)
 
@@ -118,8 +120,6 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
         out.append(Sample(r.center, r.steering, "center", r.recording, r.row_index))
         if side_cameras:
             if side_offset_m is not None and return_distance_m is not None:
-                from models.camera import UNITY_WHEELBASE_M
-                from models.vehicle import corrective_steering
                 left = corrective_steering(r.steering, -side_offset_m, 0.0, UNITY_WHEELBASE_M, return_distance_m)
                 right = corrective_steering(r.steering, side_offset_m, 0.0, UNITY_WHEELBASE_M, return_distance_m)
             else:
