@@ -102,11 +102,12 @@ def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device) -> torc
 
 
 def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False,
-               grad_clip_norm: float | None = None) -> tuple[float, int]:
-    """One pass; returns (sum of squared errors, sample count) of this process."""
+               grad_clip_norm: float | None = None) -> tuple[float, int, float, float]:
+    """One pass; returns (sum of squared errors, sample count, sum of predictions, sum of squared
+    predictions) of this process: the last two give the spread of what the model predicts."""
     training = optimizer is not None
     model.train(training)
-    sse, n = 0.0, 0
+    sse, n, psum, psq = 0.0, 0, 0.0, 0.0
     bar = tqdm(loader, desc=desc, unit="batch", leave=False, disable=not show)
     with torch.set_grad_enabled(training):
         for images, target in bar:
@@ -123,9 +124,25 @@ def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="
             batch_n = y.shape[0]
             sse += float(loss.detach()) * batch_n
             n += batch_n
+            p = pred.detach().double()
+            psum += float(p.sum())
+            psq += float((p * p).sum())
             if show:
                 bar.set_postfix(loss=f"{sse / max(n, 1):.4f}")
-    return sse, n
+    return sse, n, psum, psq
+
+
+# Below this standard deviation of its validation predictions a model steers the same for every
+# frame: its head has died (ELUs saturated at -1 or ReLUs at 0), which an NVIDIA model trained
+# from scratch at lr 1e-3 without gradient clipping did here on the public recordings.
+CONSTANT_OUTPUT_STD = 1e-4
+
+
+def prediction_std(psum: float, psq: float, n: int) -> float:
+    if n <= 0:
+        return 0.0
+    mean = psum / n
+    return math.sqrt(max(psq / n - mean * mean, 0.0))
 
 
 def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | None = None) -> None:
@@ -304,19 +321,25 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         train_ds.set_epoch(epoch)
         if sampler is not None:
             sampler.set_epoch(epoch)
-        sse, n = _run_epoch(net, train_loader, spec, device, optimizer, loss_fn,
-                            desc=f"epoch {epoch}/{config.epochs}", show=show, grad_clip_norm=config.grad_clip_norm)
+        sse, n, _, _ = _run_epoch(net, train_loader, spec, device, optimizer, loss_fn,
+                                  desc=f"epoch {epoch}/{config.epochs}", show=show,
+                                  grad_clip_norm=config.grad_clip_norm)
         sse, n = all_reduce_sum([sse, n], ctx, device)
         train_loss = sse / max(n, 1)
-        val_loss = None
+        val_loss = val_pred_std = None
         if val_loader is not None:
-            vsse, vn = _run_epoch(model, val_loader, spec, device, loss_fn=loss_fn)
-            vsse, vn = all_reduce_sum([vsse, vn], ctx, device)
+            vsse, vn, vpsum, vpsq = _run_epoch(model, val_loader, spec, device, loss_fn=loss_fn)
+            vsse, vn, vpsum, vpsq = all_reduce_sum([vsse, vn, vpsum, vpsq], ctx, device)
             val_loss = vsse / max(vn, 1)
+            val_pred_std = prediction_std(vpsum, vpsq, int(vn))
+            if ctx.is_main and val_pred_std < CONSTANT_OUTPUT_STD:
+                log.warning("epoch %d: the model predicts the same steering for every validation frame "
+                            "(std %.2g): its head has died; retrain with --grad-clip-norm 1.0 or a lower --lr",
+                            epoch, val_pred_std)
         if scheduler is not None:
             scheduler.step()
         history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                        "seconds": round(time.monotonic() - t0, 2)})
+                        "val_pred_std": val_pred_std, "seconds": round(time.monotonic() - t0, 2)})
         loop_score = None
         if config.loop_data:
             loop_score = _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx)
