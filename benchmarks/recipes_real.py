@@ -40,6 +40,7 @@ RECIPES: dict[str, list[str]] = {
     "views": ["--side-labels", "geometric", "--label-smooth-window", "5"],
     "views_smooth1": ["--side-labels", "geometric", "--label-smooth-window", "1"],
     "views_smooth11": ["--side-labels", "geometric", "--label-smooth-window", "11"],
+    "views_smooth21": ["--side-labels", "geometric", "--label-smooth-window", "21"],
     # the same views without the photometric part (what the photometric augmentation buys)
     "views_nophoto": ["--side-labels", "geometric", "--label-smooth-window", "5", "--contrast", "0",
                       "--saturation", "0", "--blur-prob", "0", "--jpeg-prob", "0", "--shadow-prob", "0",
