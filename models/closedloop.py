@@ -176,9 +176,13 @@ class ClosedLoop:
         self.delay_frames = int(config.delay_frames if config.delay_frames is not None else car.get("delay_frames", 0))
         self.config = config
         self.synth = ViewSynthesizer(self.camera, rows=rows)
+        self.pose = (0.0, 0.0)
 
     def drive(self, policy: Policy, ref: Reference, name: str = "", video: "LoopVideo | None" = None,
-              frames: list[np.ndarray] | None = None) -> LoopResult:
+              frames: list[np.ndarray] | None = None, views: bool = True) -> LoopResult:
+        """Drive `policy` through `ref`. views=False: no view is synthesized and the policy gets
+        None (for policies that do not look: the baselines, and analysis policies that read
+        `self.pose`, the (offset m, heading error rad) the current view is seen from)."""
         cfg = self.config
         model_act, human_act = SteeringActuator(), SteeringActuator()
         offset = heading = 0.0
@@ -195,12 +199,15 @@ class ClosedLoop:
                 human_act.reset(row.steering)
                 model_act.reset(row.steering)
                 pending = [row.steering] * self.delay_frames
-            rgb = frames[k] if frames is not None else read_image(row.center)
-            view = self.synth.warp(rgb, lateral_m=offset, yaw_rad=heading)
+            self.pose = (offset, heading)
+            view = None
+            if views:
+                rgb = frames[k] if frames is not None else read_image(row.center)
+                view = self.synth.warp(rgb, lateral_m=offset, yaw_rad=heading)
             steering = float(policy(view, row))
             if not math.isfinite(steering):
                 raise FloatingPointError(f"{name}: steering {steering!r} at frame {k}")
-            if video is not None:
+            if video is not None and view is not None:
                 video.add(view, k, row, steering, offset, heading, len(times))
             pending.append(steering)
             command = pending.pop(0)
@@ -319,7 +326,7 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
                 res = loop.drive(policy, ref, name, video=video, frames=frames)
                 video.close()
             else:
-                res = loop.drive(policy, ref, name, frames=frames)
+                res = loop.drive(policy, ref, name, frames=frames, views=name not in baseline_policies)
             log.info("%s on %s: %d interventions, autonomy %.1f %%, first at %s s (%.0f frames/s)",
                      name, ref.name, res.interventions, res.autonomy_pct, res.first_intervention_s, res.frames_per_s)
             results.append(res.to_dict())
