@@ -6,7 +6,8 @@
 For every checkpoint and recording: MSE against the recorded steering and its ratio to the
 zero predictor's, correlation with the recorded and with the smoothed human steering
 (models.evaluate), and the real-frame closed loop (models.closedloop): interventions, per minute,
-DAVE-2 autonomy, time to the first intervention; the zero-steering baseline beside them.
+DAVE-2 autonomy, time to the first intervention, and the feedback gains (models.feedback); the
+zero-steering baseline beside them.
 Writes OUT.json and OUT.md.
 """
 from __future__ import annotations
@@ -23,13 +24,15 @@ from benchmarks.recipes_real import score_checkpoint  # noqa: E402
 
 
 def markdown(rows: list[dict]) -> str:
-    out = ["| recording | checkpoint | MSE / zero | r | r smoothed | interventions per min | autonomy % | first intervention s |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    out = ["| recording | checkpoint | MSE / zero | r | r smoothed | interventions per min | autonomy % | first intervention s | offset gain /m | heading gain /rad |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     for r in sorted(rows, key=lambda r: r["recording"]):
         first = "none" if r["first_intervention_s"] is None else f"{r['first_intervention_s']:.1f}"
+        gain = "n/a" if r.get("offset_gain_per_m") is None else f"{r['offset_gain_per_m']:.3f}"
         out.append(f"| {r['recording']} | {r['label']} | {fmt(r['mse_vs_zero'])} | {fmt(r['pearson_r'])} | "
-                   f"{fmt(r['pearson_r_smoothed'])} | {r['interventions_per_min']:.1f} | {r['autonomy_pct']:.1f} | {first} |")
+                   f"{fmt(r['pearson_r_smoothed'])} | {r['interventions_per_min']:.1f} | {r['autonomy_pct']:.1f} | {first} | "
+                   f"{gain} | {fmt(r.get('heading_gain_per_rad'))} |")
     return "\n".join(out) + "\n"
 
 

@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 from models.closedloop import evaluate_closed_loop  # noqa: E402
 from models.evaluate import evaluate  # noqa: E402
+from models.feedback import feedback_gains  # noqa: E402
 
 log = logging.getLogger("recipes_real")
 
@@ -41,6 +42,10 @@ RECIPES: dict[str, list[str]] = {
     "views_smooth1": ["--side-labels", "geometric", "--label-smooth-window", "1"],
     "views_smooth11": ["--side-labels", "geometric", "--label-smooth-window", "11"],
     "views_smooth21": ["--side-labels", "geometric", "--label-smooth-window", "21"],
+    # shorter return distances: corrective labels that steer back harder (models.feedback measured
+    # the 10 m model's gains at about half its labels')
+    "views_d7": ["--side-labels", "geometric", "--label-smooth-window", "5", "--return-distance-m", "7"],
+    "views_d5": ["--side-labels", "geometric", "--label-smooth-window", "5", "--return-distance-m", "5"],
     # the same views without the photometric part (what the photometric augmentation buys)
     "views_nophoto": ["--side-labels", "geometric", "--label-smooth-window", "5", "--contrast", "0",
                       "--saturation", "0", "--blur-prob", "0", "--jpeg-prob", "0", "--shadow-prob", "0",
@@ -49,14 +54,19 @@ RECIPES: dict[str, list[str]] = {
 
 
 def score_checkpoint(ckpt, recordings, baselines=()) -> list[dict]:
-    """Offline metrics (models.evaluate) and the real-frame closed loop for one checkpoint on
-    each recording: one dict per recording (baselines, if asked, as extra entries)."""
+    """Offline metrics (models.evaluate), the real-frame closed loop and the feedback gains
+    (models.feedback) for one checkpoint on each recording: one dict per recording (baselines,
+    if asked, as extra entries, without offline numbers or gains)."""
     offline = {Path(r["recording"]).name: r for r in evaluate([ckpt], recordings)["results"]}
+    gains = {r["recording"]: r for r in feedback_gains([ckpt], recordings, threads=1)}
     rows = []
     for r in evaluate_closed_loop([ckpt], recordings, baselines=baselines, threads=1):
-        o = offline.get(r["recording"]) if r["checkpoint"] == str(ckpt) else None
+        mine = r["checkpoint"] == str(ckpt)
+        o = offline.get(r["recording"]) if mine else None
+        g = gains.get(r["recording"]) if mine else None
         rows.append({**r, **{k: (o[k] if o else None) for k in ("mse", "zero_mse", "mse_vs_zero", "pearson_r",
-                                                                "pearson_r_smoothed")}})
+                                                                "pearson_r_smoothed")},
+                     **{k: (g[k] if g else None) for k in ("offset_gain_per_m", "heading_gain_per_rad")}})
     return rows
 
 
@@ -77,14 +87,15 @@ def train(recipe: str, args, out: Path) -> float:
 def markdown(rows: list[dict], cfg: dict) -> str:
     out = [f"{cfg['arch']}, trained on {len(cfg['data'])} recordings (every {cfg['rows_every']}th row), "
            f"{cfg['epochs']} epochs, seed {cfg['seed']}; scored on drivers not in training.", "",
-           "| recipe | recording | MSE / zero | r | r smoothed | interventions | per min | autonomy % | first intervention s |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "| recipe | recording | MSE / zero | r | r smoothed | interventions | per min | autonomy % | first intervention s | offset gain /m | heading gain /rad |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         first = "none" if r["first_intervention_s"] is None else f"{r['first_intervention_s']:.1f}"
         fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
         out.append(f"| {r['recipe']} | {r['recording']} | {fmt(r['mse_vs_zero'])} | {fmt(r['pearson_r'])} | "
                    f"{fmt(r['pearson_r_smoothed'])} | {r['interventions']} | {r['interventions_per_min']:.2f} | "
-                   f"{r['autonomy_pct']:.1f} | {first} |")
+                   f"{r['autonomy_pct']:.1f} | {first} | {fmt(r.get('offset_gain_per_m'))} | "
+                   f"{fmt(r.get('heading_gain_per_rad'))} |")
     return "\n".join(out) + "\n"
 
 
