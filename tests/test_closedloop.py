@@ -98,6 +98,27 @@ def test_constant_bias_drifts_and_is_reset_again_and_again(loop):
     assert loop.drive(constant_policy(-0.3), ref, "bias").interventions >= 2
 
 
+def test_feedback_on_the_pose_holds_a_biased_driver_on_the_path(loop):
+    """Without synthesized views the policy reads the loop's pose: the human's steering with a
+    wrong trim drifts off again and again; with feedback on offset and heading it stays on."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    seen = []
+
+    def biased(view, row):
+        seen.append(view)
+        return row.steering + 0.15
+
+    def corrected(view, row):
+        offset, heading = loop.pose
+        return row.steering + 0.15 - 0.6 * offset - 2.0 * heading
+
+    drifting = loop.drive(biased, ref, "biased", views=False)
+    held = loop.drive(corrected, ref, "corrected", views=False)
+    assert drifting.interventions >= 2 and held.interventions == 0
+    assert 0.05 < held.max_abs_offset_m < 1.0            # it did leave the path, and was brought back
+    assert all(v is None for v in seen)
+
+
 @pytest.fixture(scope="module")
 def trained_on_curve(tmp_path_factory):
     torch.set_num_threads(1)
