@@ -17,6 +17,7 @@ import argparse
 import json
 import logging
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -46,6 +47,10 @@ RECIPES: dict[str, list[str]] = {
     # the 10 m model's gains at about half its labels')
     "views_d7": ["--side-labels", "geometric", "--label-smooth-window", "5", "--return-distance-m", "7"],
     "views_d5": ["--side-labels", "geometric", "--label-smooth-window", "5", "--return-distance-m", "5"],
+    # more of the samples seen off the path, and farther off (the closed loop resets at 1 m / 0.2 rad)
+    "views_p08": ["--side-labels", "geometric", "--label-smooth-window", "5", "--view-prob", "0.8"],
+    "views_wide": ["--side-labels", "geometric", "--label-smooth-window", "5", "--view-lateral-m", "1.5",
+                   "--view-yaw-rad", "0.15"],
     # the same views without the photometric part (what the photometric augmentation buys)
     "views_nophoto": ["--side-labels", "geometric", "--label-smooth-window", "5", "--contrast", "0",
                       "--saturation", "0", "--blur-prob", "0", "--jpeg-prob", "0", "--shadow-prob", "0",
@@ -84,9 +89,28 @@ def train(recipe: str, args, out: Path) -> float:
     return time.monotonic() - t0
 
 
+def summary(rows: list[dict]) -> list[str]:
+    """One line per recipe over all its evaluation recordings: interventions per minute of the
+    whole driven time, the mean MSE / zero and r smoothed, and the median feedback gains."""
+    out = ["| recipe | recordings | interventions per min (all) | mean MSE / zero | mean r smoothed | median offset gain /m | median heading gain /rad |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+    for recipe in dict.fromkeys(r["recipe"] for r in rows):
+        mine = [r for r in rows if r["recipe"] == recipe]
+        minutes = sum(r["elapsed_s"] for r in mine) / 60.0
+        mean = lambda k: statistics.fmean(r[k] for r in mine if r.get(k) is not None)  # noqa: E731
+        median = lambda k: statistics.median(r[k] for r in mine if r.get(k) is not None)  # noqa: E731
+        has_gains = any(r.get("offset_gain_per_m") is not None for r in mine)
+        gains = (f"{median('offset_gain_per_m'):.3f} | {median('heading_gain_per_rad'):.2f}" if has_gains
+                 else "n/a | n/a")
+        out.append(f"| {recipe} | {len(mine)} | {sum(r['interventions'] for r in mine) / minutes:.2f} | "
+                   f"{mean('mse_vs_zero'):.3f} | {mean('pearson_r_smoothed'):.3f} | {gains} |")
+    return out
+
+
 def markdown(rows: list[dict], cfg: dict) -> str:
     out = [f"{cfg['arch']}, trained on {len(cfg['data'])} recordings (every {cfg['rows_every']}th row), "
            f"{cfg['epochs']} epochs, seed {cfg['seed']}; scored on drivers not in training.", "",
+           *summary(rows), "",
            "| recipe | recording | MSE / zero | r | r smoothed | interventions | per min | autonomy % | first intervention s | offset gain /m | heading gain /rad |",
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
@@ -101,8 +125,8 @@ def markdown(rows: list[dict], cfg: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", nargs="+", required=True)
-    ap.add_argument("--eval-data", nargs="+", required=True)
+    ap.add_argument("--data", nargs="+", default=[])
+    ap.add_argument("--eval-data", nargs="+", default=[])
     ap.add_argument("--recipes", nargs="+", default=["old", "views", "views_smooth1", "views_smooth11"],
                     choices=sorted(RECIPES))
     ap.add_argument("--arch", default="laksnet")
@@ -113,7 +137,15 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reuse", action="store_true")
     ap.add_argument("--out", default="benchmarks/results/recipes_real")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite OUT.md from OUT.json, nothing else")
     args = ap.parse_args()
+    if args.markdown_only:
+        saved = json.loads(Path(args.out).with_suffix(".json").read_text())
+        Path(args.out).with_suffix(".md").write_text(markdown(saved["rows"], saved["config"]))
+        print(Path(args.out).with_suffix(".md").read_text())
+        return 0
+    if not args.data or not args.eval_data:
+        ap.error("--data and --eval-data are required (unless --markdown-only)")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     out = Path(args.out)
     ckpt_dir = ROOT / "data" / f"{out.name}_ckpt"
@@ -124,7 +156,8 @@ def main() -> int:
         ckpt = ckpt_dir / f"{args.arch}_{recipe}.pt"
         if not (args.reuse and ckpt.exists()):
             log.info("training %s: %.0f s", recipe, train(recipe, args, ckpt))
-        rows += [{"recipe": recipe, **r} for r in score_checkpoint(ckpt, args.eval_data)]
+        rows += [{"recipe": recipe, **r, "checkpoint": os.path.relpath(r["checkpoint"], ROOT)}
+                 for r in score_checkpoint(ckpt, args.eval_data)]
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps({"config": cfg, "recipes": {k: RECIPES[k] for k in args.recipes},
                                                         "rows": rows}, indent=2, allow_nan=False) + "\n")
