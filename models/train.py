@@ -149,6 +149,7 @@ def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | Non
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     epochs = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
@@ -159,6 +160,7 @@ def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | Non
     if val_zero_mse is not None:
         ax.axhline(val_zero_mse, color="gray", ls="--", label="val MSE of always steering 0")
     ax.set_xlabel("epoch")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_ylabel("MSE (steering units^2)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
@@ -175,6 +177,14 @@ def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | Non
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_title(arch: str, lr: float, data: list[str]) -> str:
+    """The loss plot's title: the recordings by name when there are a few, else their count."""
+    names = ", ".join(Path(d).name for d in data)
+    if len(data) > 3 or len(names) > 60:
+        names = f"{len(data)} recordings"
+    return f"{arch}  lr {lr:g}  data {names}"
 
 
 def loss_plot_path(out: str | Path) -> Path:
@@ -376,8 +386,7 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         _save(out, model, best_state, config, spec, arch_args, provenance, history, best_epoch,
               best_val if val_loader is not None and best_epoch is not None else None, diverged, stopped_early)
         if config.plot:
-            _plot(history, loss_plot_path(out), f"{config.arch}  lr {config.lr:g}  data "
-                  + ", ".join(Path(d).name for d in config.data), val_zero_mse)
+            _plot(history, loss_plot_path(out), plot_title(config.arch, config.lr, config.data), val_zero_mse)
         log.info("wrote %s (best epoch %s, val MSE %s) in %.1f s", out, best_epoch,
                  "-" if best_val == math.inf else f"{best_val:.5f}", time.monotonic() - t_start)
     barrier(ctx)
