@@ -41,13 +41,18 @@ def main() -> int:
     ap.add_argument("--checkpoint", nargs="+", required=True, metavar="LABEL=PATH")
     ap.add_argument("--data", nargs="+", required=True)
     ap.add_argument("--out", default="benchmarks/results/heldout_drivers")
+    ap.add_argument("--add", action="store_true",
+                    help="keep the rows already in OUT.json (other checkpoints, scored before) and add these")
     args = ap.parse_args()
-    rows: list[dict] = []
+    out = Path(args.out)
+    rows: list[dict] = json.loads(out.with_suffix(".json").read_text()) if args.add else []
+    have_zero = any(r["label"] == "zero" for r in rows)
     for i, item in enumerate(args.checkpoint):
         label, _, path = item.rpartition("=")
-        for r in score_checkpoint(path, args.data, baselines=("zero",) if i == 0 else ()):
-            rows.append({**r, "label": "zero" if r["checkpoint"] == "zero" else (label or path)})
-    out = Path(args.out)
+        label = label or path
+        rows = [r for r in rows if r["label"] != label]           # a label scored again replaces its rows
+        for r in score_checkpoint(path, args.data, baselines=("zero",) if i == 0 and not have_zero else ()):
+            rows.append({**r, "label": "zero" if r["checkpoint"] == "zero" else label})
     out.with_suffix(".json").write_text(json.dumps(rows, indent=2, allow_nan=False) + "\n")
     out.with_suffix(".md").write_text(markdown(rows))
     print(out.with_suffix(".md").read_text())
