@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from models.camera import CALIBRATION_FILE, CameraModel, ViewSynthesizer
+from models.cli import report_command
 from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, read_image
 from models.recordings import RecordingRow, frame_timestamp_s, read_recording
 from models.vehicle import MPS_PER_MPH, SteeringActuator
@@ -360,24 +361,14 @@ def main(argv=None) -> int:
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(message)s")
-    for path in [*args.checkpoints, *args.data]:
-        if not Path(path).exists():
-            print(f"closedloop: {path} does not exist", file=sys.stderr)
-            return 2
     baselines = tuple(b for b in args.baselines.split(",") if b)
     cfg = LoopConfig(offset_limit_m=args.offset_limit_m, heading_limit_rad=args.heading_limit_rad)
-    try:
-        results = evaluate_closed_loop(args.checkpoints, args.data, baselines=baselines, bias=args.bias,
-                                       device=args.device, runtime=args.runtime, video_path=args.video,
-                                       config=cfg, calibration=args.calibration)
-    except (ValueError, OSError) as exc:
-        print(f"closedloop: {exc}", file=sys.stderr)
-        return 2
-    print(format_table(results))
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
-    return 0
-
+    return report_command("closedloop", [*args.checkpoints, *args.data],
+                          lambda: evaluate_closed_loop(args.checkpoints, args.data, baselines=baselines, bias=args.bias,
+                                                       device=args.device, runtime=args.runtime,
+                                                       video_path=args.video, config=cfg,
+                                                       calibration=args.calibration),
+                          format_table, args.json)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -22,7 +22,6 @@ zero-steering baseline does, only later.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from dataclasses import asdict, dataclass
@@ -32,6 +31,7 @@ import numpy as np
 
 from models.augment import AugmentConfig
 from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, ViewSynthesizer
+from models.cli import report_command
 from models.preprocess import read_image
 from models.recordings import read_recording
 from models.vehicle import corrective_steering
@@ -138,21 +138,10 @@ def main(argv=None) -> int:
     p.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(message)s")
-    for path in [*args.checkpoints, *args.data]:
-        if not Path(path).exists():
-            print(f"feedback: {path} does not exist", file=sys.stderr)
-            return 2
-    try:
-        results = feedback_gains(args.checkpoints, args.data, every=args.every,
-                                 return_distance_m=args.return_distance_m)
-    except (ValueError, OSError) as exc:
-        print(f"feedback: {exc}", file=sys.stderr)
-        return 2
-    print(format_table(results))
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
-    return 0
-
+    return report_command("feedback", [*args.checkpoints, *args.data],
+                          lambda: feedback_gains(args.checkpoints, args.data, every=args.every,
+                                                 return_distance_m=args.return_distance_m),
+                          format_table, args.json)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -90,6 +90,15 @@ def test_torchrun_two_cpu_processes(tmp_path):
     assert np.isfinite(p["best_val_loss"]) and p["val_frames"] == 10
 
 
+def _one_nvidia_epoch(out: Path, caplog) -> None:
+    torch.set_num_threads(1)
+    cfg = TrainConfig(data=[str(FIX / "lake_a_40")], arch="nvidia", epochs=1, batch_size=16, out=str(out),
+                      val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig.none(), progress=False,
+                      plot=False)
+    with caplog.at_level("WARNING", logger="models.train"):
+        train(cfg)
+
+
 def test_a_model_that_predicts_one_constant_is_reported(tmp_path, monkeypatch, caplog):
     """The NVIDIA model trained from scratch at lr 1e-3 without clipping came out of its first
     epoch on the public recordings steering the same for every frame (its head's ELUs stuck at
@@ -103,12 +112,7 @@ def test_a_model_that_predicts_one_constant_is_reported(tmp_path, monkeypatch, c
         return model
 
     monkeypatch.setattr(train_module, "create_model", dead_head_nvidia)
-    torch.set_num_threads(1)
-    cfg = TrainConfig(data=[str(FIX / "lake_a_40")], arch="nvidia", epochs=1, batch_size=16, out=str(tmp_path / "d.pt"),
-                      val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig.none(), progress=False,
-                      plot=False)
-    with caplog.at_level("WARNING", logger="models.train"):
-        train(cfg)
+    _one_nvidia_epoch(tmp_path / "d.pt", caplog)
     std = load_checkpoint(tmp_path / "d.pt").provenance["history"][0]["val_pred_std"]
     assert std < train_module.CONSTANT_OUTPUT_STD
     assert "predicts the same steering for every validation frame" in caplog.text
@@ -117,11 +121,6 @@ def test_a_model_that_predicts_one_constant_is_reported(tmp_path, monkeypatch, c
 
 def test_a_healthy_model_spreads_its_predictions(tmp_path, caplog):
     import models.train as train_module
-    torch.set_num_threads(1)
-    cfg = TrainConfig(data=[str(FIX / "lake_a_40")], arch="nvidia", epochs=1, batch_size=16, out=str(tmp_path / "h.pt"),
-                      val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig.none(), progress=False,
-                      plot=False)
-    with caplog.at_level("WARNING", logger="models.train"):
-        train(cfg)
+    _one_nvidia_epoch(tmp_path / "h.pt", caplog)
     assert load_checkpoint(tmp_path / "h.pt").provenance["history"][0]["val_pred_std"] > train_module.CONSTANT_OUTPUT_STD
     assert "predicts the same steering" not in caplog.text

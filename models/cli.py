@@ -1,0 +1,25 @@
+"""What the report commands (models.closedloop, models.feedback) share: check the inputs, run,
+print a Markdown table, optionally write the results as JSON; one-line errors with exit status 2."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Callable
+
+
+def report_command(prog: str, paths: list[str], compute: Callable[[], list[dict]],
+                   table: Callable[[list[dict]], str], json_path: str | None) -> int:
+    for path in paths:
+        if not Path(path).exists():
+            print(f"{prog}: {path} does not exist", file=sys.stderr)
+            return 2
+    try:
+        results = compute()
+    except (ValueError, OSError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    print(table(results))
+    if json_path:
+        Path(json_path).write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
+    return 0
