@@ -68,6 +68,9 @@ FRAGMENTS_PER_YIELD = 32
 FREE_FRAGMENTS = 64
 #: Log the first few refused packets of a connection, then only count them.
 LOGGED_REFUSALS = 5
+# A displaced idle connection leaves the served count when its greenthread has run once more;
+# the newcomer waits at most this long for that instead of being refused in the meantime.
+DISPLACE_WAIT_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -321,6 +324,9 @@ def http_protocol_class(settings: TransportSettings) -> type:
                 cls.waiting.pop(id(oldest), None)
                 cls.displaced += 1
                 greenio.shutdown_safe(oldest.connection)
+                deadline = time.monotonic() + DISPLACE_WAIT_S
+                while cls.active >= settings.max_connections and time.monotonic() < deadline:
+                    eventlet.sleep(0.001)
             if cls.active >= settings.max_connections:
                 cls.refused += 1
                 if cls.refused <= LOGGED_REFUSALS or cls.refused % 1000 == 0:

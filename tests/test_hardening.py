@@ -328,6 +328,21 @@ def test_idle_connections_never_lock_the_simulator_out(server, fixture_frames):
             s.close()
 
 
+def test_a_full_server_serves_the_newcomer_that_displaces_an_idle_connection(server):
+    """Exactly max_connections idle sockets: the next request displaces the oldest and is served
+    itself (it used to get 503 while the displaced one was still counted)."""
+    from drive_server.transport import TransportSettings
+    idle = [socket.create_connection((server.host, server.port), timeout=20)
+            for _ in range(TransportSettings().max_connections)]
+    try:
+        time.sleep(0.5)
+        for _ in range(3):
+            assert status(server)["status"] == "up"
+    finally:
+        for s in idle:
+            s.close()
+
+
 def test_squatting_websockets_never_lock_the_simulator_out(server, fixture_frames):
     squatters = [raw_ws(server) for _ in range(30)]            # about max_websockets (32), all silent
     try:
