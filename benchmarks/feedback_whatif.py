@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from models.closedloop import ClosedLoop, pilot_policy, prepare_reference  # noqa: E402
 from models.dataset import smooth_steering  # noqa: E402
-from models.feedback import label_gains, measure_gains  # noqa: E402
+from models.feedback import label_gains, measure_gains, trained_return_distance_m  # noqa: E402
 from models.pilot import Pilot  # noqa: E402
 from models.preprocess import read_image  # noqa: E402
 from models.vehicle import clamp_steering  # noqa: E402
@@ -46,8 +46,7 @@ def linear_policy(loop: ClosedLoop, feed: np.ndarray, index: dict, offset_gain: 
 def whatif(ckpt: str, recordings: list[str], scales: list[float], every: int = 10) -> list[dict]:
     pilot = Pilot(ckpt, device="cpu", threads=1)
     loop = ClosedLoop()
-    distance = (pilot.checkpoint.provenance.get("augment") or {}).get("return_distance_m", 10.0)
-    lab_off, lab_head = label_gains(float(distance))
+    lab_off, lab_head = label_gains(trained_return_distance_m(pilot))
     rows = []
     for rec in recordings:
         ref = prepare_reference(rec)

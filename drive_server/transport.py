@@ -68,9 +68,6 @@ FRAGMENTS_PER_YIELD = 32
 FREE_FRAGMENTS = 64
 #: Log the first few refused packets of a connection, then only count them.
 LOGGED_REFUSALS = 5
-# A displaced idle connection leaves the served count when its greenthread has run once more;
-# the newcomer waits at most this long for that instead of being refused in the meantime.
-DISPLACE_WAIT_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -312,6 +309,7 @@ def http_protocol_class(settings: TransportSettings) -> type:
         refused = 0
         timed_out = 0
         displaced = 0
+        _counted = False    # this connection holds one of the served slots
         waiting: dict = {}  # connections still waiting for a request head, oldest first
         _head_timer = None
 
@@ -324,9 +322,8 @@ def http_protocol_class(settings: TransportSettings) -> type:
                 cls.waiting.pop(id(oldest), None)
                 cls.displaced += 1
                 greenio.shutdown_safe(oldest.connection)
-                deadline = time.monotonic() + DISPLACE_WAIT_S
-                while cls.active >= settings.max_connections and time.monotonic() < deadline:
-                    eventlet.sleep(0.001)
+                oldest._counted = False     # its slot is free now, not when its greenthread next runs
+                cls.active -= 1
             if cls.active >= settings.max_connections:
                 cls.refused += 1
                 if cls.refused <= LOGGED_REFUSALS or cls.refused % 1000 == 0:
@@ -340,10 +337,12 @@ def http_protocol_class(settings: TransportSettings) -> type:
                 self.close_connection = True
                 return
             cls.active += 1
+            self._counted = True
             try:
                 super().handle()
             finally:
-                cls.active -= 1
+                if self._counted:
+                    cls.active -= 1
 
         def handle_one_request(self):
             cls = type(self)

@@ -71,6 +71,12 @@ def label_gains(return_distance_m: float = AugmentConfig().return_distance_m,
     return slope(lateral_m, 0.0, lateral_m), slope(0.0, yaw_rad, yaw_rad)
 
 
+def trained_return_distance_m(pilot) -> float:
+    """The return distance a pilot's checkpoint was trained with (provenance), else the default."""
+    augment = pilot.checkpoint.provenance.get("augment") or {}
+    return float(augment.get("return_distance_m", AugmentConfig().return_distance_m))
+
+
 def measure_gains(predict, frames, lateral_m: float = PROBE_LATERAL_M, yaw_rad: float = PROBE_YAW_RAD,
                   camera=UNITY_CAMERA) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame offset and heading gains of `predict(rgb) -> steering` on decoded 160x320 frames."""
@@ -101,11 +107,8 @@ def feedback_gains(checkpoints, recordings, every: int = 10, return_distance_m: 
         if not frames:
             raise ValueError(f"{rec_dir}: no usable frames")
         for name, pilot in pilots:
-            distance = return_distance_m
-            if distance is None:   # the distance the checkpoint was trained with, else the default
-                distance = (pilot.checkpoint.provenance.get("augment") or {}).get("return_distance_m",
-                                                                       AugmentConfig().return_distance_m)
-            lab_off, lab_head = label_gains(float(distance))
+            distance = return_distance_m if return_distance_m is not None else trained_return_distance_m(pilot)
+            lab_off, lab_head = label_gains(distance)
             off, head = measure_gains(pilot.predict_frame, frames)
             q = lambda a, p: float(np.percentile(a, p))  # noqa: E731
             g = FeedbackGains(name, rec.name, len(frames), q(off, 50), q(off, 25), q(off, 75), q(head, 50),
