@@ -104,7 +104,8 @@ def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device) -> torc
 def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False,
                grad_clip_norm: float | None = None) -> tuple[float, int, float, float]:
     """One pass; returns (sum of squared errors, sample count, sum of predictions, sum of squared
-    predictions) of this process: the last two give the spread of what the model predicts."""
+    predictions) of this process: the last two give the spread of what the model predicts, on
+    validation passes only (0 while training: no extra device sync per training batch)."""
     training = optimizer is not None
     model.train(training)
     sse, n, psum, psq = 0.0, 0, 0.0, 0.0
@@ -124,9 +125,10 @@ def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="
             batch_n = y.shape[0]
             sse += float(loss.detach()) * batch_n
             n += batch_n
-            p = pred.detach().double()
-            psum += float(p.sum())
-            psq += float((p * p).sum())
+            if not training:                       # the spread is a validation number only
+                p = pred.detach().double()
+                psum += float(p.sum())
+                psq += float((p * p).sum())
             if show:
                 bar.set_postfix(loss=f"{sse / max(n, 1):.4f}")
     return sse, n, psum, psq
