@@ -17,6 +17,11 @@ from models.registry import create_model
 
 CHECKPOINT_FORMAT = "laksnet-drive-checkpoint"
 CHECKPOINT_VERSION = 1
+#: The most a checkpoint may hold once loaded (the sum of its zip entries' sizes), checked in the
+#: zip directory before torch.load: the shipped ones hold 1-2 MB, the largest backbone (VGG19)
+#: ~550 MB. torch.save writes stored (uncompressed) entries only; torch.load would inflate
+#: deflated ones, so a 5 MB file could make it allocate 4 GiB.
+MAX_CHECKPOINT_BYTES = 1 << 30
 
 
 class CheckpointError(ValueError):
@@ -78,6 +83,37 @@ def save_checkpoint(path: str | Path, model: nn.Module, arch: str, arch_args: di
     return path
 
 
+def check_zip_entries(path: Path, max_bytes: int | None = None) -> None:
+    """Refuse, from the zip directory alone (nothing is inflated), a checkpoint with compressed
+    entries (torch.save never writes them) or whose entries add up to more than max_bytes
+    (default MAX_CHECKPOINT_BYTES)."""
+    max_bytes = MAX_CHECKPOINT_BYTES if max_bytes is None else max_bytes
+    try:
+        with zipfile.ZipFile(path) as archive:
+            entries = archive.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path} is not a readable checkpoint: {str(exc).splitlines()[0]}") from None
+    compressed = [e.filename for e in entries if e.compress_type != zipfile.ZIP_STORED]
+    if compressed:
+        raise CheckpointError(f"{path}: compressed zip entries ({_shown(compressed, 3)}); torch.save writes "
+                              "none, and inflating them could take any amount of memory: refused")
+    total = sum(e.file_size for e in entries)
+    if total > max_bytes:
+        raise CheckpointError(f"{path}: its entries hold {total / 2**20:.0f} MiB, above the limit of "
+                              f"{max_bytes / 2**20:.0f} MiB for a checkpoint: refused before loading")
+
+
+def _tensors_in(value, where: str) -> list[str]:
+    """Where in plain data (dicts, lists) a tensor hides."""
+    if isinstance(value, torch.Tensor):
+        return [where]
+    if isinstance(value, dict):
+        return [w for k, v in value.items() for w in _tensors_in(v, f"{where}.{k}")]
+    if isinstance(value, (list, tuple)):
+        return [w for i, v in enumerate(value) for w in _tensors_in(v, f"{where}[{i}]")]
+    return []
+
+
 def read_checkpoint_dict(path: str | Path) -> dict:
     """Load and validate the raw checkpoint dict (weights_only=True: data, never code)."""
     path = Path(path)
@@ -87,6 +123,7 @@ def read_checkpoint_dict(path: str | Path) -> dict:
         # torch.save writes a zip archive; anything else (junk, a legacy pickle) is refused
         # before torch.load sees it.
         raise CheckpointError(f"{path} is not a readable checkpoint (not a torch.save zip archive)")
+    check_zip_entries(path)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -103,6 +140,9 @@ def read_checkpoint_dict(path: str | Path) -> dict:
     for key in ("arch", "arch_args", "state_dict", "preprocess", "provenance"):
         if key not in payload:
             raise CheckpointError(f"{path} lacks the {key!r} entry")
+    hidden = [w for key in ("arch_args", "preprocess", "provenance") for w in _tensors_in(payload[key], key)]
+    if hidden:      # plain data only: weights belong in state_dict, where their shapes are checked
+        raise CheckpointError(f"{path}: tensors outside state_dict ({_shown(hidden, 3)}); refused")
     return payload
 
 

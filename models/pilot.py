@@ -213,6 +213,11 @@ def check_frame_like_the_simulator() -> np.ndarray:
     return np.clip(frame, 0, 255).astype(np.uint8)
 
 
+#: The start-up check's bound on the raw (unclamped) steering: a trained model gives about
+#: [-1.5, 1.5]; a broken normalization (a mean of 1e30) gives 1e25, finite but always full lock.
+MAX_CHECK_RAW_STEERING = 10.0
+
+
 def check_drives(checkpoint, steer) -> None:
     """Raise CheckpointError (one line) unless steer(frame) gives a finite steering for a
     frame that looks like the simulator's: a checkpoint that loads but cannot drive (NaN
@@ -228,6 +233,10 @@ def check_drives(checkpoint, steer) -> None:
     if not math.isfinite(value):
         raise CheckpointError(f"{checkpoint.path}: the model's steering for a simulator frame is {value!r}, "
                               "not a finite number; it cannot drive")
+    if abs(value) > MAX_CHECK_RAW_STEERING:
+        raise CheckpointError(f"{checkpoint.path}: the model's raw steering for a simulator frame is {value:.3g}, "
+                              f"far outside [-1, 1] (limit +-{MAX_CHECK_RAW_STEERING:g}); it would steer at full "
+                              "lock on every frame")
 
 
 def load_checkpoint_clearly(path: str | Path, device: str = "cpu"):

@@ -20,6 +20,9 @@ FRAME_WIDTH = 320
 #: (LaksNet, NVIDIA and the backbones all crop these rows).
 ROAD_CROP_ROWS = (65, 135)
 COLOR_SPACES = ("rgb", "yuv")
+#: The largest model input side a spec may ask for (the backbones use up to 331): a checkpoint
+#: asking for a 20000x20000 resize would need gigabytes per frame before anything can refuse it.
+MAX_INPUT_SIDE = 1024
 
 
 class ImageDecodeError(ValueError):
@@ -54,6 +57,11 @@ class PreprocessSpec:
             raise ValueError(f"bad horizontal crop [{self.crop_left}, {self.crop_right})")
         if (self.resize_height is None) != (self.resize_width is None):
             raise ValueError("resize_height and resize_width must both be set or both be None")
+        if self.resize_height is not None:
+            for name in ("resize_height", "resize_width"):
+                value = getattr(self, name)
+                if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_INPUT_SIDE:
+                    raise ValueError(f"{name} {value!r}: must be a whole number of pixels in 1..{MAX_INPUT_SIDE}")
 
     @property
     def input_hw(self) -> tuple[int, int]:
