@@ -35,6 +35,13 @@ from models.pilot import Pilot
 
 log = logging.getLogger("drive_server")
 
+#: A frame whose handling takes longer than this counts as a bad packet for the connection's
+#: rate limit (transport.BadPacketPacer): a valid JPEG can be made slow to handle, and one client
+#: sending such frames back to back must not take the CPU from the others.
+SLOW_FRAME_MS = 10.0
+#: A run log that cannot open (a full or unwritable disk) is tried again after this long.
+LOG_RETRY_S = 1.0
+
 
 @dataclass
 class Connection:
@@ -45,6 +52,7 @@ class Connection:
     runlog: RunLog | None
     remote_addr: str = ""
     log_pending: bool = False      # the run log opens at the first telemetry (no folder for a silent socket)
+    log_retry_s: float = 0.0       # time.monotonic() before which a run log that could not open is not retried
 
 
 class DriveServer:
@@ -72,6 +80,8 @@ class DriveServer:
         self.closing = False          # set when stopping: no new connection, no new frame
         self._in_flight = 0           # telemetries being answered right now
         self.frames_refused_closing = 0
+        self.log_faults_total = 0     # writes the disk refused, all run logs together (/status)
+        self.last_log_fault = ""
         self.transport = TransportSettings(max_message_bytes=int(max_message_bytes), fast_unmask=fast_unmask)
         self.sio = SimulatorSocketServer(self.transport, on_unparseable_telemetry=self.answer_broken_packet,
                                          on_websocket_open=self.on_websocket_open)
@@ -92,8 +102,13 @@ class DriveServer:
         snap.update(model=str(self.pilot.checkpoint.path), arch=self.pilot.arch, runtime=self.pilot.runtime,
                     device=self.pilot.device, target_speed_mph=self.target_speed_mph,
                     listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
-                    active_runs=[str(c.runlog.dir) for c in connections if c.runlog is not None])
+                    active_runs=[str(c.runlog.dir) for c in connections if c.runlog is not None],
+                    log_faults_total=self.log_faults_total, last_log_fault=self.last_log_fault)
         return snap
+
+    def _log_fault(self, message: str) -> None:
+        self.log_faults_total += 1
+        self.last_log_fault = message
 
     # ------------------------------------------------------------------ Socket.IO side
     def on_connect(self, sid, environ):
@@ -121,16 +136,22 @@ class DriveServer:
         return self.connections[sid]
 
     def _start_log(self, conn: Connection) -> None:
-        """The run log of conn, at its first telemetry."""
-        conn.log_pending = False
+        """The run log of conn, at its first telemetry; when the disk refuses it, tried again
+        LOG_RETRY_S later (the frames meanwhile are counted in conn.stats, hence in its summary)."""
         try:
-            conn.runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=conn.stats, meta={
+            conn.runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=conn.stats,
+                                 on_fault=self._log_fault, meta={
                 "model": str(self.pilot.checkpoint.path), "arch": self.pilot.arch,
                 "runtime": self.pilot.runtime, "device": self.pilot.device,
                 "target_speed_mph": self.target_speed_mph, "client": conn.remote_addr})
         except OSError as exc:
-            log.error("cannot create a run log under %s: %s (driving without a log)", self.log_dir, exc)
+            if conn.log_retry_s == 0.0:
+                log.error("cannot create a run log under %s: %s (frames are counted; retried every %g s)",
+                          self.log_dir, exc.strerror or exc, LOG_RETRY_S)
+            self._log_fault(f"run log not created: {exc.strerror or exc}")
+            conn.log_retry_s = time.monotonic() + LOG_RETRY_S
             return
+        conn.log_pending = False
         log.info("%s: run log %s", conn.sid, conn.runlog.dir)
 
     def on_disconnect(self, sid):
@@ -166,8 +187,8 @@ class DriveServer:
         reply = self.frame_handler.handle(conn.state, args, t0)
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
-        if reply.record.error:
-            self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad frames is slowed down
+        if reply.record.error or (reply.record.latency_ms or 0.0) > SLOW_FRAME_MS:
+            self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad or slow frames is slowed down
 
     def answer_broken_packet(self, sid: str, error: str) -> None:
         t0 = time.perf_counter()
@@ -187,51 +208,57 @@ class DriveServer:
         conn = self.connections.get(sid)
         if conn is None:      # an event before connect (e.g. after a '41' left the namespace)
             conn = self._open_connection(sid, self.sio.environ.get(sid, {}))
-        if conn is not None and conn.log_pending:
+        if conn is not None and conn.log_pending and time.monotonic() >= conn.log_retry_s:
             self._start_log(conn)
         return conn
 
     def _send(self, conn: "Connection", reply: Reply, t0: float) -> None:
         self._in_flight += 1       # close_all waits for it: an answered frame is always logged
         try:
-            self._reply(conn.sid, reply.event, reply.payload)
+            failed = self._reply(conn.sid, reply.event, reply.payload)
+            if failed:        # the row says the reply did not reach the client whole
+                reply.record.error = f"send: {failed}" + (f"; {reply.record.error}" if reply.record.error else "")
             reply.record.latency_ms = (time.perf_counter() - t0) * 1e3
             self._account(conn, reply.record)
         finally:
             self._in_flight -= 1
 
-    def _reply(self, sid: str, event: str, payload: dict) -> None:
+    def _reply(self, sid: str, event: str, payload: dict) -> str:
+        """Send the reply; '' when it went out, else why not (a WebSocket that failed a send
+        has been closed: transport.SendError)."""
         try:
             if self.sio.send_event_now(sid, event, payload):
-                return                # on the wire already, before any other connection's work
+                return ""             # on the wire already, before any other connection's work
             self.sio.emit(event, payload, room=sid)
-        except OSError as exc:      # the client left meanwhile (reset, broken pipe): nothing to answer
+        except OSError as exc:      # the client left meanwhile (reset, broken pipe), or does not read
             log.warning("%s: could not send %s: %s", sid, event, exc)
-            return
-        except Exception:  # noqa: BLE001 - e.g. the client left meanwhile; nothing to answer
+            return str(exc)
+        except Exception as exc:  # noqa: BLE001 - e.g. the client left meanwhile; nothing to answer
             log.warning("%s: could not send %s", sid, event, exc_info=True)
-            return
+            return f"{type(exc).__name__}: {exc}"
         # emit() only queues the packet for engineio's writer greenlet. Yield once so it goes
         # out now: otherwise, with the simulator's second request already buffered, this
         # greenlet would read and process that one first and the reply would wait for it.
         eventlet.sleep(0)
+        return ""
 
     def _account(self, conn: Connection, rec: FrameRecord) -> None:
         self.totals.add(rec)
         if conn.runlog is None:
             conn.stats.add(rec)
             return
-        try:
-            conn.runlog.add(rec)          # counts rec in conn.stats, then writes the row
-        except OSError as exc:
-            log.error("run log %s: write failed (%s); logging stops for this run", conn.runlog.dir, exc)
-            conn.runlog = None
+        conn.runlog.add(rec)          # counts rec in conn.stats, then writes the row (disk faults: counted, retried)
 
     # ------------------------------------------------------------------ running
     def listen(self, host: str = "127.0.0.1", port: int = 4567):
-        """Bind the listening socket (raises OSError, e.g. port in use)."""
+        """Bind the listening socket (raises OSError, e.g. port in use).
+
+        Without SO_REUSEPORT: eventlet.listen turns it on by default for a fixed port, and then a
+        second drive server on the same port starts too and the kernel splits the simulator's
+        connections between the two. SO_REUSEADDR stays on (a restart right after a stop binds
+        at once); on Linux it never lets two sockets listen on one port."""
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        sock = eventlet.listen((host, port), family=family)
+        sock = eventlet.listen((host, port), family=family, reuse_port=False)
         self.bound_host, self.bound_port = sock.getsockname()[:2]
         self.http_guard.bound_host = self.bound_host
         return sock
