@@ -151,6 +151,8 @@ class Dashboard:
             "frames_per_s": _r(fps, 1),
             "errors": totals["errors_total"],
             "last_error": totals["last_error"],
+            "log_faults": getattr(srv, "log_faults_total", 0),          # writes the disk refused (run logs)
+            "last_log_fault": getattr(srv, "last_log_fault", ""),
             "latency_ms": {"p50": totals["latency_ms_p50_recent"], "p99": totals["latency_ms_p99_recent"],
                            "recent": [round(v, 3) for v in srv.totals.recent_latencies_ms(LATENCY_POINTS)]},
             "frame": None,

@@ -87,6 +87,8 @@ PAGE_HTML = """<!doctype html>
     <pre id="last-error" class="error">–</pre>
     <p class="k">this frame</p>
     <pre id="frame-error" class="error">–</pre>
+    <p class="k">run log faults (disk full or unwritable; frames are still counted)</p>
+    <pre id="log-faults" class="error">–</pre>
   </section>
   <section class="card wide">
     <h2>Simulators <small>(<span id="n-connections">0</span> connected, <span id="connections-total">0</span> since start)</small></h2>
@@ -289,6 +291,8 @@ PAGE_JS = r"""
     setText("errors", s.errors);
     setText("last-error", s.last_error || "none");
     $("last-error").classList.toggle("none", !s.last_error);
+    setText("log-faults", s.log_faults ? s.log_faults + ": " + s.last_log_fault : "none");
+    $("log-faults").classList.toggle("none", !s.log_faults);
     setText("n-connections", s.connections.length);
     setText("connections-total", s.connections_total);
     document.querySelectorAll("[data-k]").forEach((el) => {
