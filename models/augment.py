@@ -10,7 +10,10 @@ new uint8 image plus the adjusted steering. Geometric amounts are given in pixel
   up to +-`view_yaw_rad`, synthesized with the calibrated ground-plane homography of the
   Unity camera (models.camera.warp_model_image, the same geometry the real-frame closed loop
   drives on), labelled with the steering that returns the car to the path within
-  `return_distance_m` (models.vehicle.corrective_steering).
+  `return_distance_m` (models.vehicle.corrective_steering). With an `Anchor` (labels anchored
+  on the road, models.dataset), the view's pose is added to the frame's own pose relative to
+  the road centre and the label brings the car back to the road's centre line instead:
+  corrective_steering(feedforward, view lateral + frame lateral, view yaw + frame yaw).
 - flip: mirror left/right, steering -> -steering (probability `flip_prob`).
 - rotation / shift (the older pixel augmentations, off by default): rotation uniform in
   +-`rotation_deg` around the image center, steering unchanged; horizontal translation uniform
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -65,6 +69,22 @@ class AugmentConfig:
     def enabled(self) -> bool:
         return any((self.flip_prob, self.rotation_deg, self.shift_px, self.brightness, self.shadow_prob,
                     self.view_prob, self.contrast, self.saturation, self.blur_prob, self.jpeg_prob))
+
+
+class Anchor(NamedTuple):
+    """A training image's pose relative to the line its labels steer back to (the road's centre
+    line), and the feed-forward steering (the driver's, smoothed: the road's curvature)."""
+    feedforward: float
+    lateral_m: float          # + = the camera is right of the line
+    yaw_rad: float            # + = yawed right of the road direction
+
+
+def anchored_steering(anchor: Anchor, lateral_m: float = 0.0, yaw_rad: float = 0.0,
+                      return_distance_m: float = AugmentConfig.return_distance_m,
+                      wheelbase_m: float | None = None) -> float:
+    """The label of a view lateral_m / yaw_rad away from the anchored image's own pose."""
+    return corrective_steering(anchor.feedforward, anchor.lateral_m + lateral_m, anchor.yaw_rad + yaw_rad,
+                               wheelbase_m or UNITY_WHEELBASE_M, return_distance_m)
 
 
 def flip(img: np.ndarray, steering: float) -> tuple[np.ndarray, float]:
@@ -145,22 +165,29 @@ def jpeg_roundtrip(img: np.ndarray, quality: int, color_space: str = "rgb") -> n
 
 
 def viewpoint(img: np.ndarray, steering: float, spec, lateral_m: float, yaw_rad: float,
-              return_distance_m: float, camera=None, wheelbase_m: float | None = None) -> tuple[np.ndarray, float]:
+              return_distance_m: float, camera=None, wheelbase_m: float | None = None,
+              anchor: Anchor | None = None) -> tuple[np.ndarray, float]:
     """The model image seen from a pose lateral_m right / yaw_rad right of the recorded one, and
-    the steering that brings the car back to the path within return_distance_m."""
+    the steering that brings the car back to the path within return_distance_m (to the anchor's
+    line, when given: the road's centre line, instead of the recorded path)."""
     cam = camera or UNITY_CAMERA
     out = warp_model_image(img, spec, cam, lateral_m, yaw_rad)
+    if anchor is not None:
+        return out, anchored_steering(anchor, lateral_m, yaw_rad, return_distance_m, wheelbase_m)
     return out, corrective_steering(steering, lateral_m, yaw_rad, wheelbase_m or UNITY_WHEELBASE_M,
                                     return_distance_m)
 
 
 def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random.Generator,
-            frame_to_model_x: float = 1.0, color_space: str = "rgb", spec=None) -> tuple[np.ndarray, float]:
+            frame_to_model_x: float = 1.0, color_space: str = "rgb", spec=None,
+            anchor: Anchor | None = None) -> tuple[np.ndarray, float]:
     """Apply the configured random augmentations. frame_to_model_x = model width / crop width;
-    `spec` (the model's PreprocessSpec) is needed by the viewpoint synthesis."""
+    `spec` (the model's PreprocessSpec) is needed by the viewpoint synthesis; `anchor` (the
+    image's pose relative to the road centre) labels its views toward the road's centre line."""
     if cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
         img, steering = viewpoint(img, steering, spec, rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m),
-                                  rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad), cfg.return_distance_m)
+                                  rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad), cfg.return_distance_m,
+                                  anchor=anchor)
     dx_frame = rng.uniform(-cfg.shift_px, cfg.shift_px) if cfg.shift_px > 0 else 0.0
     angle_deg = rng.uniform(-cfg.rotation_deg, cfg.rotation_deg) if cfg.rotation_deg > 0 else 0.0
     if dx_frame or angle_deg:

@@ -8,6 +8,15 @@
   so they need not fit in RAM and the next run decodes nothing.
 - Side cameras: the left image is labelled steering + correction, the right one steering -
   correction (seen from the left camera, the car must steer right to get back to the center).
+- Labels anchored on the road (`road=` in make_samples, `--label-anchor road` in training): where
+  a frame's road-relative pose is known (REC/road.json, written by the built-in simulator's
+  recorder as exact truth and by the road estimator models.road for Unity recordings: one object
+  per CSV row with `image`, `offset_m`, `heading_rad`, `road_width_m`, `confidence`), the center
+  image is labelled with the steering that brings the car back to the road's centre line,
+  corrective_steering(feed-forward, offset, heading), the side cameras with their offset added
+  (geometric, whatever --side-labels says), and each synthesized view with its own shift added
+  (models.augment.Anchor). The feed-forward is the driver's (smoothed) steering. Frames without
+  truth keep the driver-anchored labels (`road_unknown="driver"`) or are left out ("drop").
 - Split by time: neighbouring frames at 15 Hz are near-duplicates, so a random split leaks.
   split_by_time cuts each recording into contiguous blocks of `block_rows` rows, sends every
   k-th block (k = round(1 / val_fraction)) to validation and drops `guard_rows` training rows
@@ -16,6 +25,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +35,8 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from models.augment import AugmentConfig, augment
-from models.camera import UNITY_WHEELBASE_M
+from models.augment import Anchor, AugmentConfig, anchored_steering, augment
+from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
 from models.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
 from models.recordings import RecordingRow
 from models.vehicle import corrective_steering
@@ -34,6 +44,9 @@ from models.vehicle import corrective_steering
 log = logging.getLogger(__name__)
 
 DEFAULT_SMOOTH_WINDOW = 5
+ROAD_JSON_NAME = "road.json"
+LABEL_ANCHORS = ("driver", "road")
+ROAD_UNKNOWN_POLICIES = ("driver", "drop")   # frames without road truth: today's labels, or left out
 
 
 def smooth_steering(values, window_rows: int = DEFAULT_SMOOTH_WINDOW) -> np.ndarray:
@@ -70,6 +83,78 @@ class Sample:
     camera: str
     recording: str
     row_index: int
+    anchor: Anchor | None = None     # the image's pose relative to the road centre (road-anchored labels)
+
+
+@dataclass(frozen=True)
+class RoadPose:
+    """A frame's center camera relative to the road centre (one road.json entry)."""
+    offset_m: float           # + = right of the centre line
+    heading_rad: float        # + = yawed right of the road direction
+    road_width_m: float | None = None
+    confidence: float = 1.0
+
+
+def read_road_json(path: str | Path, rows: list[RecordingRow] | None = None,
+                   min_confidence: float = 0.0) -> dict[int, RoadPose | None]:
+    """road.json -> {CSV row index: RoadPose, or None where the pose is unknown}.
+
+    With `rows` (the recording's rows), each row's center file name must match the entry at its
+    row index: a road.json of another recording, or of one appended to since, is an error, not a
+    silent mislabelling. Entries with offset_m or heading_rad null, or a confidence below
+    min_confidence, are unknown."""
+    path = Path(path)
+    try:
+        entries = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read road truth ({exc})") from None
+    if not isinstance(entries, list):
+        raise ValueError(f"{path}: road truth must be a JSON list (one object per CSV row)")
+    if rows is not None:
+        last = max((r.row_index for r in rows), default=-1)
+        if last >= len(entries):
+            raise ValueError(f"{path}: {len(entries)} entries, but the recording has row {last}")
+        for r in rows:
+            name = entries[r.row_index].get("image") if isinstance(entries[r.row_index], dict) else None
+            if name is not None and Path(str(name).replace("\\", "/")).name != r.center.name:
+                raise ValueError(f"{path}: entry {r.row_index} is {name}, the CSV row is {r.center.name}")
+    poses: dict[int, RoadPose | None] = {}
+    for i, e in enumerate(entries):
+        pose = None
+        if isinstance(e, dict) and e.get("offset_m") is not None and e.get("heading_rad") is not None:
+            conf = float(e.get("confidence", 1.0) or 0.0)
+            if conf >= min_confidence:
+                pose = RoadPose(float(e["offset_m"]), float(e["heading_rad"]),
+                                None if e.get("road_width_m") is None else float(e["road_width_m"]), conf)
+        poses[i] = pose
+    return poses
+
+
+def road_truth(recordings, road_json: list[str] | None = None) -> dict[tuple[str, int], RoadPose | None]:
+    """{(recording name, row index): RoadPose or None} for recordings (models.recordings.Recording).
+    road_json: one path per recording, in order; by default each recording's own REC/road.json.
+    A recording without one contributes unknown rows (with a warning)."""
+    road_json = list(road_json or [])
+    if road_json and len(road_json) != len(recordings):
+        raise ValueError(f"--road-json: {len(road_json)} files for {len(recordings)} recordings (one per --data)")
+    names = [rec.name for rec in recordings]
+    if len(set(names)) != len(names):
+        raise ValueError("road-anchored labels need recordings with distinct folder names")
+    out: dict[tuple[str, int], RoadPose | None] = {}
+    for j, rec in enumerate(recordings):
+        path = Path(road_json[j]) if road_json else rec.root / ROAD_JSON_NAME
+        if not path.exists():
+            if road_json:
+                raise ValueError(f"{path}: no such road truth file")
+            log.warning("%s has no %s: its frames have no road truth", rec.root, ROAD_JSON_NAME)
+            continue
+        poses = read_road_json(path, rec.rows)
+        known = 0
+        for r in rec.rows:
+            out[(rec.name, r.row_index)] = poses.get(r.row_index)
+            known += poses.get(r.row_index) is not None
+        log.info("%s: road truth for %d of %d rows", rec.name, known, len(rec.rows))
+    return out
 
 
 def split_by_time(rows: list[RecordingRow], val_fraction: float, block_rows: int = 100,
@@ -101,7 +186,9 @@ def split_by_time(rows: list[RecordingRow], val_fraction: float, block_rows: int
 def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
                  side_cameras: bool = True, keep_zero_fraction: float = 1.0,
                  seed: int = 0, side_offset_m: float | None = None,
-                 return_distance_m: float | None = None) -> list[Sample]:
+                 return_distance_m: float | None = None,
+                 road: dict[tuple[str, int], RoadPose | None] | None = None,
+                 road_unknown: str = "driver") -> list[Sample]:
     """Samples for rows: the center image, plus left/right with +-correction when asked.
 
     With side_offset_m and return_distance_m the side labels are geometric instead: the
@@ -109,13 +196,35 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
     steering that brings a car standing there back to the path within return_distance_m
     (models.vehicle.corrective_steering, the viewpoint augmentation's rule).
 
+    With `road` (road_truth()), rows whose road pose is known are labelled toward the road's
+    centre line (see the module docstring; side cameras at side_offset_m, default the calibrated
+    camera's, returning within return_distance_m, default the augmentation's) and carry their
+    Anchor for the views; rows without are labelled as today (road_unknown="driver") or left out
+    ("drop").
+
     keep_zero_fraction < 1 drops that share of rows whose recorded steering is exactly 0
     (65-77 % of keyboard-driven rows), chosen reproducibly from `seed`.
     """
+    if road_unknown not in ROAD_UNKNOWN_POLICIES:
+        raise ValueError(f"road_unknown must be one of {ROAD_UNKNOWN_POLICIES}, got {road_unknown!r}")
     rng = np.random.default_rng(seed)
     out: list[Sample] = []
+    anchor_side_m = side_offset_m if side_offset_m is not None else UNITY_CAMERA.side_offset_m
+    anchor_distance_m = return_distance_m if return_distance_m is not None else AugmentConfig().return_distance_m
     for r in rows:
         if r.steering == 0.0 and keep_zero_fraction < 1.0 and rng.random() >= keep_zero_fraction:
+            continue
+        pose = road.get((r.recording, r.row_index)) if road is not None else None
+        if road is not None and pose is None and road_unknown == "drop":
+            continue
+        if pose is not None:
+            for cam, path, shift in (("center", r.center, 0.0), ("left", r.left, -anchor_side_m),
+                                     ("right", r.right, anchor_side_m)):
+                if path is None or (cam != "center" and not side_cameras):
+                    continue
+                a = Anchor(float(r.steering), pose.offset_m + shift, pose.heading_rad)
+                out.append(Sample(path, anchored_steering(a, return_distance_m=anchor_distance_m), cam,
+                                  r.recording, r.row_index, a))
             continue
         out.append(Sample(r.center, r.steering, "center", r.recording, r.row_index))
         if side_cameras:
@@ -180,6 +289,7 @@ class SteeringDataset(Dataset):
             self.images = None
         self.samples = samples
         self.steering = np.array([s.steering for s in samples], np.float32)
+        self.anchors = [s.anchor for s in samples] if any(s.anchor is not None for s in samples) else None
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -193,5 +303,6 @@ class SteeringDataset(Dataset):
         if self.augment_cfg.enabled:
             rng = np.random.default_rng((self.seed, self.epoch, i))
             img, steering = augment(img, steering, self.augment_cfg, rng, self.frame_to_model_x,
-                                    self.spec.color_space, self.spec)
+                                    self.spec.color_space, self.spec,
+                                    self.anchors[i] if self.anchors is not None else None)
         return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor(steering, dtype=torch.float32)

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from models.augment import AugmentConfig
 from models.cache import default_cache_dir
 from models.checkpoint import save_checkpoint
-from models.dataset import SteeringDataset, make_samples, smooth_rows, split_by_time
+from models.dataset import LABEL_ANCHORS, SteeringDataset, make_samples, road_truth, smooth_rows, split_by_time
 from models.distributed import DistContext, all_reduce_sum, barrier, cleanup, init_distributed
 from models.preprocess import to_input_tensor
 from models.recordings import read_recordings
@@ -71,6 +71,9 @@ class TrainConfig:
     side_labels: str = "constant"            # "constant": +-steering_correction; "geometric": the
                                              # corrective steering for the side cameras' measured offset
     rows_every: int = 1                      # train on every N-th row (15 Hz neighbours are near-duplicates)
+    label_anchor: str = "driver"             # "road": corrective labels toward the road centre (REC/road.json)
+    road_json: list[str] = field(default_factory=list)   # one road truth file per --data (default REC/road.json)
+    road_unknown: str = "driver"             # frames without road truth: "driver" labels, or "drop"
     loop_data: list[str] = field(default_factory=list)   # held-out recordings: select the epoch by the
                                              # real-frame closed loop's interventions per minute
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -250,9 +253,13 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         side_offset, side_distance = UNITY_CAMERA.side_offset_m, config.augment.return_distance_m
     elif config.side_labels != "constant":
         raise ValueError(f"side_labels must be 'constant' or 'geometric', got {config.side_labels!r}")
+    if config.label_anchor not in LABEL_ANCHORS:
+        raise ValueError(f"label_anchor must be one of {LABEL_ANCHORS}, got {config.label_anchor!r}")
+    road = road_truth(read_recordings(config.data), config.road_json) if config.label_anchor == "road" else None
     train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
                                  config.keep_zero_fraction, config.seed, side_offset_m=side_offset,
-                                 return_distance_m=side_distance)
+                                 return_distance_m=config.augment.return_distance_m if road is not None
+                                 else side_distance, road=road, road_unknown=config.road_unknown)
     val_samples = make_samples(val_rows, side_cameras=False)
     if not train_samples:
         raise ValueError("no training samples (check --data and --val-fraction)")
@@ -316,6 +323,8 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
         "steering_correction": config.steering_correction, "side_cameras": config.side_cameras,
         "keep_zero_fraction": config.keep_zero_fraction, "label_smooth_window_rows": config.label_smooth_window,
         "side_labels": config.side_labels, "rows_every": config.rows_every,
+        "label_anchor": config.label_anchor, "road_json": list(config.road_json), "road_unknown": config.road_unknown,
+        "road_truth_samples": sum(s.anchor is not None for s in train_samples),
         "loop_data": [str(d) for d in config.loop_data],
         "selected_by": "closed-loop interventions per minute" if config.loop_data else
                        ("val MSE" if val_ds is not None else "train MSE"),
@@ -494,6 +503,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="side-camera labels: +-steering-correction, or the corrective steering for the "
                         "calibrated camera offset and --return-distance-m")
     p.add_argument("--rows-every", type=int, default=d.rows_every, help="train on every N-th row")
+    p.add_argument("--label-anchor", choices=LABEL_ANCHORS, default=d.label_anchor,
+                   help="corrective labels (views, side cameras) steer back to the driver's path, or to the "
+                        "road's centre line where a frame's road pose is known (REC/road.json or --road-json)")
+    p.add_argument("--road-json", nargs="+", default=[], metavar="JSON",
+                   help="road truth per --data recording, in order (default: REC/road.json)")
+    p.add_argument("--road-unknown", choices=("driver", "drop"), default=d.road_unknown,
+                   help="with --label-anchor road: frames without road truth keep driver labels, or are left out")
     p.add_argument("--loop-data", nargs="+", default=[], metavar="REC",
                    help="held-out recordings: select the epoch by the real-frame closed loop on them")
     p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
@@ -546,6 +562,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
+        label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
         loop_data=args.loop_data, augment=aug,
         workers=args.workers, threads=args.threads, cache=not args.no_cache,
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir,

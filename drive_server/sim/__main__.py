@@ -3,8 +3,9 @@
   drive   --host H --port P [--track NAME | --seed N] [--duration S] [--realtime]
           [--autonomy] [--out DIR] [--video]       the simulator as a client of any drive server
           [--latency-ms MS] [--look NAME] [--grip MPS2] [--slide-grip F]   harder conditions
-  record  --out DIR [--track NAME | --seed N] [--duration S] [--expert-seed K]
-          write Unity-style training data (driving_log.csv + IMG/) driven by the expert
+  record  --out DIR [--track NAME | --seed N] [--duration S] [--expert-seed K] [--no-perturb]
+          [--line weave|centre|wander] [--keyboard]
+          write Unity-style training data (driving_log.csv + IMG/ + road.json) driven by the expert
   tracks  list the named tracks (train / held-out)
   frame   --out PNG [--track NAME] [--s M] [--cte M]  save the three camera images of one pose
 """
@@ -49,6 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--duration", type=float, default=120.0, help="seconds of simulated time")
     r.add_argument("--expert-seed", type=int, default=0)
     r.add_argument("--no-perturb", action="store_true", help="no recovery scenarios")
+    r.add_argument("--line", choices=("weave", "centre", "wander"), default="weave",
+                   help="the expert's line: today's gentle weave (up to 0.7 m), the centre line, or a "
+                        "keyboard driver's slow drift across the lane (std 1 m, 5 s correlation)")
+    r.add_argument("--keyboard", action="store_true",
+                   help="steer in key pulses as Unity's Steering.cs does (ramp 0.05 per 0.02 s, 0 on release)")
 
     sub.add_parser("tracks", help="list the named tracks")
 
@@ -78,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         from drive_server.sim.render import use_single_thread
         use_single_thread()
         result = record(args.out, track=args.track, seed=args.seed, duration_s=args.duration,
-                        expert_seed=args.expert_seed, perturb=not args.no_perturb)
+                        expert_seed=args.expert_seed, perturb=not args.no_perturb, line=args.line,
+                        keyboard=args.keyboard)
         print(json.dumps(result, indent=2))
         return 0
     if args.cmd == "tracks":
