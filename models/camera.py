@@ -42,6 +42,10 @@ class CameraModel:
     hood_row: int = FRAME_HEIGHT  # rows >= this show the car's own hood: never warped
     center_col: float = (FRAME_WIDTH - 1) / 2.0
     center_row: float = (FRAME_HEIGHT - 1) / 2.0
+    yaw_rad: float = 0.0       # camera yawed right of the car's heading (Unity euler y)
+    roll_rad: float = 0.0      # camera rolled counter-clockwise as seen from behind (Unity euler z)
+    left_offset_m: float | None = None   # the left camera's offset (m, negative); None: -side_offset_m
+    right_offset_m: float | None = None  # the right camera's offset (m); None: +side_offset_m
 
     @property
     def pitch_rad(self) -> float:
@@ -51,6 +55,21 @@ class CameraModel:
     @property
     def side_offset_heights(self) -> float:
         return self.side_offset_m / self.height_m
+
+    def camera_offset_m(self, camera: str) -> float:
+        """Lateral position (m, + right) of the named recording camera relative to the center one."""
+        if camera == "center":
+            return 0.0
+        if camera == "left":
+            return -self.side_offset_m if self.left_offset_m is None else self.left_offset_m
+        if camera == "right":
+            return self.side_offset_m if self.right_offset_m is None else self.right_offset_m
+        raise ValueError(f"camera must be center, left or right, got {camera!r}")
+
+    def car_to_camera(self) -> np.ndarray:
+        """Rotation from the car frame (X right, Y down, Z forward, at the camera) to the camera
+        frame: Unity's euler order (roll about Z, then pitch about X, then yaw about Y)."""
+        return _rotation(self.pitch_rad, self.yaw_rad, self.roll_rad)
 
     def K(self) -> np.ndarray:
         return np.array([[self.focal_px, 0.0, self.center_col],
@@ -66,7 +85,8 @@ class CameraModel:
     @classmethod
     def from_dict(cls, d: dict) -> "CameraModel":
         return cls(**{k: d[k] for k in ("focal_px", "horizon_row", "height_m", "side_offset_m",
-                                         "hood_row", "center_col", "center_row") if k in d})
+                                         "hood_row", "center_col", "center_row", "yaw_rad", "roll_rad",
+                                         "left_offset_m", "right_offset_m") if k in d})
 
 
 def _pitch_matrix(pitch_rad: float) -> np.ndarray:
@@ -81,6 +101,41 @@ def _yaw_matrix(yaw_rad: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+def _rotation(pitch_rad: float, yaw_rad: float, roll_rad: float) -> np.ndarray:
+    """Car frame -> camera frame for a camera pitched down, yawed right and rolled as Unity's
+    Transform rotation (euler z, then x, then y) does. Unity's frame is X right, Y up, Z forward;
+    ours flips Y, so the camera-to-car rotation is F R_unity F with F = diag(1, -1, 1)."""
+    if yaw_rad == 0.0 and roll_rad == 0.0:
+        return _pitch_matrix(pitch_rad)
+    cx, sx = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    cz, sz = math.cos(roll_rad), math.sin(roll_rad)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    f = np.diag([1.0, -1.0, 1.0])
+    camera_to_car = f @ (ry @ rx @ rz) @ f
+    return camera_to_car.T
+
+
+def ground_points(cam: CameraModel, u_px: np.ndarray, v_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(X_m right, Z_m forward) on the road of the pixels (u, v), in the car frame at the camera;
+    NaN for pixels at or above the horizon."""
+    K_inv = np.linalg.inv(cam.K())
+    rays = np.stack([np.asarray(u_px, float), np.asarray(v_px, float), np.ones(np.shape(u_px))], axis=-1)
+    d = rays @ (cam.car_to_camera().T @ K_inv).T          # camera ray -> car frame: R^T K^-1 p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d[..., 1] > 1e-6, cam.height_m / d[..., 1], np.nan)
+    return d[..., 0] * s, d[..., 2] * s
+
+
+def image_points(cam: CameraModel, x_m: np.ndarray, z_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (u, v) of the road points (X_m right, Z_m forward) of the car frame at the camera."""
+    p = np.stack([np.asarray(x_m, float), np.full(np.shape(x_m), cam.height_m), np.asarray(z_m, float)], axis=-1)
+    q = p @ (cam.K() @ cam.car_to_camera()).T
+    return q[..., 0] / q[..., 2], q[..., 1] / q[..., 2]
+
+
 def view_homographies(cam: CameraModel, lateral_m: float = 0.0, forward_m: float = 0.0,
                       yaw_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(H_road, H_far): maps from a pixel of the new view to the pixel of the recorded frame.
@@ -90,7 +145,7 @@ def view_homographies(cam: CameraModel, lateral_m: float = 0.0, forward_m: float
     """
     K = cam.K()
     K_inv = np.linalg.inv(K)
-    Rp = _pitch_matrix(cam.pitch_rad)
+    Rp = cam.car_to_camera()
     Ry = _yaw_matrix(yaw_rad)
     t = np.array([lateral_m, 0.0, forward_m]) / cam.height_m
     n = np.array([0.0, 1.0, 0.0])
@@ -113,10 +168,14 @@ class ViewSynthesizer:
             raise ValueError(f"bad row range {rows}")
         self.top, self.bottom = top, bottom
         self._out = np.empty((FRAME_HEIGHT, FRAME_WIDTH, 3), np.uint8)
-        # rows of the output that see the road (below the horizon, above the hood) and sky
-        horizon = int(math.ceil(cam.horizon_row))
-        self.road_rows = (max(top, horizon), min(bottom, cam.hood_row))
-        self.far_rows = (top, min(bottom, horizon))
+        # rows of the output that see the road (below the horizon, above the hood) and sky; with
+        # a rolled camera the horizon is tilted: the rows it crosses are warped both ways and
+        # composited pixel by pixel (both maps agree on the horizon, so the seam is continuous)
+        h_min, h_max, self._ground = _horizon_split(cam, np.arange(FRAME_WIDTH, dtype=float),
+                                                    np.arange(FRAME_HEIGHT, dtype=float))
+        self.road_rows = (max(top, h_min), min(bottom, cam.hood_row))
+        self.far_rows = (top, min(bottom, h_max))
+        self._far = np.empty_like(self._out)
 
     def warp(self, rgb: np.ndarray, lateral_m: float = 0.0, forward_m: float = 0.0,
              yaw_rad: float = 0.0) -> np.ndarray:
@@ -127,15 +186,50 @@ class ViewSynthesizer:
         if lateral_m == 0.0 and forward_m == 0.0 and yaw_rad == 0.0:
             return out
         H_road, H_far = view_homographies(self.cam, lateral_m, forward_m, yaw_rad)
-        for (r0, r1), H in ((self.road_rows, H_road), (self.far_rows, H_far)):
-            if r1 <= r0:
-                continue
-            # output rows r0..r1 only: shift the output origin by r0
-            T = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
-            cv2.warpPerspective(rgb, H @ T, (FRAME_WIDTH, r1 - r0), dst=out[r0:r1],
-                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REPLICATE)
+        _warp_split(rgb, out, self._far, H_road, H_far, self.road_rows, self.far_rows, self._ground)
         return out
+
+
+def _horizon_split(cam: CameraModel, u_frame: np.ndarray, v_frame: np.ndarray):
+    """(h_min, h_max, ground) for an output image whose columns / rows sit at the frame pixel
+    coordinates u_frame / v_frame: h_min is the first row with any road pixel, h_max the first
+    row that is road all across (equal when the camera is not rolled), ground the boolean mask
+    (rows x columns) of the pixels below the horizon."""
+    r = (cam.car_to_camera().T @ np.linalg.inv(cam.K()))[1]   # car-frame Y of a pixel's ray
+    dy = r[0] * u_frame[None, :] + r[1] * v_frame[:, None] + r[2]
+    ground = dy > 0
+    rows_all_ground = np.nonzero(ground.all(axis=1))[0]
+    rows_any_ground = np.nonzero(ground.any(axis=1))[0]
+    h_max = int(rows_all_ground[0]) if len(rows_all_ground) else len(v_frame)
+    h_min = int(rows_any_ground[0]) if len(rows_any_ground) else len(v_frame)
+    return h_min, h_max, ground
+
+
+def _warp_split(src, out, far_buf, H_road, H_far, road_rows, far_rows, ground) -> None:
+    """Warp src into out: road rows with H_road, far rows with H_far (maps from output pixels to
+    src pixels); rows in both ranges take each pixel from the map its ground mask says."""
+    w = out.shape[1]
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+
+    def warp(H, r0, r1, dst):
+        # output rows r0..r1 only: shift the output origin by r0
+        T = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
+        cv2.warpPerspective(src, H @ T, (w, r1 - r0), dst=dst[r0:r1], flags=flags,
+                            borderMode=cv2.BORDER_REPLICATE)
+
+    (g0, g1), (f0, f1) = road_rows, far_rows
+    if g1 > g0:
+        warp(H_road, g0, g1, out)
+    if f1 > f0:
+        b0, b1 = max(f0, g0), min(f1, g1)        # rows the tilted horizon crosses
+        if b1 <= b0:
+            warp(H_far, f0, f1, out)
+            return
+        warp(H_far, f0, f1, far_buf)
+        out[f0:b0] = far_buf[f0:b0]
+        sky = ~ground[b0:b1]
+        out[b0:b1][sky] = far_buf[b0:b1][sky]
+        out[b1:f1] = far_buf[b1:f1]
 
 
 def _frame_from_model(spec, model_hw: tuple[int, int]) -> np.ndarray:
@@ -160,15 +254,11 @@ def warp_model_image(img: np.ndarray, spec, cam: CameraModel, lateral_m: float =
     A_inv = np.linalg.inv(A)
     H_road, H_far = view_homographies(cam, lateral_m, 0.0, yaw_rad)
     # model rows that see the road / the far scenery / the hood
-    horizon = int(np.clip(math.ceil((cam.horizon_row - A[1, 2]) / A[1, 1]), 0, h))
+    h_min, h_max, ground = _horizon_split(cam, A[0, 0] * np.arange(w) + A[0, 2], A[1, 1] * np.arange(h) + A[1, 2])
     hood = int(np.clip(math.ceil((cam.hood_row - A[1, 2]) / A[1, 1]), 0, h))
     out = img.copy()
-    for (r0, r1), H in (((horizon, hood), H_road), ((0, horizon), H_far)):
-        if r1 <= r0:
-            continue
-        T = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
-        cv2.warpPerspective(img, A_inv @ H @ A @ T, (w, r1 - r0), dst=out[r0:r1],
-                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    _warp_split(img, out, np.empty_like(img), A_inv @ H_road @ A, A_inv @ H_far @ A,
+                (h_min, hood), (0, h_max), ground)
     return out
 
 

@@ -1,0 +1,495 @@
+"""Where the car is on the road: the camera's offset from the road's centre line, its heading
+relative to the road and the road's width, read from one recorded frame (or a whole recording).
+
+    python -m models.road REC [REC ...] [--camera center|left|right] --json OUT
+
+How a frame is read (`estimate_frame`):
+1. Painted lines and curbs are picked out by colour: yellow edge lines (lake, and the
+   mountain-style jungle recordings), white lines brighter than the asphalt beside them (the
+   jungle's edge lines and dashed centre line; top-hat filter along each image row) and the
+   red stripes of the lake's curbs.
+2. Each such pixel below the horizon is put on the road plane through the calibrated camera
+   (`models.camera.ground_points`): a bird's-eye view of the road rows, 3-20 m ahead.
+3. The road's lines are parallel curves X = a + b Z + c Z^2 (X right, Z ahead of the camera,
+   metres). A search over the shared slope b and curvature c finds the (b, c) under which the
+   points pile up on the fewest lateral positions a (a Hough transform); each pile is a line.
+4. The two lines that bound the road are chosen (the nearest line left and right of the camera
+   whose distance is a plausible road width; a dashed line between them is the jungle's centre
+   line). offset = -(a_left + a_right) / 2 (the camera is that far right of the centre),
+   heading = -atan(b) (road lines that lean left mean the car is yawed right), width =
+   (a_right - a_left) cos(heading). One edge only: the recording's own median width (from its
+   two-edge frames) or the track's typical one, at a lower confidence.
+5. Frames without two consistent lines (the lake's bridge, dirt shoulders, sharp curves with a
+   single edge in view, no road) are unknown: offset None, confidence 0.
+
+`estimate_recording` reads every row and filters the per-frame readings over time with the
+car's own motion (`RoadFilter`): between frames the offset changes by v dt sin(heading) and
+the heading by the yaw from the steering (v dt tan(delta) / L) less the road's curvature; a
+reading that disagrees with the prediction by far is rejected, and gaps longer than
+`MAX_COAST_S` stay unknown.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, CameraModel, ground_points
+from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, read_image
+from models.recordings import CAMERAS, frame_timestamp_s, read_recording
+from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH
+
+log = logging.getLogger(__name__)
+
+NEAR_M, FAR_M = 3.0, 20.0        # ground band used (distance ahead of the camera)
+MAX_LATERAL_M = 12.0              # lateral half-width of the bird's-eye view
+BIN_M = 0.1                       # lateral histogram bin
+MIN_LINE_PIXELS = 12              # a line needs at least this many pixels...
+MIN_LINE_SPAN_M = 2.5             # ...spread over at least this much road length
+ROAD_WIDTH_RANGE_M = (5.0, 13.0)  # plausible road widths between the two edge lines
+DEFAULT_WIDTH_M = 8.0             # one-edge frames without a recording median
+MAX_COAST_S = 0.6                 # the filter predicts over gaps up to this long
+
+
+@dataclass(frozen=True)
+class RoadPose:
+    """The camera's pose relative to the road (None = unknown)."""
+
+    offset_m: float | None      # lateral offset from the road centre line, + = right
+    heading_rad: float | None   # car heading relative to the road, + = yawed right (clockwise from above)
+    road_width_m: float | None
+    confidence: float           # 0..1
+
+    @property
+    def known(self) -> bool:
+        return self.offset_m is not None
+
+
+UNKNOWN = RoadPose(None, None, None, 0.0)
+
+
+@dataclass(frozen=True)
+class Line:
+    a_m: float          # lateral position at the camera (Z = 0)
+    pixels: int
+    span_m: float       # road length it covers
+    fill: float         # share of its span with pixels (a dashed line ~0.5, a solid one ~1)
+    yellow: float       # share of yellow pixels
+    red: float          # share of red (curb) pixels
+    road_left: float    # share of asphalt-grey pixels in the band 0.4-1.5 m left of it
+    road_right: float   # ... and right of it
+
+    @property
+    def is_centre_line(self) -> bool:
+        """A white line with road on both sides (the jungle's dashed centre line)."""
+        return self.yellow < 0.5 and self.red < 0.3 and min(self.road_left, self.road_right) >= 0.6
+
+
+@dataclass(frozen=True)
+class FrameLines:
+    """What one frame shows: the lines and their shared slope and curvature."""
+
+    lines: tuple[Line, ...]
+    slope: float         # b: dX/dZ at the camera
+    curvature: float     # c: X = a + bZ + cZ^2 (1/m, half the road's curvature)
+
+
+# --- step 1 and 2: line pixels on the road plane ------------------------------------------------
+
+class _Grid:
+    """The ground coordinates of every road pixel of the frame, for one camera (cached)."""
+
+    def __init__(self, cam: CameraModel):
+        v, u = np.mgrid[0:FRAME_HEIGHT, 0:FRAME_WIDTH].astype(float)
+        x, z = ground_points(cam, u, v)
+        ok = np.isfinite(z) & (z >= NEAR_M) & (z <= FAR_M) & (np.abs(x) <= MAX_LATERAL_M)
+        ok[cam.hood_row - 2:] = False
+        rows = np.nonzero(ok.any(axis=1))[0]
+        self.r0, self.r1 = int(rows[0]), int(rows[-1]) + 1
+        self.ok = ok[self.r0:self.r1]
+        self.x = x[self.r0:self.r1]
+        self.z = z[self.r0:self.r1]
+
+
+_GRIDS: dict[CameraModel, _Grid] = {}
+
+
+def _grid(cam: CameraModel) -> _Grid:
+    g = _GRIDS.get(cam)
+    if g is None:
+        g = _GRIDS[cam] = _Grid(cam)
+    return g
+
+
+def line_masks(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(yellow, white, red) boolean masks of painted lines and curb stripes: thin structures
+    (top-hat along the row) that stand out from the surface beside them, so that yellow grass
+    and bright sand are not taken for lines."""
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    thin = cv2.getStructuringElement(cv2.MORPH_RECT, (_TOPHAT_PX, 1))
+    yellowish = np.where((h >= 15) & (h <= 38), s, 0).astype(np.uint8)
+    yellow = (cv2.morphologyEx(yellowish, cv2.MORPH_TOPHAT, thin) >= 45) & (v >= 90)
+    red = ((h <= 8) | (h >= 170)) & (s >= 80) & (v >= 70)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    white = (cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, thin) >= 40) & (s <= 45) & (v >= 170)
+    return yellow, white, red
+
+
+_TOPHAT_PX = 21
+
+
+def line_points(rgb: np.ndarray, cam: CameraModel):
+    """(X_m, Z_m, kind) of every line pixel on the road plane (kind 0 white, 1 yellow, 2 red),
+    and (X_m, Z_m, asphalt) of every road-plane pixel (asphalt: grey, not a line)."""
+    g = _grid(cam)
+    band = rgb[g.r0:g.r1]
+    yellow, white, red = (m & g.ok for m in line_masks(band))
+    kind = np.full(yellow.shape, -1, np.int8)
+    kind[white] = 0
+    kind[red] = 2
+    kind[yellow] = 1
+    sel = kind >= 0
+    hsv = cv2.cvtColor(np.ascontiguousarray(band), cv2.COLOR_RGB2HSV)
+    asphalt = (hsv[..., 1] <= 45) & (hsv[..., 2] >= 40) & ~sel
+    return (g.x[sel], g.z[sel], kind[sel]), (g.x[g.ok], g.z[g.ok], asphalt[g.ok])
+
+
+# --- step 3: the parallel lines -------------------------------------------------------------------
+
+_SLOPES = np.arange(-0.6, 0.6001, 0.03)
+_CURVS = np.arange(-0.04, 0.04001, 0.004)
+_NBINS = int(round(2 * MAX_LATERAL_M / BIN_M))
+
+
+def _best_slope_curvature(x: np.ndarray, z: np.ndarray, slopes: np.ndarray, curvs: np.ndarray):
+    """(b, c, histogram of a) maximizing the histogram's sum of squares (the peakiest piles)."""
+    bb, cc = np.meshgrid(slopes, curvs, indexing="ij")
+    bb, cc = bb.ravel(), cc.ravel()
+    a = x[None, :] - bb[:, None] * z[None, :] - cc[:, None] * (z * z)[None, :]
+    idx = np.floor((a + MAX_LATERAL_M) / BIN_M).astype(np.int64)
+    ok = (idx >= 0) & (idx < _NBINS)
+    flat = (np.arange(len(bb))[:, None] * _NBINS + idx)[ok]
+    hist = np.bincount(flat, minlength=len(bb) * _NBINS).reshape(len(bb), _NBINS).astype(float)
+    # smooth by 3 bins so a line that straddles two bins scores as one
+    sm = hist[:, :-2] + hist[:, 1:-1] + hist[:, 2:]
+    score = (sm * sm).sum(axis=1)
+    k = int(np.argmax(score))
+    return float(bb[k]), float(cc[k]), hist[k]
+
+
+def find_lines(rgb: np.ndarray, cam: CameraModel | None = None) -> FrameLines | None:
+    """The frame's painted lines (step 3), or None when too few line pixels are seen."""
+    cam = cam or UNITY_CAMERA
+    (x, z, kind), (gx, gz, asphalt) = line_points(rgb, cam)
+    if len(x) < 2 * MIN_LINE_PIXELS:
+        return None
+    if len(x) > 6000:   # plenty: subsample for the search (the refit below uses all)
+        pick = np.random.default_rng(0).choice(len(x), 6000, replace=False)
+        xs, zs = x[pick], z[pick]
+    else:
+        xs, zs = x, z
+    b, c, _ = _best_slope_curvature(xs, zs, _SLOPES, _CURVS)
+    b, c, _ = _best_slope_curvature(xs, zs, b + np.arange(-0.03, 0.0301, 0.006),
+                                    c + np.arange(-0.004, 0.00401, 0.001))
+    a = x - b * z - c * z * z
+    idx = np.floor((a + MAX_LATERAL_M) / BIN_M).astype(np.int64)
+    ok = (idx >= 0) & (idx < _NBINS)
+    hist = np.bincount(idx[ok], minlength=_NBINS).astype(float)
+    sm = np.convolve(hist, np.ones(3), mode="same")
+    ga = gx - b * gz - c * gz * gz
+    lines = []
+    taken = np.zeros(_NBINS, bool)
+    for i in np.argsort(-sm):
+        if sm[i] < MIN_LINE_PIXELS:
+            break
+        if taken[max(0, i - 4):i + 5].any():
+            continue
+        taken[i] = True
+        centre = -MAX_LATERAL_M + (i + 0.5) * BIN_M
+        near = np.abs(a - centre) <= 0.3
+        if near.sum() < MIN_LINE_PIXELS:
+            continue
+        zs_line = z[near]
+        span = float(zs_line.max() - zs_line.min())
+        if span < MIN_LINE_SPAN_M:
+            continue
+        filled = np.unique(np.floor(zs_line / 0.5)).size * 0.5
+        k = kind[near]
+        a_line = float(np.median(a[near]))
+        in_span = (gz >= zs_line.min()) & (gz <= zs_line.max())
+        sides = []
+        for lo, hi in ((a_line - 1.5, a_line - 0.4), (a_line + 0.4, a_line + 1.5)):
+            m = in_span & (ga >= lo) & (ga <= hi)
+            sides.append(float(asphalt[m].mean()) if m.sum() >= 20 else 0.0)
+        lines.append(Line(a_m=a_line, pixels=int(near.sum()), span_m=span,
+                          fill=min(1.0, filled / max(span, 0.5)),
+                          yellow=float(np.mean(k == 1)), red=float(np.mean(k == 2)),
+                          road_left=sides[0], road_right=sides[1]))
+    lines.sort(key=lambda ln: ln.a_m)
+    return FrameLines(tuple(lines), b, c)
+
+
+# --- step 4 and 5: the road from its lines --------------------------------------------------------
+
+def pose_from_lines(fl: FrameLines | None, width_prior_m: float | None = None) -> RoadPose:
+    """The road's centre, heading and width from a frame's lines (UNKNOWN when they do not
+    bound a road).
+
+    Edges are the nearest strong lines left and right of the camera whose distance is a
+    plausible road width; a white line with asphalt on both sides between them is the centre
+    line (the jungle's), and then the centre is that line. With one edge and a centre line the
+    centre line is used; with one edge alone the width prior (if given) places the centre."""
+    if fl is None or not fl.lines:
+        return UNKNOWN
+    heading = -math.atan(fl.slope)
+    cos_h = math.cos(heading)
+    strong = [ln for ln in fl.lines if ln.pixels >= 25 and ln.span_m >= 4.0]
+    centres = [ln for ln in strong if ln.is_centre_line and ln.span_m >= 6.0]
+    edges = [ln for ln in strong if not ln.is_centre_line]
+    lo, hi = ROAD_WIDTH_RANGE_M
+    left = sorted((ln for ln in edges if ln.a_m < 0), key=lambda ln: -ln.a_m)   # nearest first
+    right = sorted((ln for ln in edges if ln.a_m > 0), key=lambda ln: ln.a_m)
+    L = R = None
+    for cand_l in left[:3]:
+        for cand_r in right[:3]:
+            w = (cand_r.a_m - cand_l.a_m) * cos_h
+            if lo <= w <= hi:
+                L, R = cand_l, cand_r
+                break
+        if L is not None:
+            break
+    if L is not None:
+        w = (R.a_m - L.a_m) * cos_h
+        mid = [m for m in centres if L.a_m + 0.3 * (R.a_m - L.a_m) < m.a_m < R.a_m - 0.3 * (R.a_m - L.a_m)]
+        centre = mid[0].a_m if mid else 0.5 * (L.a_m + R.a_m)
+        conf = min(1.0, 0.5 + 0.5 * min(L.span_m, R.span_m) / 12.0)
+        return RoadPose(offset_m=-centre * cos_h, heading_rad=heading, road_width_m=w, confidence=conf)
+    if centres:
+        c = max(centres, key=lambda ln: ln.pixels)
+        width = None
+        if edges:
+            e = min(edges, key=lambda ln: abs(ln.a_m - c.a_m))
+            half = abs(e.a_m - c.a_m) * cos_h
+            if lo / 2 <= half <= hi / 2:
+                width = 2 * half
+        return RoadPose(offset_m=-c.a_m * cos_h, heading_rad=heading, road_width_m=width,
+                        confidence=0.6 if width else 0.4)
+    if width_prior_m is None or not edges:
+        return UNKNOWN
+    solid = [ln for ln in edges if ln.span_m >= 6.0 and ln.fill >= 0.7]
+    if not solid:
+        return UNKNOWN
+    e = max(solid, key=lambda ln: ln.pixels)
+    # which side of the road is it: the side its asphalt lies on
+    if e.road_right > e.road_left:
+        centre = e.a_m + 0.5 * width_prior_m / cos_h
+    else:
+        centre = e.a_m - 0.5 * width_prior_m / cos_h
+    return RoadPose(offset_m=-centre * cos_h, heading_rad=heading, road_width_m=None, confidence=0.3)
+
+
+def estimate_frame(rgb_320x160: np.ndarray, camera: CameraModel | None = None,
+                   width_prior_m: float | None = None) -> RoadPose:
+    """The road-relative pose of one 320x160 RGB frame, no time filter."""
+    rgb = np.asarray(rgb_320x160)
+    if rgb.ndim != 3 or rgb.shape[:2] != (FRAME_HEIGHT, FRAME_WIDTH) or rgb.shape[2] != 3:
+        raise ValueError(f"expected a {FRAME_HEIGHT}x{FRAME_WIDTH}x3 RGB frame, got shape {rgb.shape}")
+    return pose_from_lines(find_lines(np.ascontiguousarray(rgb, np.uint8), camera), width_prior_m)
+
+
+# --- a recording: per-frame readings filtered with the car's motion --------------------------------
+
+@dataclass
+class RoadFilter:
+    """A Kalman filter of (offset, heading) per direction of time, driven by the car's motion:
+    offset += v dt sin(heading), heading += v dt tan(steering angle) / L - (the road's turn,
+    unknown: process noise). Readings far from the prediction are rejected (three in a row
+    restart it); after MAX_COAST_S without an accepted reading the pose is unknown."""
+
+    wheelbase_m: float = UNITY_WHEELBASE_M
+    reading_sd_m: float = 0.15        # a reading's offset noise
+    reading_sd_rad: float = 0.03      # a reading's heading noise
+    drift_m_per_s: float = 0.5        # unmodelled lateral motion
+    turn_rad_per_s: float = 0.15      # unmodelled heading change (the road's own curvature)
+    gate_m: float = 0.8
+
+    def run(self, readings: list[RoadPose], speeds_mps: np.ndarray, steer_rad: np.ndarray,
+            dts_s: np.ndarray) -> list[tuple[float, float, float, float] | None]:
+        """Per row: (offset, heading, offset variance, seconds since the last accepted reading)
+        or None; dts_s[i] is the time from row i-1 to row i."""
+        out: list[tuple[float, float, float, float] | None] = []
+        x = None
+        P = np.zeros((2, 2))
+        since = 0.0
+        rejected = 0
+        for i, z in enumerate(readings):
+            if x is not None:
+                dt = float(dts_s[i])
+                v = float(speeds_mps[i])
+                since += dt
+                x = np.array([x[0] + v * dt * math.sin(x[1]),
+                              x[1] + v * dt * math.tan(float(steer_rad[i])) / self.wheelbase_m])
+                F = np.array([[1.0, v * dt * math.cos(x[1])], [0.0, 1.0]])
+                Q = np.diag([(self.drift_m_per_s * dt) ** 2, (self.turn_rad_per_s * dt) ** 2])
+                P = F @ P @ F.T + Q
+                if since > MAX_COAST_S:
+                    x = None
+            if z.known:
+                zv = np.array([z.offset_m, z.heading_rad])
+                Rm = np.diag([self.reading_sd_m ** 2, self.reading_sd_rad ** 2]) / max(z.confidence, 0.1)
+                if x is None:
+                    x, P, since, rejected = zv, Rm, 0.0, 0
+                elif abs(zv[0] - x[0]) > self.gate_m + 2.0 * math.sqrt(P[0, 0]):
+                    rejected += 1
+                    if rejected >= 3:
+                        x, P, since, rejected = zv, Rm, 0.0, 0
+                else:
+                    S = P + Rm
+                    Kg = P @ np.linalg.inv(S)
+                    x = x + Kg @ (zv - x)
+                    P = (np.eye(2) - Kg) @ P
+                    since, rejected = 0.0, 0
+            out.append(None if x is None else (float(x[0]), float(x[1]), float(P[0, 0]), since))
+        return out
+
+
+def _motion(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Speed (m/s), front wheel angle (rad) and time step (s, from the image names; 0.1 s where
+    they do not say) of every row."""
+    speeds = np.array([max(0.0, r.speed_mph) * MPS_PER_MPH for r in rows])
+    steer = np.array([max(-1.0, min(1.0, r.steering)) * math.radians(MAX_STEER_ANGLE_DEG) for r in rows])
+    ts = [frame_timestamp_s(r.center) for r in rows]
+    dts = np.zeros(len(rows))
+    for i in range(1, len(rows)):
+        dt = None if ts[i] is None or ts[i - 1] is None else ts[i] - ts[i - 1]
+        dts[i] = dt if dt is not None and 0.0 < dt < 2.0 else 0.1
+    return speeds, steer, dts
+
+
+def smooth(readings: list[RoadPose], rows, filt: RoadFilter | None = None) -> list[RoadPose]:
+    """The readings filtered forward and backward in time with the car's motion and combined
+    (inverse-variance); a row is known when either direction has a recent accepted reading."""
+    filt = filt or RoadFilter()
+    speeds, steer, dts = _motion(rows)
+    fwd = filt.run(readings, speeds, steer, dts)
+    # backward: time reversed, the car drives backwards (offset change of -v dt sin heading)
+    dts_b = np.append(dts[1:], 0.0)[::-1]
+    bwd = filt.run(readings[::-1], -speeds[::-1], steer[::-1], dts_b)[::-1]
+    widths = [z.road_width_m for z in readings]
+    out = []
+    for i, z in enumerate(readings):
+        f, b = fwd[i], bwd[i]
+        if f is None and b is None:
+            out.append(UNKNOWN)
+            continue
+        parts = [p for p in (f, b) if p is not None]
+        wts = [1.0 / max(p[2], 1e-4) for p in parts]
+        off = sum(w * p[0] for w, p in zip(wts, parts)) / sum(wts)
+        hdg = sum(w * p[1] for w, p in zip(wts, parts)) / sum(wts)
+        since = min(p[3] for p in parts)
+        conf = (z.confidence if z.known else 0.5) * (1.0 - 0.5 * since / MAX_COAST_S)
+        out.append(RoadPose(offset_m=off, heading_rad=hdg, road_width_m=widths[i],
+                            confidence=round(max(0.05, min(1.0, conf)), 3)))
+    return out
+
+
+def estimate_recording(path, camera: str = "center", calibration: CameraModel | None = None,
+                       filtered: bool = True) -> list[RoadPose]:
+    """One RoadPose per row of models.recordings.read_recording(path), in that order: every
+    frame of the named camera read (`find_lines`), one-edge frames placed with the recording's
+    own median width, then filtered over time (`smooth`; filtered=False: the raw readings).
+    Rows without that camera's image are unknown."""
+    if camera not in CAMERAS:
+        raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+    cam = calibration or UNITY_CAMERA
+    # the side cameras: the same camera model (their offset is what the validation checks)
+    rows = read_recording(path).rows
+    found: list[FrameLines | None] = []
+    for r in rows:
+        p = r.camera(camera)
+        if p is None:
+            found.append(None)
+            continue
+        try:
+            rgb = read_image(p)
+        except (OSError, ValueError) as e:
+            log.warning("%s: %s", p, e)
+            found.append(None)
+            continue
+        found.append(find_lines(rgb, cam) if rgb.shape[:2] == (FRAME_HEIGHT, FRAME_WIDTH) else None)
+    first = [pose_from_lines(fl) for fl in found]
+    widths = [p.road_width_m for p in first if p.road_width_m is not None]
+    prior = float(np.median(widths)) if len(widths) >= 10 else DEFAULT_WIDTH_M
+    readings = [p if p.known else pose_from_lines(fl, prior) for p, fl in zip(first, found)]
+    return smooth(readings, rows) if filtered else readings
+
+
+# --- the --json format ---------------------------------------------------------------------------
+
+def _num(x: float | None, nd: int) -> float | None:
+    return None if x is None else round(float(x), nd)
+
+
+def write_json(poses: list[RoadPose], rows, out_path) -> None:
+    """One object per CSV row, in order: image (file name), offset_m (null when unknown),
+    heading_rad, road_width_m, confidence."""
+    if len(poses) != len(rows):
+        raise ValueError(f"{len(poses)} poses for {len(rows)} rows")
+    Path(out_path).write_text(json.dumps(to_records(poses, rows), indent=0) + "\n")
+
+
+def to_records(poses: list[RoadPose], rows, camera: str = "center") -> list[dict]:
+    out = []
+    for p, r in zip(poses, rows):
+        img = r.camera(camera) or r.center
+        out.append({"image": Path(img).name, "offset_m": _num(p.offset_m, 3),
+                    "heading_rad": _num(p.heading_rad, 4), "road_width_m": _num(p.road_width_m, 2),
+                    "confidence": round(float(p.confidence), 3)})
+    return out
+
+
+def read_json(path) -> list[dict]:
+    """The list written by write_json (or one recording's list from a several-recording file)."""
+    data = json.loads(Path(path).read_text())
+    if isinstance(data, dict):
+        raise ValueError(f"{path} holds several recordings ({', '.join(data)}): read it with json and pick one")
+    if not isinstance(data, list):
+        raise ValueError(f"{path}: expected a list of per-row objects")
+    return data
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m models.road", description=__doc__.split("\n\n")[0])
+    ap.add_argument("recordings", nargs="+", metavar="REC", help="recording folder(s) or driving_log.csv")
+    ap.add_argument("--camera", choices=CAMERAS, default="center")
+    ap.add_argument("--json", required=True, metavar="OUT",
+                    help="one REC: a list with one object per CSV row; several: a dict keyed by REC as given")
+    ap.add_argument("--raw", action="store_true", help="per-frame readings, no time filter")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    result = {}
+    for rec in args.recordings:
+        try:
+            rows = read_recording(rec).rows
+            poses = estimate_recording(rec, args.camera, filtered=not args.raw)
+        except (OSError, ValueError) as e:
+            print(f"models.road: {rec}: {e}", file=sys.stderr)
+            return 2
+        result[rec] = to_records(poses, rows, args.camera)
+        known = sum(p.known for p in poses)
+        log.info("%s: %d rows, offset known on %d (%.0f%%)", rec, len(rows), known, 100.0 * known / max(1, len(rows)))
+    out = result[args.recordings[0]] if len(args.recordings) == 1 else result
+    Path(args.json).write_text(json.dumps(out, indent=0) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
