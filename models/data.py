@@ -1,6 +1,8 @@
 """Check, summarize and assemble simulator recordings; write a training manifest.
 
     python -m models.data sources [--script] [--json]          the public recordings used for training
+    python -m models.data sources --udacity [--script]         the small recordings of data/udacity/
+    python -m models.data subset SRC DEST --rows 0:300:2       some rows of a recording, copied exactly
     python -m models.data check REC [REC ...] [--decode all|N]  rows, present and decodable images
     python -m models.data summary REC [REC ...] [--track T] [--json OUT] [--md OUT]
     python -m models.data manifest REC [REC ...] --out M.json [--track T] [--role R] [--driver D]
@@ -31,6 +33,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor
@@ -116,15 +119,51 @@ SOURCES_BY_NAME = {s.name: s for s in PUBLIC_SOURCES}
 HELDOUT_DRIVERS = tuple(sorted({s.driver for s in PUBLIC_SOURCES if s.role == "heldout"}))
 
 
+@dataclass(frozen=True)
+class SubsetSource:
+    """A recording under data/udacity/: every `step`-th row of rows [start, stop) of a public
+    recording, its CSV lines unchanged and its images copied byte for byte."""
+    name: str           # folder under data/udacity/
+    repo: str
+    commit: str
+    folder: str         # the recording inside the repository ("." = its root)
+    start: int
+    stop: int
+    step: int
+    source_rows: int    # rows of the whole public recording
+    track: str
+
+    @property
+    def rows(self) -> int:
+        return len(range(self.start, self.stop, self.step))
+
+
+# The project's small real recordings (training and checks of the earlier checkpoints, the README's
+# Train / Evaluate / Table 2 examples): three more drivers, none of them in PUBLIC_SOURCES.
+UDACITY_SUBSETS: tuple[SubsetSource, ...] = (
+    SubsetSource("lake_a", "rslim087a/track", "e4f169f056a1c98179db25b76b8b7e4f524e005e", ".",
+                 0, 4053, 2, 4053, "lake"),
+    SubsetSource("jungle_a_1200", "AVMktl/udacity-car-simulator-data", "959d9381bf24a61472d3899d57637e79a81fa4e4",
+                 ".", 2000, 3200, 1, 7495, "jungle"),
+    SubsetSource("lake_w_150", "WyckliffeAluga/sdc-training-datasets", "3063898e83161e94deb26b789d5fadfbb11bd9bf",
+                 "data", 0, 300, 2, 613, "lake"),
+)
+
+
+def _clone_lines(repo: str, commit: str, clones: str, seen: set, url_base: str = "https://github.com/") -> list[str]:
+    clone = f"{clones}/{repo.replace('/', '+')}"
+    if repo in seen:
+        return []
+    seen.add(repo)
+    return [f"git clone -q {url_base}{repo} {clone} && git -C {clone} checkout -q {commit}"]
+
+
 def rebuild_script(dest: str = "data/public", clones: str = "data/clones") -> str:
     """Shell commands that rebuild `dest` from git clones of the public repositories."""
     lines = ["set -e", f"mkdir -p {clones} {dest}"]
-    seen = set()
+    seen: set = set()
     for s in PUBLIC_SOURCES:
-        clone = f"{clones}/{s.repo.replace('/', '+')}"
-        if s.repo not in seen:
-            seen.add(s.repo)
-            lines.append(f"git clone -q https://github.com/{s.repo} {clone} && git -C {clone} checkout -q {s.commit}")
+        lines += _clone_lines(s.repo, s.commit, clones, seen)
     for s in PUBLIC_SOURCES:
         clone = f"{clones}/{s.repo.replace('/', '+')}"
         out = f"{dest}/{s.name}"
@@ -133,6 +172,69 @@ def rebuild_script(dest: str = "data/public", clones: str = "data/clones") -> st
         else:
             lines.append(f"cp -r {clone}/{s.folder} {out}")
     return "\n".join(lines) + "\n"
+
+
+def udacity_script(dest: str = "data/udacity", clones: str = "data/clones",
+                   subsets: tuple[SubsetSource, ...] = UDACITY_SUBSETS, url_base: str = "https://github.com/") -> str:
+    """Shell commands that rebuild the small recordings under `dest` (UDACITY_SUBSETS): git clone
+    + checkout of the pinned commit, then `python -m models.data subset` takes the rows."""
+    lines = ["set -e",
+             "# the Python that has this project installed: $PYTHON, else .venv/bin/python, else python3",
+             'PY="${PYTHON:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || echo python3 )}"',
+             f"mkdir -p {clones} {dest}"]
+    seen: set = set()
+    for s in subsets:
+        lines += _clone_lines(s.repo, s.commit, clones, seen, url_base)
+    for s in subsets:
+        clone = f"{clones}/{s.repo.replace('/', '+')}"
+        src = clone if s.folder == "." else f"{clone}/{s.folder}"
+        lines.append(f'"$PY" -m models.data subset {src} {dest}/{s.name} --rows {s.start}:{s.stop}:{s.step} '
+                     f"--expect-source-rows {s.source_rows}")
+    return "\n".join(lines) + "\n"
+
+
+def _image_name(field: str) -> str:
+    """The file name of a CSV image field, whatever the recording machine's path style."""
+    return field.strip().replace("\\", "/").rsplit("/", 1)[-1]
+
+
+def subset_recording(src: str | Path, dest: str | Path, start: int, stop: int, step: int = 1,
+                     expect_source_rows: int | None = None) -> int:
+    """Copy rows [start:stop:step] of the recording `src` (driving_log.csv + IMG/) to `dest`: the
+    CSV lines byte for byte (a missing final newline added), the center, left and right images
+    they name copied byte for byte into dest/IMG/. Returns the number of rows written.
+    Refuses (ValueError) a source with another row count than expected, a missing image, or a
+    `dest` that already holds a different recording."""
+    src, dest = Path(src), Path(dest)
+    csv_path = src / "driving_log.csv"
+    if not csv_path.is_file():
+        raise ValueError(f"{src}: no driving_log.csv (not a recording folder)")
+    lines = csv_path.read_bytes().splitlines(keepends=True)
+    if expect_source_rows is not None and len(lines) != expect_source_rows:
+        raise ValueError(f"{csv_path}: {len(lines)} rows, expected {expect_source_rows} (another commit?)")
+    chosen = [ln if ln.endswith(b"\n") else ln + b"\n" for ln in lines[start:stop:step]]
+    if not chosen:
+        raise ValueError(f"{csv_path}: rows {start}:{stop}:{step} select nothing ({len(lines)} rows)")
+    images = []
+    for i, ln in enumerate(chosen):
+        fields = ln.decode("utf-8", errors="replace").split(",")
+        if len(fields) < 7:
+            raise ValueError(f"{csv_path}: row {start + i * step} has {len(fields)} fields, expected 7")
+        for f in fields[:3]:
+            name = _image_name(f)
+            if not (src / "IMG" / name).is_file():
+                raise ValueError(f"{src}/IMG/{name}: missing (row {start + i * step})")
+            images.append(name)
+    out_csv = dest / "driving_log.csv"
+    if out_csv.exists() and out_csv.read_bytes() != b"".join(chosen):
+        raise ValueError(f"{dest} already holds another recording; remove it first")
+    (dest / "IMG").mkdir(parents=True, exist_ok=True)
+    for name in images:
+        shutil.copyfile(src / "IMG" / name, dest / "IMG" / name)
+    tmp = out_csv.with_suffix(".csv.tmp")
+    tmp.write_bytes(b"".join(chosen))
+    os.replace(tmp, out_csv)          # the CSV last: a folder with a CSV is complete
+    return len(chosen)
 
 
 # --------------------------------------------------------------------------- measuring
@@ -422,7 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("sources", help="the public recordings used for training")
     s.add_argument("--script", action="store_true", help="print the shell commands that rebuild data/public")
-    s.add_argument("--dest", default="data/public")
+    s.add_argument("--udacity", action="store_true",
+                   help="the small recordings of data/udacity/ (lake_a, jungle_a_1200, lake_w_150) instead")
+    s.add_argument("--dest", default=None, help="default data/public (data/udacity with --udacity)")
     s.add_argument("--clones", default="data/clones")
     s.add_argument("--json", action="store_true")
 
@@ -448,12 +552,27 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--md", default=None)
     f.add_argument("--allow-split-leaks", action="store_true",
                    help="write the manifest even when a frame appears in both a train and a held-out recording")
+    sb = sub.add_parser("subset", help="copy some rows of a recording: CSV lines unchanged, images byte for byte")
+    sb.add_argument("source", help="recording folder (driving_log.csv + IMG/)")
+    sb.add_argument("dest")
+    sb.add_argument("--rows", required=True, metavar="START:STOP[:STEP]", help="rows as a Python slice, 0-based")
+    sb.add_argument("--expect-source-rows", type=int, default=None, help="refuse a source with another row count")
     pa = sub.add_parser("paths", help="recording folders of a manifest, one a line")
     pa.add_argument("manifest")
     pa.add_argument("--role", choices=ROLES, default=None)
     pa.add_argument("--track", default=None)
     p.add_argument("--log-level", default="WARNING")
     return p
+
+
+def _parse_rows(text: str) -> tuple[int, int, int]:
+    parts = text.split(":")
+    if len(parts) not in (2, 3) or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"--rows wants START:STOP[:STEP] (non-negative integers), got {text!r}")
+    start, stop, step = (int(p) for p in (parts + ["1"])[:3])
+    if step < 1 or stop <= start:
+        raise ValueError(f"--rows {text}: needs STOP > START and STEP >= 1")
+    return start, stop, step
 
 
 def main(argv=None) -> int:
@@ -468,13 +587,27 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     if args.cmd == "sources":
-        if args.script:
-            sys.stdout.write(rebuild_script(args.dest, args.clones))
+        if args.udacity:
+            if args.script:
+                sys.stdout.write(udacity_script(args.dest or "data/udacity", args.clones))
+            elif args.json:
+                print(json.dumps([{**s.__dict__, "rows": s.rows} for s in UDACITY_SUBSETS], indent=1))
+            else:
+                for s in UDACITY_SUBSETS:
+                    print(f"{s.name:14s} {s.rows:5d} rows: {s.start}:{s.stop}:{s.step} of {s.source_rows} of "
+                          f"{s.repo}@{s.commit[:8]}:{s.folder}  {s.track}")
+        elif args.script:
+            sys.stdout.write(rebuild_script(args.dest or "data/public", args.clones))
         elif args.json:
             print(json.dumps([{**s.__dict__, "driver": s.driver, "name": s.name} for s in PUBLIC_SOURCES], indent=1))
         else:
             for s in PUBLIC_SOURCES:
                 print(f"{s.number:2d} {s.name:48s} {s.repo}@{s.commit[:8]}:{s.folder}  {s.track} {s.input} {s.role}")
+        return 0
+    if args.cmd == "subset":
+        start, stop, step = _parse_rows(args.rows)
+        n = subset_recording(args.source, args.dest, start, stop, step, args.expect_source_rows)
+        print(f"{args.dest}: {n} rows ({args.rows} of {args.source})")
         return 0
     if args.cmd == "paths":
         for p in manifest_paths(args.manifest, args.role, args.track):
