@@ -7,7 +7,7 @@ import pytest
 from drive_server.sim import PHYSICS_DT_S
 from drive_server.sim.car import MAX_SPEED_MPH, Car
 from drive_server.sim.track import (HALF_WIDTH_M, HELDOUT_TRACKS, MIN_RADIUS_M, MIN_SEPARATION_M,
-                                    NAMED_TRACKS, TRAIN_TRACKS, generate_track, get_track,
+                                    NAMED_TRACKS, REAL_TRACKS, TRAIN_TRACKS, generate_track, get_track,
                                     min_separation_m)
 from drive_server.sim.world import World
 
@@ -68,12 +68,13 @@ def test_hint_search_matches_global_search(lake):
 
 def test_named_tracks_are_valid_and_distinct():
     assert set(TRAIN_TRACKS).isdisjoint(HELDOUT_TRACKS)
-    assert set(TRAIN_TRACKS) | set(HELDOUT_TRACKS) == set(NAMED_TRACKS)
+    assert set(TRAIN_TRACKS) | set(HELDOUT_TRACKS) | set(REAL_TRACKS) == set(NAMED_TRACKS)
     lengths = set()
     for name in NAMED_TRACKS:
         t = get_track(name)
         assert 500 < t.length_m < 2000
-        assert t.min_radius_m >= MIN_RADIUS_M
+        if name not in REAL_TRACKS:      # the real lake track has an 11 m hairpin
+            assert t.min_radius_m >= MIN_RADIUS_M
         assert min_separation_m(t.points, t.s, t.length_m) >= MIN_SEPARATION_M
         lengths.add((round(t.length_m, 1), round(t.min_radius_m, 1)))
     assert len(lengths) == len(NAMED_TRACKS)

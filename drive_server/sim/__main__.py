@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "tracks":
         from drive_server.sim.track import list_tracks
         for t in list_tracks():
-            print(f"{t['name']:8s} {t['role']:9s} seed={t['seed']!s:5s} {t['length_m']:7.1f} m  "
+            print(f"{t['name']:10s} {t['role']:11s} seed={t['seed']!s:5s} {t['length_m']:7.1f} m  "
                   f"tightest bend {t['min_radius_m']:5.1f} m  {t['direction']}")
         return 0
     if args.cmd == "frame":

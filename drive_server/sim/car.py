@@ -2,9 +2,10 @@
 
 Inputs as the Unity CarController takes them: steering -1..1 (+ = right) maps to a wheel angle
 of +-25 degrees; throttle 0..1 is acceleration; a negative throttle is the foot brake.
-Speed in mph, top speed 30 mph. The wheel angle follows the command with a first-order lag
-(plus a rate limit), and the drive force follows the throttle with a first-order lag, so the
-car responds like a car, not like a cursor. Integrated with a fixed step (PHYSICS_DT_S).
+Speed in mph, top speed 30 mph. In the built-in profile the wheel angle follows the command with
+a first-order lag (plus a rate limit); in the Unity profile (drive_server.sim.profile) at once,
+with the Unity car's 2.87 m wheelbase. The drive force follows the throttle with a first-order
+lag. Integrated with a fixed step (PHYSICS_DT_S).
 
 State pose: (x, y) of the car's reference point (midway between the axles), heading
 counter-clockwise from +x, in the world frame of drive_server.sim.track.
@@ -54,19 +55,28 @@ class Car:
 
     def __init__(self, state: CarState | None = None, dt_s: float = PHYSICS_DT_S,
                  grip_mps2: float = MAX_LATERAL_ACCEL_MPS2,
-                 slide_grip_fraction: float = SLIDE_GRIP_FRACTION):
+                 slide_grip_fraction: float = SLIDE_GRIP_FRACTION, wheelbase_m: float = WHEELBASE_M,
+                 steer_tau_s: float | None = STEER_TAU_S, steer_rate_deg_s: float | None = STEER_RATE_DEG_S):
         """grip_mps2: the most lateral acceleration the tyres give (default 9 m/s^2, a dry
         road). Asking for more (too fast for the steering angle) makes the car understeer: it
         turns only as much as the grip allows and so runs wide, outwards of the bend.
         slide_grip_fraction < 1: once the limit is exceeded the tyres slide and give only that
         fraction of the grip until the demand falls below it again (kinetic < static friction),
-        so brushing the limit costs more than reaching it. Both deterministic."""
+        so brushing the limit costs more than reaching it. Both deterministic.
+        wheelbase_m, steer_tau_s, steer_rate_deg_s: the car of a profile (drive_server.sim.profile;
+        defaults: the built-in car); steer_tau_s / steer_rate_deg_s None: the wheel angle follows
+        the command at once, as the Unity CarController sets it (no lag, no rate limit)."""
         if not (grip_mps2 > 0 and math.isfinite(grip_mps2)):
             raise ValueError(f"grip_mps2 must be positive, got {grip_mps2}")
         if not 0 < slide_grip_fraction <= 1:
             raise ValueError(f"slide_grip_fraction must be in (0, 1], got {slide_grip_fraction}")
+        if not (wheelbase_m > 0 and math.isfinite(wheelbase_m)):
+            raise ValueError(f"wheelbase_m must be positive, got {wheelbase_m}")
         self.state = state or CarState()
         self.dt_s = float(dt_s)
+        self.wheelbase_m = float(wheelbase_m)
+        self.steer_tau_s = steer_tau_s
+        self.steer_rate_deg_s = steer_rate_deg_s
         self.grip_mps2 = float(grip_mps2)
         self.slide_grip_fraction = float(slide_grip_fraction)
         self.sliding = False
@@ -92,11 +102,16 @@ class Car:
     def step(self) -> None:
         st = self.state
         dt = self.dt_s
-        # steering: first-order lag toward the commanded angle, rate-limited
+        # steering: first-order lag toward the commanded angle, rate-limited (or at once)
         target_deg = self.steering_cmd * MAX_STEER_ANGLE_DEG
-        d_deg = (target_deg - st.wheel_angle_deg) * min(1.0, dt / STEER_TAU_S)
-        max_d = STEER_RATE_DEG_S * dt
-        st.wheel_angle_deg += max(-max_d, min(max_d, d_deg))
+        if self.steer_tau_s is None:
+            d_deg = target_deg - st.wheel_angle_deg
+        else:
+            d_deg = (target_deg - st.wheel_angle_deg) * min(1.0, dt / self.steer_tau_s)
+        if self.steer_rate_deg_s is not None:
+            max_d = self.steer_rate_deg_s * dt
+            d_deg = max(-max_d, min(max_d, d_deg))
+        st.wheel_angle_deg += d_deg
         # drive: throttle 0..1 is acceleration, negative brakes; top speed is a hard limit (Unity)
         st.throttle = max(0.0, self.throttle_cmd)
         st.brake = max(0.0, -self.throttle_cmd)
@@ -109,7 +124,7 @@ class Car:
         # kinematic bicycle about the mid-axle point (slip angle beta), + wheel angle = right
         delta = math.radians(st.wheel_angle_deg)
         beta = math.atan(0.5 * math.tan(delta))
-        yaw_rate = -st.speed_mps * math.cos(beta) * math.tan(delta) / WHEELBASE_M
+        yaw_rate = -st.speed_mps * math.cos(beta) * math.tan(delta) / self.wheelbase_m
         if st.speed_mps > 0.5:
             grip = self.grip_mps2 * self.slide_grip_fraction if self.sliding else self.grip_mps2
             lim = grip / st.speed_mps

@@ -11,9 +11,11 @@ panorama indexed by the car heading. A fixed hood overlay is drawn at the bottom
 Unity car's hood. ``RayCastRenderer`` is the plain NumPy ray cast + cv2.remap reference
 (same geometry, one texture level), used by the tests and as the benchmark baseline.
 
-Camera model (as the Unity car's cameras): vertical field of view 60 degrees, square pixels,
-mounted 1.6 m above the ground, pitched 9 degrees down, at the car's reference point;
-left/right cameras 1.0 m to either side.
+Camera model: vertical field of view 60 degrees, square pixels. The built-in profile's cameras
+(CAMERAS) are mounted 1.6 m above the ground, pitched 9 degrees down, 0.4 m ahead of the car's
+reference point, left/right cameras 1.0 m to either side; the Unity profile's
+(drive_server.sim.profile) sit where the Unity car's prefab puts them, rotated by the prefab's
+quaternion (pitch, yaw and roll), so their horizon is tilted and the sky is drawn per column.
 """
 from __future__ import annotations
 
@@ -70,6 +72,11 @@ class Camera:
     height_m: float = CAMERA_HEIGHT_M
     pitch_deg: float = CAMERA_PITCH_DEG
     fov_v_deg: float = FOV_V_DEG
+    yaw_deg: float = 0.0           # + = turned right (informative when unity_rotation_xyzw is set)
+    roll_deg: float = 0.0
+    # the full orientation as a Unity quaternion (x, y, z, w) in the Unity car's frame (x right,
+    # y up, z forward); None: pitch only (the built-in cameras)
+    unity_rotation_xyzw: tuple[float, float, float, float] | None = None
 
     @property
     def focal_px(self) -> float:
@@ -77,12 +84,27 @@ class Camera:
 
     @property
     def horizon_row(self) -> float:
-        return (FRAME_H - 1) / 2 - self.focal_px * math.tan(math.radians(self.pitch_deg))
+        """Image row of the horizon at the image's center column."""
+        if self.unity_rotation_xyzw is None:
+            return (FRAME_H - 1) / 2 - self.focal_px * math.tan(math.radians(self.pitch_deg))
+        return float(self.horizon_rows()[(FRAME_W - 1) // 2: FRAME_W // 2 + 1].mean())
+
+    def horizon_rows(self) -> np.ndarray:
+        """Image row of the horizon (the rays parallel to the ground) in every column."""
+        m = self.ray_matrix()
+        u = np.arange(FRAME_W, dtype=np.float64)
+        return -(m[2, 0] * u + m[2, 2]) / m[2, 1]
 
     def ray_matrix(self) -> np.ndarray:
         """3x3 M with ray_car = M @ (u, v, 1): car frame X forward, Y left, Z up."""
         f = self.focal_px
         cx, cy = (FRAME_W - 1) / 2, (FRAME_H - 1) / 2
+        if self.unity_rotation_xyzw is not None:
+            # Unity camera: image right = local +x, image up = local +y, looking along local +z;
+            # rotated into the Unity car frame, then (x right, y up, z fwd) -> (X fwd, Y left, Z up)
+            pix = np.array([[1 / f, 0.0, -cx / f], [0.0, -1 / f, cy / f], [0.0, 0.0, 1.0]])
+            to_sim = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+            return to_sim @ quaternion_matrix(self.unity_rotation_xyzw) @ pix
         th = math.radians(self.pitch_deg)
         fwd = np.array([math.cos(th), 0.0, -math.sin(th)])
         right = np.array([0.0, -1.0, 0.0])
@@ -97,6 +119,17 @@ class Camera:
         return proj @ self.ray_matrix()
 
 
+def quaternion_matrix(q) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (x, y, z, w) (Unity's, applied to column vectors)."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+#: the built-in profile's cameras (drive_server.sim.profile has both profiles)
 CAMERAS = {
     "center": Camera("center", 0.0),
     "left": Camera("left", SIDE_CAMERA_OFFSET_M),
@@ -272,12 +305,14 @@ class Renderer:
     """Renders the three cameras of a car on one track (fast homography path)."""
 
     def __init__(self, track: Track, texture: WorldTexture | None = None, seed: int = 0,
-                 look: str | Look | None = None):
+                 look: str | Look | None = None, cameras: dict | None = None):
+        """cameras: name -> Camera (default: the built-in profile's CAMERAS)."""
         self.track = track
         self.texture = texture or get_texture(track, look)
         self.look = self.texture.look
         self.seed = seed
-        self.cams = {name: _CameraRig(cam, self.texture, seed) for name, cam in CAMERAS.items()}
+        self.cams = {name: _CameraRig(cam, self.texture, seed)
+                     for name, cam in (cameras or CAMERAS).items()}
 
     def render(self, x_m: float, y_m: float, heading_rad: float, camera: str = "center") -> np.ndarray:
         """BGR uint8 (160, 320, 3) frame of `camera` for the car pose (x, y, heading)."""
@@ -304,12 +339,25 @@ class _CameraRig:
         self.img_to_car = cam.ground_from_image()
         f = cam.focal_px
         self.horizon = cam.horizon_row
-        self.sky_rows = min(FRAME_H, int(math.ceil(self.horizon)) + HORIZON_BAND_PX)
         self.pano_w = int(round(2 * math.pi * f))
+        u = np.arange(FRAME_W, dtype=np.float64)
+        self.sky_row_idx = None
+        if cam.unity_rotation_xyzw is None:
+            self.sky_rows = min(FRAME_H, int(math.ceil(self.horizon)) + HORIZON_BAND_PX)
+            alpha = np.arctan((u - (FRAME_W - 1) / 2) / f)          # + = right of the optical axis
+        else:
+            # a rolled camera: the horizon is tilted, so each column reads the panorama (painted
+            # with its horizon at the center column's) shifted by its own horizon row; the
+            # azimuth of each column's horizon ray gives its panorama column
+            rows_h = cam.horizon_rows()
+            self.sky_rows = min(FRAME_H, int(math.ceil(rows_h.max())) + HORIZON_BAND_PX)
+            shift = np.round(rows_h - self.horizon).astype(np.int64)
+            v = np.arange(self.sky_rows)[:, None]
+            self.sky_row_idx = np.clip(v - shift[None, :], 0, self.sky_rows - 1)
+            rays = cam.ray_matrix() @ np.stack([u, rows_h, np.ones_like(u)])
+            alpha = -np.arctan2(rays[1], rays[0])
         self.pano = _get_panorama(self.pano_w, self.sky_rows, self.horizon, seed + (texture.track.seed or 0),
                                   texture.look)
-        u = np.arange(FRAME_W, dtype=np.float64)
-        alpha = np.arctan((u - (FRAME_W - 1) / 2) / f)          # + = right of the optical axis
         self.col_offset = -alpha * self.pano_w / (2 * math.pi)
         self.hood_r0, self.hood_img, self.hood_mask = _hood(cam, texture.look)
         self.bands = self._bands()
@@ -347,10 +395,17 @@ class _CameraRig:
         world_from_car = np.array([[c, -s, x_m], [s, c, y_m], [0, 0, 1]])
         return self.tex.tex_from_world @ world_from_car @ self.img_to_car
 
+    def sky(self, heading_rad: float, out: np.ndarray) -> None:
+        """Fill out[:sky_rows] with the panorama seen at this heading."""
+        cols = (heading_rad * self.pano_w / (2 * math.pi) + self.col_offset).astype(np.int64) % self.pano_w
+        if self.sky_row_idx is None:
+            np.take(self.pano, cols, axis=1, out=out[:self.sky_rows])
+        else:
+            out[:self.sky_rows] = self.pano[self.sky_row_idx, cols[None, :]]
+
     def render(self, x_m: float, y_m: float, heading_rad: float) -> np.ndarray:
         out = self.out
-        cols = (heading_rad * self.pano_w / (2 * math.pi) + self.col_offset).astype(np.int64) % self.pano_w
-        np.take(self.pano, cols, axis=1, out=out[:self.sky_rows])
+        self.sky(heading_rad, out)
         h0 = self.homography(x_m, y_m, heading_rad)
         for r0, r1, lvl in self.bands:
             sc = 1.0 / (1 << lvl)
@@ -369,8 +424,9 @@ class RayCastRenderer:
     """Reference renderer: per frame, a NumPy ray cast of every ground pixel, then one cv2.remap
     of mip level 0 (no mip selection). Same cameras, panorama and hood as Renderer."""
 
-    def __init__(self, track: Track, texture: WorldTexture | None = None, seed: int = 0):
-        self.fast = Renderer(track, texture, seed)
+    def __init__(self, track: Track, texture: WorldTexture | None = None, seed: int = 0,
+                 cameras: dict | None = None):
+        self.fast = Renderer(track, texture, seed, cameras=cameras)
         self.tex = self.fast.texture
         u, v = np.meshgrid(np.arange(FRAME_W, dtype=np.float64), np.arange(FRAME_H, dtype=np.float64))
         self.uv1 = np.stack([u, v, np.ones_like(u)], axis=-1)
@@ -379,8 +435,7 @@ class RayCastRenderer:
         rig = self.fast.cams[camera]
         cam = rig.cam
         out = np.empty((FRAME_H, FRAME_W, 3), np.uint8)
-        cols = (heading_rad * rig.pano_w / (2 * math.pi) + rig.col_offset).astype(np.int64) % rig.pano_w
-        out[:rig.sky_rows] = rig.pano[:, cols]
+        rig.sky(heading_rad, out)
         r0 = rig.sky_rows
         # ray per pixel in the car frame, rotated into the world, intersected with z = 0
         rays = self.uv1[r0:] @ cam.ray_matrix().T

@@ -176,6 +176,7 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
         "wall_time_s": round(wall_s, 3),
         "track_length_m": round(world.track.length_m, 1),
         **conditions.as_metrics(),     # "actuation_latency_ms": the server's summary has a "latency_ms"
+        "car_profile": world.profile.name,     # the one driven (the track's when not asked for)
         "sliding_s": round(car.slide_steps * car.dt_s, 2),
     })
     if result["seed"] is None:

@@ -8,7 +8,8 @@ Sign convention (used everywhere in the simulator): the cross-track error is **p
 the car is right of the center line** (looking along the driving direction), and a positive
 heading error means the car points left of the road direction (counter-clockwise).
 
-Named tracks: ``lake`` (the fixed default) and tracks generated from fixed seeds. Training and
+Named tracks: ``lake`` (the fixed default), ``unity_lake`` (the real lake track's layout, from the
+Unity scene's waypoint circuit: see unity_lake_track) and tracks generated from fixed seeds. Training and
 held-out sets are listed in TRAIN_TRACKS / HELDOUT_TRACKS so that a model can be tested on
 roads it has never seen. ``make_track(seed=N)`` builds any other procedural track.
 """
@@ -56,12 +57,15 @@ class Track:
     """A closed center line with its geometry queries."""
 
     def __init__(self, name: str, points_m: np.ndarray, seed: int | None = None,
-                 half_width_m: float = HALF_WIDTH_M):
+                 half_width_m: float = HALF_WIDTH_M, profile: str = "builtin"):
+        """profile: the car/camera profile this track is driven with unless another is asked for
+        (drive_server.sim.profile: 'builtin' for the invented tracks, 'unity' for unity_lake)."""
         pts = np.asarray(points_m, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 16:
             raise ValueError("points_m must be an (N>=16, 2) array of a closed curve")
         self.name = name
         self.seed = seed
+        self.profile = profile
         self.half_width_m = float(half_width_m)
         self.points = _resample_closed(pts, SAMPLE_SPACING_M)
         n = len(self.points)
@@ -129,17 +133,19 @@ class Track:
         """Car heading minus road heading, wrapped to [-pi, pi) (+ = pointing left of the road)."""
         return float(wrap_angle(heading_rad - self.heading[index]))
 
-    def wheel_ctes(self, x_m: float, y_m: float, heading_rad: float, hint: int | None = None
-                   ) -> np.ndarray:
-        """Signed cross-track errors of the four wheel contact points."""
+    def wheel_ctes(self, x_m: float, y_m: float, heading_rad: float, hint: int | None = None,
+                   wheel_points_m=WHEEL_POINTS_M) -> np.ndarray:
+        """Signed cross-track errors of the wheel contact points ((forward, left) in the car
+        frame; default: the built-in car's four)."""
         c, s = math.cos(heading_rad), math.sin(heading_rad)
-        pts = np.array([[x_m + c * f - s * l, y_m + s * f + c * l] for f, l in WHEEL_POINTS_M])
+        pts = np.array([[x_m + c * f - s * l, y_m + s * f + c * l] for f, l in wheel_points_m])
         return self.locate_many(pts, hint)[1]
 
-    def is_off_track(self, x_m: float, y_m: float, heading_rad: float, hint: int | None = None
-                     ) -> bool:
+    def is_off_track(self, x_m: float, y_m: float, heading_rad: float, hint: int | None = None,
+                     wheel_points_m=WHEEL_POINTS_M) -> bool:
         """True when a wheel's contact point has left the asphalt."""
-        return bool(np.abs(self.wheel_ctes(x_m, y_m, heading_rad, hint)).max() > self.half_width_m)
+        return bool(np.abs(self.wheel_ctes(x_m, y_m, heading_rad, hint, wheel_points_m)).max()
+                    > self.half_width_m)
 
     def pose_at(self, s_m: float, cte_m: float = 0.0, heading_error_rad: float = 0.0
                 ) -> tuple[float, float, float]:
@@ -172,7 +178,8 @@ class Track:
 
     def describe(self) -> dict:
         return {"name": self.name, "seed": self.seed, "length_m": round(self.length_m, 1),
-                "min_radius_m": round(self.min_radius_m, 1),
+                "min_radius_m": round(self.min_radius_m, 1), "road_width_m": round(2 * self.half_width_m, 2),
+                "profile": self.profile,
                 "direction": "counter-clockwise" if self.signed_area() > 0 else "clockwise"}
 
     def signed_area(self) -> float:
@@ -262,15 +269,73 @@ def generate_track(seed: int, name: str | None = None, max_tries: int = 200) -> 
     raise RuntimeError(f"no valid track for seed {seed} in {max_tries} tries")
 
 
-#: name -> seed of the named procedural tracks (None: the fixed lake track).
+# The real lake track (unity_lake): 7 m of asphalt (the invented tracks have 8 m), measured on
+# Unity recordings between the yellow edge lines (benchmarks/unity_road_width.py, docs/simulator.md).
+UNITY_LAKE_ROAD_WIDTH_M = 7.0
+UNITY_LAKE_SUBSTEPS = 200     # Catmull-Rom samples per waypoint segment (~0.2 m apart), then resampled
+
+
+def catmull_rom_circuit(points: np.ndarray, substeps: int = UNITY_LAKE_SUBSTEPS) -> np.ndarray:
+    """The closed route of Unity's WaypointCircuit with smoothRoute on (Standard Assets,
+    WaypointCircuit.cs): between waypoints k and k+1 the uniform Catmull-Rom spline of waypoints
+    k-1, k, k+1, k+2, its parameter running 0..1 over the segment (Unity maps the route distance
+    to it linearly by the chord length; the curve is the same). points: (N, D), returns
+    (N * substeps, D), starting at waypoint 0."""
+    p = np.asarray(points, dtype=np.float64)
+    n = len(p)
+    i = np.arange(substeps, dtype=np.float64)[:, None] / substeps
+    out = []
+    for k in range(n):
+        p0, p1, p2, p3 = p[(k - 1) % n], p[k], p[(k + 1) % n], p[(k + 2) % n]
+        out.append(0.5 * ((2 * p1) + (-p0 + p2) * i + (2 * p0 - 5 * p1 + 4 * p2 - p3) * i * i
+                          + (-p0 + 3 * p1 - 3 * p2 + p3) * i * i * i))
+    return np.concatenate(out)
+
+
+def unity_plane(xyz: np.ndarray) -> np.ndarray:
+    """Unity world (x right, y up, z forward; left-handed) -> the simulator's plane (x east,
+    y north, right-handed with z up): (x, z). Seen from above with x to the right and z up the
+    page Unity's world is not mirrored (a positive yaw about Unity's y, a right turn, is
+    clockwise there, as in the simulator), so no axis flips."""
+    a = np.asarray(xyz, dtype=np.float64)
+    return np.stack([a[..., 0], a[..., 2]], axis=-1)
+
+
+def unity_yaw_to_heading(rotation_xyzw) -> float:
+    """Heading (counter-clockwise from +x, radians) of a Unity object rotated about y only."""
+    x, y, z, w = (float(v) for v in rotation_xyzw)
+    yaw = 2.0 * math.atan2(y, w)           # Unity yaw: + turns +z toward +x (clockwise from above)
+    return float(wrap_angle(math.pi / 2 - yaw))
+
+
+def unity_lake_track() -> Track:
+    """The real lake track's layout: the 28-waypoint circuit of the Unity lake scene
+    (drive_server/sim/data/unity_lake.json, read from the simulator's source by
+    drive_server.sim.unity_source), interpolated as Unity's WaypointCircuit does, driven in the
+    circuit's order (counter-clockwise), with s = 0 at the scene's training-car start pose."""
+    from drive_server.sim.unity_source import load
+
+    data = load()
+    circ = data["circuit"]
+    world = np.array([w["local_xyz"] for w in circ["waypoints"]]) + np.array(circ["position_xyz"])
+    route = catmull_rom_circuit(world) if circ["smooth_route"] else world
+    pts = unity_plane(route)
+    # start the sampled center line at the foot of the scene's car position
+    car = unity_plane(np.array(data["start"]["position_xyz"]))
+    pts = np.roll(pts, -int(np.argmin(((pts - car) ** 2).sum(axis=1))), axis=0)
+    return Track("unity_lake", pts, half_width_m=UNITY_LAKE_ROAD_WIDTH_M / 2, profile="unity")
+
+
+#: name -> seed of the named procedural tracks (None: a fixed track: lake, unity_lake).
 NAMED_TRACKS: dict[str, int | None] = {
-    "lake": None,
+    "lake": None, "unity_lake": None,
     "meadow": 11, "dunes": 23, "ridge": 37, "pines": 41,       # training tracks
     "canyon": 101, "valley": 113, "coast": 127,                # held out
 }
 DEFAULT_TRACK = "lake"
 TRAIN_TRACKS = ("lake", "meadow", "dunes", "ridge", "pines")
 HELDOUT_TRACKS = ("canyon", "valley", "coast")
+REAL_TRACKS = ("unity_lake",)      # layouts read from the Unity simulator (no bend-radius rule)
 
 
 @lru_cache(maxsize=16)
@@ -284,6 +349,8 @@ def get_track(name: str | None = None, seed: int | None = None) -> Track:
             return generate_track(int(name[4:]))
         raise KeyError(f"unknown track {name!r}; known: {', '.join(NAMED_TRACKS)} or seedN")
     s = NAMED_TRACKS[name]
+    if name == "unity_lake":
+        return unity_lake_track()
     if s is None:
         track = polar_track("lake", LAKE_RADIUS_M, LAKE_HARMONICS)
         track.self_check()
@@ -296,6 +363,6 @@ def list_tracks() -> list[dict]:
     out = []
     for name in NAMED_TRACKS:
         d = get_track(name).describe()
-        d["role"] = "train" if name in TRAIN_TRACKS else "held-out"
+        d["role"] = "train" if name in TRAIN_TRACKS else "held-out" if name in HELDOUT_TRACKS else "real layout"
         out.append(d)
     return out

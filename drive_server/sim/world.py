@@ -10,14 +10,11 @@ from drive_server.sim import PHYSICS_DT_S
 from drive_server.sim.car import Car
 from drive_server.sim.conditions import Conditions
 from drive_server.sim.metrics import INTERVENTION_CTE_M, RunMetrics
+from drive_server.sim.profile import get_profile
 from drive_server.sim.render import Renderer
 from drive_server.sim.track import Track, get_track
 
 log = logging.getLogger(__name__)
-
-# a wheel contact point is at most this far from the car's reference point
-_WHEEL_REACH_M = 1.6
-
 
 def resolve_track(track: str | Track | None = None, seed: int | None = None) -> Track:
     """A Track object from a name, a seed (procedural track) or nothing (the default track)."""
@@ -33,16 +30,23 @@ class World:
 
     conditions: the harder conditions (drive_server.sim.conditions; all off by default). With
     latency_ms, a command given with command_for_frame() takes effect that much simulated time
-    after the frame it answers, rounded to whole physics steps."""
+    after the frame it answers, rounded to whole physics steps. The car and its cameras are the
+    conditions' profile, else the track's (drive_server.sim.profile: 'unity' on unity_lake,
+    'builtin' on the invented tracks)."""
 
     def __init__(self, track: str | Track | None = None, seed: int | None = None,
                  start_s_m: float = 0.0, start_speed_mph: float = 0.0, mode: str = "time-on-track",
                  conditions: Conditions = Conditions()):
         self.conditions = conditions
         self.track = resolve_track(track, seed)
-        self.renderer = Renderer(self.track, look=conditions.look)
+        self.profile = get_profile(conditions.profile or self.track.profile)
+        self.cameras = self.profile.cameras
+        self.renderer = Renderer(self.track, look=conditions.look, cameras=self.cameras)
         self.look = self.renderer.look
-        self.car = Car(grip_mps2=conditions.grip_mps2, slide_grip_fraction=conditions.slide_grip_fraction)
+        p = self.profile
+        self.car = Car(grip_mps2=conditions.grip_mps2, slide_grip_fraction=conditions.slide_grip_fraction,
+                       wheelbase_m=p.wheelbase_m, steer_tau_s=p.steer_tau_s, steer_rate_deg_s=p.steer_rate_deg_s)
+        self._wheel_reach_m = p.wheel_reach_m
         self.latency_ms = float(conditions.latency_ms)
         self.latency_steps = int(round(self.latency_ms / 1000.0 / self.car.dt_s))
         self.mode = mode
@@ -88,8 +92,8 @@ class World:
                 st.x_m, st.y_m, st.heading_rad = x, y, h
                 self.cte_m = 0.0
             return
-        if abs(self.cte_m) > self.track.half_width_m - _WHEEL_REACH_M:
-            if self.track.is_off_track(st.x_m, st.y_m, st.heading_rad, self.index):
+        if abs(self.cte_m) > self.track.half_width_m - self._wheel_reach_m:
+            if self.track.is_off_track(st.x_m, st.y_m, st.heading_rad, self.index, self.profile.wheel_points_m):
                 self.off_track = True
                 self.metrics.off_track = True
 
