@@ -122,18 +122,13 @@ def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
 
 
 def _browser():
+    """Headless Chromium over its DevTools protocol (tests/chromium_cdp.py): only `chromium` needed."""
     sys.path.insert(0, str(REPO / "tests"))
-    from test_dashboard import find_browser
-    found = find_browser()
-    if found is None:
-        raise SystemExit("--watcher browser: no chromium + chromedriver installed")
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = found[0]
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu", "--window-size=1400,1000"):
-        opts.add_argument(arg)
-    return webdriver.Chrome(service=Service(executable_path=found[1]), options=opts)
+    from chromium_cdp import BrowserError, Chromium
+    try:
+        return Chromium(width=1400, height=1000)
+    except BrowserError as exc:
+        raise SystemExit(f"--watcher browser: {exc}") from None
 
 
 def cpu_s(pid: int) -> float | None:
@@ -173,7 +168,7 @@ def dashboard_cost(args, model: Path, frames, tmp: Path, env: dict) -> int:
                 if mode == "page open":
                     before = server_counts()
                     if driver is not None:
-                        driver.get(base_url + "/")
+                        driver.navigate(base_url + "/")
                     else:
                         watching.set()
                     deadline = time.monotonic() + 60      # the page is up and polling before the round
@@ -192,7 +187,7 @@ def dashboard_cost(args, model: Path, frames, tmp: Path, env: dict) -> int:
                     after = server_counts()
                     if mode == "page open":
                         if driver is not None:
-                            driver.get("about:blank")
+                            driver.navigate("about:blank")
                         else:
                             watching.clear()
                         time.sleep(0.5)         # the last requests are answered before the next round
@@ -222,7 +217,7 @@ def dashboard_cost(args, model: Path, frames, tmp: Path, env: dict) -> int:
                       f"{renders:4.1f} pictures/s", flush=True)
     finally:
         if driver is not None:
-            driver.quit()
+            driver.close()
         if watcher is not None:
             stop.set()
             watcher.join(timeout=10)

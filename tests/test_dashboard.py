@@ -1,11 +1,11 @@
 """The live dashboard (drive_server/dashboard.py) of a real drive server process, fed real
 Unity frames (tests/fixtures/lake_a_40) by the Unity-like client; the page itself in headless
-Chromium (Debian's `chromium` + `chromium-driver`, driven by Selenium)."""
+Chromium (Debian's `chromium`, driven over its DevTools protocol by tests/chromium_cdp.py: no
+chromedriver, no Selenium)."""
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import threading
 import time
 import urllib.error
@@ -19,6 +19,7 @@ import pytest
 from drive_server import protocol
 from drive_server.simclient import SimulatorClient
 
+from chromium_cdp import Chromium, find_chromium
 from conftest import start_server, wait_for
 
 HOSTILE = "<img src=x onerror=alert(1)>"
@@ -217,13 +218,6 @@ def test_observe_keeps_references_only():
 
 
 # ---------------------------------------------------------------------- the page in a browser
-def find_browser() -> tuple[str, str] | None:
-    browser = next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome"))
-                    if p), None)
-    driver = shutil.which("chromedriver")
-    return (browser, driver) if browser and driver else None
-
-
 def no_browser(reason: str):
     """Skip (locally), or fail where the browser test must run (.ci/run sets LAKSNET_REQUIRE_BROWSER)."""
     if os.environ.get("LAKSNET_REQUIRE_BROWSER"):
@@ -231,50 +225,42 @@ def no_browser(reason: str):
     pytest.skip(reason)
 
 
-def open_chromium(width: int = 1400, height: int = 1000):
-    """Headless Chromium through Selenium, or a skip saying what is missing."""
-    found = find_browser()
-    if found is None:
-        no_browser("no Chromium + chromedriver installed (Debian: apt-get install chromium chromium-driver)")
-    try:
-        from selenium import webdriver
-        from selenium.webdriver.chrome.service import Service
-    except ImportError:
-        no_browser("selenium is not installed (pip install selenium)")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = found[0]
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
-                f"--window-size={width},{height}", "--force-device-scale-factor=1"):
-        opts.add_argument(arg)
-    return webdriver.Chrome(service=Service(executable_path=found[1]), options=opts)
+def open_chromium(width: int = 1400, height: int = 1000) -> Chromium:
+    """Headless Chromium over its DevTools protocol (no driver needed), or a skip saying what is missing."""
+    if find_chromium() is None:
+        no_browser("no Chromium installed (Debian: apt-get install chromium)")
+    return Chromium(width=width, height=height)
 
 
-def page_values(driver) -> dict:
-    return driver.execute_script("""
-        const t = (id) => document.getElementById(id).textContent;
-        const cam = document.getElementById('camera'), inp = document.getElementById('input');
-        return {updates: Number(document.body.dataset.updates), rate: Number(document.body.dataset.rate || 0),
-                imageSeq: document.body.dataset.imageSeq || null,
-                cam: [cam.naturalWidth, cam.naturalHeight], inp: [inp.naturalWidth, inp.naturalHeight],
-                frameSeq: t('frame-seq'), telemetry: t('n-connections') && document.querySelector('[data-k=telemetry_total]').textContent,
-                speed: t('speed'), p50: t('lat-p50'), fps: t('fps'), steer: t('steer-predicted'),
-                status: t('status'), lastError: t('last-error'), rows: document.querySelectorAll('#connections tr').length,
-                spark: document.getElementById('spark-line').getAttribute('points').split(' ').length,
-                injected: document.querySelectorAll('img[src="x"]').length};
-    """)
+PAGE_VALUES_JS = """(() => {
+    const t = (id) => document.getElementById(id).textContent;
+    const cam = document.getElementById('camera'), inp = document.getElementById('input');
+    return {updates: Number(document.body.dataset.updates), rate: Number(document.body.dataset.rate || 0),
+            imageSeq: document.body.dataset.imageSeq || null, pictureUpdates: Number(document.body.dataset.pictureUpdates || 0),
+            cam: [cam.naturalWidth, cam.naturalHeight], inp: [inp.naturalWidth, inp.naturalHeight],
+            frameSeq: t('frame-seq'), telemetry: document.querySelector('[data-k=telemetry_total]').textContent,
+            speed: t('speed'), p50: t('lat-p50'), fps: t('fps'), steer: t('steer-predicted'),
+            status: t('status'), lastError: t('last-error'), rows: document.querySelectorAll('#connections tr').length,
+            spark: document.getElementById('spark-line').getAttribute('points').split(' ').length,
+            injected: document.querySelectorAll('img[src="x"]').length};
+})()"""
+
+
+def page_values(browser: Chromium) -> dict:
+    return browser.evaluate(PAGE_VALUES_JS)
 
 
 def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixture_frames, tmp_path):
-    driver = open_chromium()
+    browser = open_chromium()
     fs = FrameStream(dash_server.host, dash_server.port, fixture_frames, fps=30)
     try:
         fs.start()
         assert fs.connected.wait(20), fs.error
-        driver.get(f"http://{dash_server.host}:{dash_server.port}/")
+        browser.navigate(f"http://{dash_server.host}:{dash_server.port}/")
         first = wait_for(lambda: (lambda v: v if v["cam"] == [320, 160] and v["inp"] == [200, 66] else None)(
-            page_values(driver)), timeout_s=30, what="both pictures on the page")
+            page_values(browser)), timeout_s=30, what="both pictures on the page")
         time.sleep(2.5)
-        later = page_values(driver)
+        later = page_values(browser)
         assert later["imageSeq"] != first["imageSeq"], "the pictures did not change while frames flowed"
         assert int(later["frameSeq"]) > int(first["frameSeq"])
         assert int(later["telemetry"]) > int(first["telemetry"])
@@ -283,19 +269,19 @@ def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixtur
         assert later["status"] == "live" and later["rows"] == 1 and later["spark"] > 10
         for key in ("speed", "p50", "fps", "steer"):
             assert later[key] not in ("", "–"), (key, later)
-        driver.save_screenshot(str(tmp_path / "dashboard.png"))
+        browser.screenshot(str(tmp_path / "dashboard.png"))
         if os.environ.get("DASHBOARD_SCREENSHOT"):
-            driver.save_screenshot(os.environ["DASHBOARD_SCREENSHOT"])
+            browser.screenshot(os.environ["DASHBOARD_SCREENSHOT"])
 
         # client-sent text shows as text, never as markup
         fs.extra.append({"steering_angle": "0", "throttle": "0", "speed": HOSTILE, "image": "x"})
-        shown = wait_for(lambda: (lambda v: v if HOSTILE in v["lastError"] else None)(page_values(driver)),
+        shown = wait_for(lambda: (lambda v: v if HOSTILE in v["lastError"] else None)(page_values(browser)),
                          timeout_s=20, what="the error text on the page")
         assert shown["injected"] == 0
-        assert driver.execute_script("return document.getElementById('last-error').children.length") == 0
-        logs = driver.get_log("browser") if hasattr(driver, "get_log") else []
-        assert not [e for e in logs if e.get("level") == "SEVERE" and "favicon" not in e.get("message", "")], logs
+        assert browser.evaluate("document.getElementById('last-error').children.length") == 0
+        errors = [e for e in browser.page_errors() if "favicon" not in e]
+        assert not errors, errors
     finally:
         fs.stop()
-        driver.quit()
+        browser.close()
     assert fs.error is None, fs.error
