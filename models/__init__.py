@@ -1,8 +1,32 @@
 """Models of the LaksNet paper, their preprocessing, training and evaluation.
 
-Importing the package imports every architecture module, which registers its models
-(models.registry: create_model, list_models, get_preprocess).
+Importing the package imports nothing heavy: the car and frame facts (models.vehicle) stay free of
+torch and cv2, so the drive server's wire path (drive_server.protocol, stats, controller) loads
+neither. The names below are resolved on first use (PEP 562), and each architecture module is
+imported when a model of it is first created or listed (models.registry, timm-style).
 """
-from models.preprocess import PreprocessSpec, decode_jpeg, crop_resize, to_input_tensor  # noqa: F401
-from models.registry import create_model, list_models, get_preprocess, register_model  # noqa: F401
-from models import laksnet, nvidia, ablations, backbones  # noqa: F401,E402  (they register themselves)
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "PreprocessSpec": "models.preprocess",
+    "decode_jpeg": "models.preprocess",
+    "crop_resize": "models.preprocess",
+    "to_input_tensor": "models.preprocess",
+    "create_model": "models.registry",
+    "list_models": "models.registry",
+    "get_preprocess": "models.registry",
+    "register_model": "models.registry",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'models' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

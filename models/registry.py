@@ -1,16 +1,31 @@
 """Model registry: architectures are registered by name with their preprocessing.
 
-As in timm, the registry knows nothing of the model modules: each module registers its
-architectures with @register_model when it is imported, and models/__init__.py imports them all.
+As in timm, each architecture module registers its models with @register_model when it is
+imported; the registry imports a module only when one of its models is first asked for
+(`ARCH_MODULES` maps the names to their modules), so importing `models` costs nothing.
 """
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import torch.nn as nn
+if TYPE_CHECKING:
+    import torch.nn as nn
 
-from models.preprocess import PreprocessSpec
+    from models.preprocess import PreprocessSpec
+
+# Every module that registers architectures, with the names it registers (a name's module is
+# imported on first use; list_models imports them all). tests/test_models_registry.py checks that
+# this table and the registrations agree.
+ARCH_MODULES: dict[str, tuple[str, ...]] = {
+    "models.laksnet": ("laksnet",),
+    "models.nvidia": ("nvidia",),
+    "models.ablations": ("ablation_7conv_3x3", "ablation_5conv_5x5", "ablation_5conv_3x7x7_2x5x5",
+                         "ablation_3conv_7x7", "ablation_3conv_3x3"),
+    "models.backbones": ("alexnet", "googlenet", "mobilenet_v2", "resnet50", "resnext50", "resnet101",
+                         "squeezenet", "densenet201", "xception", "nasnetlarge"),
+}
 
 
 @dataclass(frozen=True)
@@ -34,7 +49,18 @@ def register_model(name: str, preprocess: PreprocessSpec, description: str = "")
     return wrap
 
 
+def _import_all() -> None:
+    for module in ARCH_MODULES:
+        importlib.import_module(module)
+
+
 def _entry(name: str) -> ModelEntry:
+    if name not in _REGISTRY:
+        module = next((m for m, names in ARCH_MODULES.items() if name in names), None)
+        if module is not None:
+            importlib.import_module(module)
+        else:
+            _import_all()         # an unknown name: the error below lists every known one
     try:
         return _REGISTRY[name]
     except KeyError:
@@ -47,6 +73,7 @@ def create_model(name: str, **arch_args) -> nn.Module:
 
 
 def list_models() -> list[str]:
+    _import_all()
     return sorted(_REGISTRY)
 
 
