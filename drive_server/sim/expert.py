@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drive_server.sim.car import WHEELBASE_M
 from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering
 from drive_server.sim.world import World
 
@@ -46,7 +45,7 @@ def pure_pursuit_steering(world: World, lookahead_m: float, lateral_offset_m: fl
     ld = math.hypot(fwd, left)
     alpha = math.atan2(left, fwd)
     kappa = 2.0 * math.sin(alpha) / max(ld, 1e-3)
-    delta_left_deg = math.degrees(math.atan(kappa * WHEELBASE_M))
+    delta_left_deg = math.degrees(math.atan(kappa * world.car.wheelbase_m))   # the profile's car
     return clamp_steering(-delta_left_deg / MAX_STEER_ANGLE_DEG)
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from drive_server.sim import PHYSICS_DT_S, RECORD_HZ
 from drive_server.sim.expert import ExpertDriver
-from drive_server.sim.render import CAMERAS, JPEG_QUALITY, encode_jpeg
+from drive_server.sim.render import JPEG_QUALITY, encode_jpeg
 from drive_server.sim.track import wrap_angle
 from drive_server.sim.world import World
 
@@ -73,7 +73,7 @@ def road_pose(world: World, camera: str = "center") -> dict:
     the simulator's own heading error has the other sign), the road width and the arc length of
     the camera's foot point on the centre line."""
     st = world.car.state
-    cam = CAMERAS[camera]
+    cam = world.cameras[camera]          # the world's car/camera profile (unity on unity_lake)
     c, s = math.cos(st.heading_rad), math.sin(st.heading_rad)
     x = st.x_m + c * cam.forward_m - s * cam.lateral_m
     y = st.y_m + s * cam.forward_m + c * cam.lateral_m
