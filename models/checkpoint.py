@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import pickle
+import re
 import struct
 import zipfile
 from dataclasses import dataclass
@@ -92,7 +93,7 @@ def check_zip_entries(path: Path, max_bytes: int | None = None) -> None:
         with zipfile.ZipFile(path) as archive:
             entries = archive.infolist()
     except (zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path} is not a readable checkpoint: {str(exc).splitlines()[0]}") from None
+        raise CheckpointError(f"{path} is not a readable checkpoint: {_first_line(exc)}") from None
     compressed = [e.filename for e in entries if e.compress_type != zipfile.ZIP_STORED]
     if compressed:
         raise CheckpointError(f"{path}: compressed zip entries ({_shown(compressed, 3)}); torch.save writes "
@@ -114,6 +115,15 @@ def _tensors_in(value, where: str) -> list[str]:
     return []
 
 
+_ANSI_RE = re.compile(r"\x1b\[[0-9;?]*[ -/]*[@-~]")
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first line of a library's message, without terminal colour codes (torch bolds parts)."""
+    lines = str(exc).splitlines()
+    return _ANSI_RE.sub("", lines[0] if lines else type(exc).__name__).strip()
+
+
 def read_checkpoint_dict(path: str | Path) -> dict:
     """Load and validate the raw checkpoint dict (weights_only=True: data, never code)."""
     path = Path(path)
@@ -129,7 +139,7 @@ def read_checkpoint_dict(path: str | Path) -> dict:
     except pickle.UnpicklingError as exc:
         raise CheckpointError(
             f"{path} is not a safe checkpoint (it would need to run code to load; refused): "
-            f"{str(exc).splitlines()[0]}") from None
+            f"{_first_line(exc)}") from None
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, struct.error) as exc:
         raise CheckpointError(f"{path} is not a readable checkpoint: {str(exc).splitlines()[0]}") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:

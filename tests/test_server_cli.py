@@ -37,6 +37,7 @@ def test_checkpoint_that_would_run_code_is_refused(tmp_path, checkpoint_path):
     err = res.stderr.strip().splitlines()
     assert len(err) == 1 and "not a safe checkpoint" in err[0] and "refused" in err[0], res.stderr
     assert "Traceback" not in res.stderr
+    assert "\x1b" not in res.stderr, repr(res.stderr)      # torch's message has terminal colour codes
     assert not marker.exists()
     assert not (tmp_path / "runs").exists() or not list((tmp_path / "runs").iterdir())
     # control: the file really runs code under a plain (unsafe) torch.load
