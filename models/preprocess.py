@@ -7,6 +7,7 @@ normalization a model was trained with are exactly the ones it drives with.
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,25 +106,41 @@ def decode_jpeg(data: bytes) -> np.ndarray:
 
 
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}   # start of frame (DHT, JPG, DAC excluded)
+#: The frame header must come within this many bytes and segments (a simulator frame has it
+#: at ~0.2 KB, after 3-4 segments): 700 KB of 0xFF fill bytes or 175,000 empty comments before it
+#: used to cost 50-70 ms of Python per frame.
+JPEG_HEADER_SEARCH_BYTES = 64 * 1024
+JPEG_MAX_HEADER_SEGMENTS = 48
+_FILL_RUN = re.compile(rb"\xff+")
 
 
 def jpeg_size(data: bytes) -> tuple[int, int]:
     """(width, height) from a JPEG's frame header, read without decoding anything.
 
-    Raises ImageDecodeError when the bytes do not start like a JPEG or no frame header comes
-    before the image data. Walks the marker segments only (a few dozen bytes each)."""
+    Raises ImageDecodeError when the bytes do not start like a JPEG, when no frame header comes
+    before the image data, or when it is not within the first JPEG_HEADER_SEARCH_BYTES bytes and
+    JPEG_MAX_HEADER_SEGMENTS segments. Bounded time whatever the bytes: runs of fill bytes are
+    skipped by one regular-expression match (C), never byte by byte."""
     if len(data) < 4 or data[0] != 0xFF or data[1] != 0xD8:
         kind = "PNG" if data[:8] == b"\x89PNG\r\n\x1a\n" else "GIF" if data[:4] == b"GIF8" else \
             "BMP" if data[:2] == b"BM" else "WebP" if data[8:12] == b"WEBP" else "not a JPEG"
         raise ImageDecodeError(f"{kind} image: only 320x160 JPEG is accepted ({len(data)} bytes)")
-    i, n = 2, len(data)
+    i, n, segments = 2, len(data), 0
     while i + 4 <= n:
+        if i >= JPEG_HEADER_SEARCH_BYTES:
+            raise ImageDecodeError(f"JPEG without a frame header in its first {JPEG_HEADER_SEARCH_BYTES // 1024} KiB")
         if data[i] != 0xFF:
             raise ImageDecodeError("corrupt JPEG header (no marker where one belongs)")
+        # 0xFF fill bytes may precede any marker: skip the whole run (bounded by the search window)
+        i = _FILL_RUN.match(data, i, JPEG_HEADER_SEARCH_BYTES + 2).end() - 1
+        if i + 1 >= JPEG_HEADER_SEARCH_BYTES:
+            raise ImageDecodeError(f"JPEG without a frame header in its first {JPEG_HEADER_SEARCH_BYTES // 1024} KiB")
+        if i + 4 > n:
+            break
         marker = data[i + 1]
-        if marker == 0xFF:                 # fill byte
-            i += 1
-            continue
+        segments += 1
+        if segments > JPEG_MAX_HEADER_SEGMENTS:
+            raise ImageDecodeError(f"JPEG with more than {JPEG_MAX_HEADER_SEGMENTS} segments before its frame header")
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:     # markers without a length
             i += 2
             continue
