@@ -1,7 +1,8 @@
 """DistributedDataParallel plumbing for `torchrun --nproc_per_node=N python -m models.train ...`.
 
 Without torchrun's environment (WORLD_SIZE unset or 1) everything is a no-op single process.
-Backend: NCCL when training on CUDA, gloo on the CPU. Rank 0 writes checkpoints and plots.
+Backend: NCCL when training on CUDA, gloo on the CPU. Rank 0 writes checkpoints, plots and the run's
+state (with every rank's torch RNG state, gathered by all_gather_objects).
 """
 from __future__ import annotations
 
@@ -54,6 +55,15 @@ def all_reduce_sum(values: list[float], ctx: DistContext, device: torch.device) 
     t = torch.tensor(values, dtype=torch.float64, device=device)
     dist.all_reduce(t, op=dist.ReduceOp.SUM)
     return t.tolist()
+
+
+def all_gather_objects(value, ctx: DistContext) -> list:
+    """Every process's picklable `value`, in rank order ([value] without DDP)."""
+    if not ctx.enabled:
+        return [value]
+    out = [None] * ctx.world_size
+    dist.all_gather_object(out, value)
+    return out
 
 
 def barrier(ctx: DistContext) -> None:

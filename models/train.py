@@ -1,23 +1,44 @@
 """Train a steering model on simulator recordings.
 
     python -m models.train --data REC [REC ...] --arch laksnet --epochs 10 --out checkpoints/x.pt
+    python -m models.train --resume checkpoints/x.state.pt [--time-budget-min 60]   (go on where it stopped)
     torchrun --nproc_per_node=2 -m models.train --data REC ... (DistributedDataParallel)
 
 or from Python: `train(TrainConfig(data=["rec1", "rec2"], arch="laksnet", out="x.pt")) -> Path`.
 
-MSE loss, Adam. The checkpoint written to --out holds the weights of the epoch with the lowest
-validation loss (the last epoch when there is no validation set) and the full provenance; a loss
-plot `<out stem>_loss.png` is written beside it. Any recording in the simulator's format works
-(Unity or the built-in simulator).
+MSE loss, Adam, a learning-rate schedule (constant, cosine per epoch, or linear warm-up then cosine
+per step). The checkpoint written to --out holds the weights of the epoch with the lowest validation
+loss (or the fewest closed-loop interventions with --loop-data; the last epoch when there is no
+validation set) and the provenance (the whole TrainConfig plus what the run derived). Beside it:
+the loss plot `<stem>_loss.png`, the learning curve `<stem>_curve.jsonl` (models.learning_curve)
+and the run's state `<stem>.state.pt`.
+
+The run reads top to bottom in `_train`: prepare the data, build the model and optimizer, restore
+a saved state if resuming, then per epoch: train steps, validation, the closed loop, bookkeeping.
+
+Long runs in pieces: the state (weights, optimizer, schedule position, the RNG states of torch,
+numpy and Python, the epoch and the batch reached in it, the history and the best epoch's weights,
+and keys of the data and of the frame decoding) is written atomically every --state-every-min
+minutes, at every epoch's end, when --time-budget-min runs out (mid-epoch; the run then exits 0
+saying how to resume) and on SIGTERM/SIGINT. The sample order of an epoch and every sample's
+augmentation are functions of (seed, epoch, index), so a run resumed from its last state, however
+it was stopped (SIGKILL included), repeats and skips no sample and ends with the same weights as
+one that never stopped (tests/test_train_resume.py). A resume on other data is refused.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import dataclasses
 import datetime
+import hashlib
 import json
 import logging
 import math
+import os
+import random
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,14 +47,16 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
-from torch.utils.data import DataLoader, DistributedSampler, Subset
+from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from models.augment import AugmentConfig
-from models.cache import default_cache_dir
+from models.cache import default_cache_dir, spec_key
 from models.checkpoint import save_checkpoint
 from models.dataset import LABEL_ANCHORS, SteeringDataset, make_samples, road_truth, smooth_rows, split_by_time
-from models.distributed import DistContext, all_reduce_sum, barrier, cleanup, init_distributed
+from models.distributed import (DistContext, all_gather_objects, all_reduce_sum, barrier, cleanup,
+                                init_distributed)
+from models.learning_curve import curve_path, plot_curve, write_curve
 from models.preprocess import to_input_tensor
 from models.recordings import read_recordings
 from models.registry import create_model, get_preprocess
@@ -41,6 +64,9 @@ from models.registry import create_model, get_preprocess
 log = logging.getLogger("models.train")
 
 DEFAULT_LR = 1e-3   # the paper's 0.1 diverges with Adam: see docs/models.md (lr study)
+LR_SCHEDULES = ("constant", "cosine", "warmup-cosine")
+STATE_FORMAT = "laksnet-train-state"
+STATE_VERSION = 1
 
 
 @dataclass
@@ -52,7 +78,9 @@ class TrainConfig:
     epochs: int = 10
     batch_size: int = 32
     lr: float = DEFAULT_LR
-    lr_schedule: str = "constant"            # or "cosine"
+    lr_schedule: str = "constant"            # "cosine": per epoch; "warmup-cosine": per step (LR_SCHEDULES)
+    warmup_steps: int = 0                    # warmup-cosine: linear warm-up over this many optimizer steps
+    min_lr_ratio: float = 0.0                # warmup-cosine: the last step's lr / lr
     weight_decay: float = 0.0
     grad_clip_norm: float | None = None      # clip the gradient's global L2 norm (None: off)
     out: str = "checkpoints/model.pt"
@@ -81,9 +109,23 @@ class TrainConfig:
     threads: int | None = None
     cache: bool = True
     cache_dir: str | None = None             # disk-backed frame cache (models.cache); None: in RAM
+    fast_step: bool = True                   # channels-last memory and max-pool before ReLU (same numbers,
+                                             # faster on the CPU: benchmarks/bench_train_step.py); False: the old step
     progress: bool = True
     time_limit_min: float | None = None      # stop after the epoch that crosses this wall time
+    time_budget_min: float | None = None     # stop mid-epoch at this wall time, write the state, exit 0
+    state_every_min: float = 10.0            # write the run's state this often (and at every epoch's end)
+    state_path: str | None = None            # default <out stem>.state.pt
+    resume: str | None = None                # a state file to go on from
     plot: bool = True
+
+
+#: TrainConfig fields a resume may change; every other one must be what the state was written with.
+RESUME_MAY_CHANGE = ("epochs", "workers", "threads", "cache", "cache_dir", "device", "progress",
+                     "time_limit_min", "time_budget_min", "state_every_min", "state_path", "resume", "plot", "out")
+
+#: Fields the data key checks instead (the same recordings under another path resume).
+_CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
 
 
 def resolve_device(name: str, ctx_local_rank: int = 0) -> torch.device:
@@ -96,17 +138,48 @@ def resolve_device(name: str, ctx_local_rank: int = 0) -> torch.device:
     return torch.device(name)
 
 
+def state_path_for(config: TrainConfig) -> Path:
+    if config.state_path:
+        return Path(config.state_path)
+    out = Path(config.out)
+    return out.with_name(out.stem + ".state.pt")
+
+
 def _recording_info(recs) -> list[dict]:
     return [{"path": str(r.root), "rows": len(r.rows), "report": r.report.to_dict()} for r in recs]
 
 
-def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device) -> torch.Tensor:
-    return to_input_tensor(images_u8, spec).to(device, non_blocking=True)
+# ---------------------------------------------------------------- the step
+def commute_relu_pool(model: nn.Module) -> int:
+    """Swap every ReLU that feeds a MaxPool2d in a Sequential into pool-then-ReLU; returns how many.
+
+    Max-pooling commutes with ReLU (a monotone function), and each pooling window passes the same
+    element's gradient either way, so outputs and gradients are the same numbers, while the ReLU and
+    its backward touch a quarter of the elements. Neither module holds weights, so the state_dict
+    (and every checkpoint) is unchanged."""
+    swapped = 0
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        i = 0
+        while i + 1 < len(seq):
+            a, b = seq[i], seq[i + 1]
+            if type(a) is nn.ReLU and type(b) is nn.MaxPool2d and not b.return_indices:
+                seq[i], seq[i + 1] = b, a
+                swapped += 1
+                i += 2
+            else:
+                i += 1
+    return swapped
+
+
+def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device, channels_last: bool = False) -> torch.Tensor:
+    x = to_input_tensor(images_u8, spec).to(device, non_blocking=True)
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x
 
 
 def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False,
-               grad_clip_norm: float | None = None) -> tuple[float, int, float, float]:
-    """One pass; returns (sum of squared errors, sample count, sum of predictions, sum of squared
+               grad_clip_norm: float | None = None, channels_last: bool = False) -> tuple[float, int, float, float]:
+    """One validation pass (or a whole training pass without resume points, as the benchmark's old
+    path); returns (sum of squared errors, sample count, sum of predictions, sum of squared
     predictions) of this process: the last two give the spread of what the model predicts, on
     validation passes only (0 while training: no extra device sync per training batch)."""
     training = optimizer is not None
@@ -115,7 +188,7 @@ def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="
     bar = tqdm(loader, desc=desc, unit="batch", leave=False, disable=not show)
     with torch.set_grad_enabled(training):
         for images, target in bar:
-            x = _batch_to_input(images, spec, device)
+            x = _batch_to_input(images, spec, device, channels_last)
             y = target.to(device).view(-1, 1)
             pred = model(x)
             loss = loss_fn(pred, y)
@@ -150,78 +223,78 @@ def prediction_std(psum: float, psq: float, n: int) -> float:
     return math.sqrt(max(psq / n - mean * mean, 0.0))
 
 
-def _plot(history: list[dict], path: Path, title: str, val_zero_mse: float | None = None) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.ticker
-
-    epochs = [h["epoch"] for h in history]
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    ax.plot(epochs, [h["train_loss"] for h in history], "o-", label="train MSE (augmented, all cameras)")
-    val = [h["val_loss"] for h in history]
-    if any(v is not None for v in val):
-        ax.plot(epochs, [np.nan if v is None else v for v in val], "s-", label="val MSE (center camera)")
-    if val_zero_mse is not None:
-        ax.axhline(val_zero_mse, color="gray", ls="--", label="val MSE of always steering 0")
-    ax.set_xlabel("epoch")
-    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
-    ax.set_ylabel("MSE (steering units^2)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    handles, labels = ax.get_legend_handles_labels()
-    loop = [h.get("closed_loop", {}).get("interventions_per_min") for h in history]
-    if any(v is not None for v in loop):      # epochs selected by the real-frame closed loop
-        ax2 = ax.twinx()
-        line, = ax2.plot(epochs, [np.nan if v is None else v for v in loop], "^-", color="tab:red",
-                         label="closed loop: interventions / min (held-out)")
-        ax2.set_ylabel("interventions per minute")
-        handles.append(line)
-        labels.append(line.get_label())
-    ax.legend(handles, labels, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+def lr_factor(config: TrainConfig, epoch: int, step: int, steps_per_epoch: int) -> float:
+    """The learning rate / config.lr for optimizer step `step` (0-based, over the whole run) in
+    `epoch` (1-based): a function of the position only, so a resumed run continues the schedule."""
+    if config.lr_schedule == "constant":
+        return 1.0
+    if config.lr_schedule == "cosine":       # per epoch, torch's CosineAnnealingLR(T_max=epochs)
+        return 0.5 * (1.0 + math.cos(math.pi * (epoch - 1) / max(1, config.epochs)))
+    if config.lr_schedule == "warmup-cosine":
+        if step < config.warmup_steps:
+            return (step + 1) / config.warmup_steps
+        total = max(1, config.epochs * steps_per_epoch - config.warmup_steps)
+        progress = min(1.0, (step - config.warmup_steps) / total)
+        return config.min_lr_ratio + (1.0 - config.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+    raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {config.lr_schedule!r}")
 
 
-def plot_title(arch: str, lr: float, data: list[str]) -> str:
-    """The loss plot's title: the recordings by name when there are a few, else their count."""
-    names = ", ".join(Path(d).name for d in data)
-    if len(data) > 3 or len(names) > 60:
-        names = f"{len(data)} recordings"
-    return f"{arch}  lr {lr:g}  data {names}"
+def epoch_order(n: int, seed: int, epoch: int, rank: int = 0, world_size: int = 1) -> np.ndarray:
+    """The sample indices of one epoch for one process: a permutation drawn from (seed, epoch) only
+    (no generator state to carry across a resume). With several processes it is padded to a
+    multiple of world_size and dealt out like torch's DistributedSampler."""
+    g = torch.Generator().manual_seed((seed % (1 << 31)) * 1_000_003 + epoch)
+    perm = torch.randperm(n, generator=g).numpy()
+    if world_size > 1:
+        per_rank = -(-n // world_size)
+        perm = np.concatenate([perm, perm[:per_rank * world_size - n]])[rank::world_size]
+    return perm
 
 
-def loss_plot_path(out: str | Path) -> Path:
-    out = Path(out)
-    return out.with_name(out.stem + "_loss.png")
+class _Batches(torch.utils.data.Sampler):
+    """Batches of an epoch's order from batch `start` on (a resumed epoch skips what it did)."""
+
+    def __init__(self, order: np.ndarray, batch_size: int, start: int = 0):
+        self.order, self.batch_size, self.start = order, batch_size, start
+
+    def __len__(self) -> int:
+        return max(0, -(-len(self.order) // self.batch_size) - self.start)
+
+    def __iter__(self):
+        for b in range(self.start, -(-len(self.order) // self.batch_size)):
+            yield self.order[b * self.batch_size:(b + 1) * self.batch_size].tolist()
 
 
-def train(config: TrainConfig) -> Path:
-    """Train as configured; return the checkpoint path (written by rank 0)."""
-    t_start = time.monotonic()
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    # Denormal floats slow CPU math many times over (the suspected cause of an NVIDIA-model epoch
-    # that ran 5x slower after a loss spike); flushing them to zero changes no result that matters.
-    torch.set_flush_denormal(True)
-    requested = config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    ctx: DistContext = init_distributed(torch.device(requested).type)
-    try:
-        return _train(config, ctx, t_start)
-    finally:
-        cleanup(ctx)
+# ---------------------------------------------------------------- data
+@dataclass
+class TrainData:
+    recs: list
+    val_recs: list
+    split: dict
+    train_rows: int
+    train_ds: SteeringDataset
+    val_ds: SteeringDataset | None
+    road_truth_samples: int
+    val_zero_mse: float | None
+    keys: dict                               # data and cache keys, checked on resume
 
 
-def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
-    device = resolve_device(config.device, ctx.local_rank)
-    show = config.progress and ctx.is_main
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    spec = get_preprocess(config.arch)
-    out = Path(config.out)
+def _data_key(train_ds: SteeringDataset, val_ds: SteeringDataset | None) -> str:
+    """A hash of what the run trains and validates on: every sample's recording folder, image file,
+    camera and label (float32), so moving the data folder keeps the key and other data changes it."""
+    h = hashlib.sha1()
+    for ds in (train_ds, val_ds):
+        if ds is None:
+            continue
+        h.update(f"|{len(ds)}|".encode())
+        for s, y in zip(ds.samples, ds.steering):
+            h.update(f"{s.recording}/{Path(s.path).name}/{s.camera}/{s.anchor}/".encode())
+            h.update(np.float32(y).tobytes())
+    return h.hexdigest()[:20]
 
-    # ---- data
+
+def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> TrainData:
+    """Recordings -> split -> labelled samples -> decoded (cached) datasets."""
     recs = read_recordings(config.data)
     val_recs = read_recordings(config.val_data) if config.val_data else []
     if config.fold:
@@ -272,136 +345,524 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> Path:
                                progress=show, cache_dir=config.cache_dir)
     val_ds = SteeringDataset(val_samples, spec, None, cache=config.cache, progress=show,
                              cache_dir=config.cache_dir) if val_samples else None
+    val_zero_mse = float(np.mean(val_ds.steering.astype(np.float64) ** 2)) if val_ds is not None else None
+    if ctx.is_main and val_zero_mse is not None:
+        log.info("validation zero-predictor MSE %.5f (the baseline to beat)", val_zero_mse)
+    keys = {"data": _data_key(train_ds, val_ds), "cache": spec_key(spec),
+            "train_samples": len(train_ds), "val_frames": len(val_ds) if val_ds is not None else 0}
+    return TrainData(recs, val_recs, split, len(train_rows), train_ds, val_ds,
+                     sum(s.anchor is not None for s in train_samples), val_zero_mse, keys)
 
-    sampler = DistributedSampler(train_ds, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True,
-                                 seed=config.seed) if ctx.enabled else None
-    gen = torch.Generator().manual_seed(config.seed)
-    train_loader = DataLoader(train_ds, batch_size=config.batch_size, shuffle=sampler is None, sampler=sampler,
-                              num_workers=config.workers, generator=gen, drop_last=False)
-    val_loader = None
-    if val_ds is not None:
-        shard = Subset(val_ds, list(range(ctx.rank, len(val_ds), ctx.world_size)))
-        val_loader = DataLoader(shard, batch_size=max(64, config.batch_size), shuffle=False,
-                                num_workers=config.workers)
 
-    # ---- model
+def build_model(config: TrainConfig, device: torch.device, ctx: DistContext) -> tuple[nn.Module, nn.Module, dict]:
+    """(model, what trains it: the model or its DDP wrapper, arch_args for the checkpoint)."""
     arch_args = dict(config.arch_args)
     build_args = dict(arch_args)
     if config.weights_path:
         build_args["weights_path"] = config.weights_path
-    model = create_model(config.arch, **build_args).to(device)
-    n_params = sum(p.numel() for p in model.parameters())
+    model = create_model(config.arch, **build_args)
+    if config.fast_step:
+        commute_relu_pool(model)
+        model = model.to(memory_format=torch.channels_last)
+    model = model.to(device)
     net = model
     if ctx.enabled:
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    scheduler = None
-    if config.lr_schedule == "cosine":
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config.epochs))
-    elif config.lr_schedule != "constant":
-        raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {config.lr_schedule!r}")
-    loss_fn = nn.MSELoss()
+    return model, net, arch_args
 
-    val_zero_mse = float(np.mean(val_ds.steering.astype(np.float64) ** 2)) if val_ds is not None else None
-    if ctx.is_main and val_zero_mse is not None:
-        log.info("validation zero-predictor MSE %.5f (the baseline to beat)", val_zero_mse)
-    if ctx.is_main:
-        log.info("arch %s (%d parameters) on %s, world size %d, lr %g, batch %d, %d epochs",
-                 config.arch, n_params, device, ctx.world_size, config.lr, config.batch_size, config.epochs)
 
-    provenance = {
+def make_provenance(config: TrainConfig, data: TrainData, n_params: int, ctx: DistContext,
+                    device: torch.device) -> dict:
+    """The whole config (dataclasses.asdict) plus what the run derived from it."""
+    prov = dataclasses.asdict(config)
+    prov.update({
         "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join(["python -m models.train"] + sys.argv[1:]) if sys.argv else "",
-        "data": _recording_info(recs),
-        "split": split,
-        "train_rows": len(train_rows), "train_samples": len(train_ds),
-        "val_frames": len(val_ds) if val_ds is not None else 0, "val_zero_mse": val_zero_mse,
-        "epochs": config.epochs, "batch_size": config.batch_size, "seed": config.seed,
-        "optimizer": "Adam", "loss": "MSE", "lr": config.lr, "lr_schedule": config.lr_schedule,
-        "weight_decay": config.weight_decay, "grad_clip_norm": config.grad_clip_norm,
-        "steering_correction": config.steering_correction, "side_cameras": config.side_cameras,
-        "keep_zero_fraction": config.keep_zero_fraction, "label_smooth_window_rows": config.label_smooth_window,
-        "side_labels": config.side_labels, "rows_every": config.rows_every,
-        "label_anchor": config.label_anchor, "road_json": list(config.road_json), "road_unknown": config.road_unknown,
-        "road_truth_samples": sum(s.anchor is not None for s in train_samples),
-        "loop_data": [str(d) for d in config.loop_data],
+        "data": _recording_info(data.recs),        # the folders of config.data, with rows and reader reports
+        "split": data.split,
+        "train_rows": data.train_rows, "train_samples": len(data.train_ds),
+        "val_frames": len(data.val_ds) if data.val_ds is not None else 0, "val_zero_mse": data.val_zero_mse,
+        "road_truth_samples": data.road_truth_samples, "keys": data.keys,
+        "optimizer": "Adam", "loss": "MSE", "init_weights": config.weights_path,
         "selected_by": "closed-loop interventions per minute" if config.loop_data else
-                       ("val MSE" if val_ds is not None else "train MSE"),
-        "augment": config.augment.to_dict(),
-        "init_weights": config.weights_path, "parameters": n_params,
-        "world_size": ctx.world_size, "device": str(device), "torch_version": str(torch.__version__),
-    }
+                       ("val MSE" if data.val_ds is not None else "train MSE"),
+        "parameters": n_params, "world_size": ctx.world_size, "device": str(device),
+        "torch_version": str(torch.__version__),
+    })
+    return prov
 
-    history: list[dict] = []
-    best_score, best_val, best_epoch, best_state = math.inf, math.inf, None, None
-    diverged = False
-    stopped_early = False
-    for epoch in range(1, config.epochs + 1):
+
+# ---------------------------------------------------------------- run state (resume)
+@dataclass
+class RunState:
+    """Where a run is: the epoch under way and the batches done in it, and everything an
+    uninterrupted run would carry from there."""
+    epoch: int = 1
+    batch: int = 0                    # batches of `epoch` done
+    step: int = 0                     # optimizer steps done, whole run
+    sse: float = 0.0                  # this epoch's training sums so far (this process)
+    n: int = 0
+    epoch_seconds: float = 0.0        # training seconds spent on this epoch so far
+    history: list = field(default_factory=list)
+    best_score: float = math.inf
+    best_val: float = math.inf
+    best_epoch: int | None = None
+    diverged: bool = False
+    stopped_early: bool = False
+    finished: bool = False
+    sessions: int = 1
+    train_seconds: float = 0.0        # over all sessions
+
+
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "numpy": {"kind": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+                      "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+            "python": [py_state[0], list(py_state[1]), py_state[2]]}
+
+
+def _set_rng_state(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    if rng.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    n = rng["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = rng["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def write_state_file(path: Path, payload: dict) -> Path:
+    """torch.save to a temporary file beside `path`, fsync, os.replace, fsync the folder: a crash
+    at any moment leaves the previous state or the new one, never half of one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+    return path
+
+
+def read_state_file(path: str | Path) -> dict:
+    """A state file's dict (weights_only: data, never code); ValueError with the reason."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--resume {path}: no such state file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many kinds; all mean "not readable"
+        raise ValueError(f"--resume {path}: not a readable training state ({str(exc).splitlines()[0]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
+        raise ValueError(f"--resume {path}: not a {STATE_FORMAT} file")
+    if payload.get("version") != STATE_VERSION:
+        raise ValueError(f"--resume {path}: state version {payload.get('version')}, this program reads {STATE_VERSION}")
+    return payload
+
+
+def _plain_config(config: TrainConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    d["augment"] = AugmentConfig(**d.get("augment", {}))
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in d.items() if k in known})
+
+
+def check_resume(state: dict, config: TrainConfig, keys: dict, ctx: DistContext) -> None:
+    """Refuse, with the reason, a resume that would not continue the same run."""
+    where = f"--resume {config.resume}"
+    saved = state["config"]
+    now = _plain_config(config)
+    changed = [k for k in now if k not in RESUME_MAY_CHANGE + _CHECKED_BY_DATA_KEY and saved.get(k) != now[k]]
+    if changed:
+        detail = "; ".join(f"{k}: {saved.get(k)!r} then, {now[k]!r} now" for k in changed[:4])
+        raise ValueError(f"{where}: the state was written by a run with other settings ({detail}); "
+                         "resume with the same settings (or just --resume STATE)")
+    if config.epochs != saved.get("epochs") and config.lr_schedule != "constant":
+        raise ValueError(f"{where}: --epochs {config.epochs} would change the {config.lr_schedule} schedule "
+                         f"of a run of {saved.get('epochs')} epochs")
+    if state["keys"]["data"] != keys["data"]:
+        raise ValueError(f"{where}: the state was written for other data ({state['keys']['train_samples']} "
+                         f"training samples, data key {state['keys']['data']}; these recordings give "
+                         f"{keys['train_samples']}, key {keys['data']}); resume with the recordings it started on")
+    if state["keys"]["cache"] != keys["cache"]:
+        raise ValueError(f"{where}: the state's frames were decoded with another preprocessing or decoder "
+                         f"(cache key {state['keys']['cache']}, now {keys['cache']}); they would not be the same images")
+    if state["world_size"] != ctx.world_size:
+        raise ValueError(f"{where}: written by {state['world_size']} process(es), resumed with {ctx.world_size}; "
+                         "the sample order per process would differ")
+
+
+# ---------------------------------------------------------------- stopping and state writes
+class StopControl:
+    """Decides after every batch whether to write the state and whether to stop: the time budget
+    and the state interval (rank 0's clock), SIGTERM/SIGINT (any process). All processes agree
+    (one tiny all-reduce per batch under DDP)."""
+
+    def __init__(self, config: TrainConfig, t_start: float, ctx: DistContext, device: torch.device):
+        self.config, self.t_start, self.ctx, self.device = config, t_start, ctx, device
+        self.last_state = time.monotonic()
+        self.signal: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(ValueError):          # not the main thread: no handlers
+                self._previous[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signal = signum
+        signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))   # a second one acts at once
+
+    def budget_spent(self) -> bool:
+        b = self.config.time_budget_min
+        return b is not None and time.monotonic() - self.t_start >= b * 60
+
+    def check(self) -> tuple[bool, bool]:
+        """(write the state now, stop now: then the caller writes it)."""
+        stop = self.signal is not None
+        save = False
+        if self.ctx.is_main:
+            save = time.monotonic() - self.last_state >= self.config.state_every_min * 60
+            stop = stop or self.budget_spent()
+        if self.ctx.enabled:
+            save_n, stop_n = all_reduce_sum([float(save), float(stop)], self.ctx, self.device)
+            save, stop = save_n > 0, stop_n > 0
+        return save, stop
+
+    def stop_reason(self) -> str:
+        if self.signal is not None:
+            return signal.Signals(self.signal).name
+        return f"time budget of {self.config.time_budget_min:g} min"
+
+
+@dataclass
+class Trainer:
+    """Everything one run's steps share."""
+    config: TrainConfig
+    ctx: DistContext
+    device: torch.device
+    spec: object
+    data: TrainData
+    model: nn.Module
+    net: nn.Module
+    optimizer: torch.optim.Optimizer
+    arch_args: dict
+    provenance: dict
+    run: RunState
+    best_state: dict | None = None
+    loss_fn: nn.Module = field(default_factory=nn.MSELoss)
+
+    @property
+    def out(self) -> Path:
+        return Path(self.config.out)
+
+    @property
+    def show(self) -> bool:
+        return self.config.progress and self.ctx.is_main
+
+    def steps_per_epoch(self) -> int:
+        per_rank = -(-len(self.data.train_ds) // self.ctx.world_size)
+        return -(-per_rank // self.config.batch_size)
+
+    # -------------------------------------------------------- state
+    def write_state(self, path: Path) -> None:
+        """Every process takes part (the RNG states of all of them are kept); rank 0 writes."""
+        rng = _rng_state()
+        per_rank = all_gather_objects(rng["torch"].numpy().tobytes(), self.ctx) if self.ctx.enabled else None
+        if not self.ctx.is_main:
+            return
+        if per_rank is not None:
+            rng["torch_per_rank"] = [torch.frombuffer(bytearray(b), dtype=torch.uint8) for b in per_rank]
+        run = dataclasses.asdict(self.run)
+        run["history"] = json.loads(json.dumps(run["history"], default=str))
+        payload = {
+            "format": STATE_FORMAT, "version": STATE_VERSION,
+            "written_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "config": _plain_config(self.config), "keys": self.data.keys, "world_size": self.ctx.world_size,
+            "run": run, "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(), "best_state": self.best_state, "rng": rng,
+            # every sample's augmentation draws from numpy default_rng((seed, epoch, index)) and
+            # the epoch's order from (seed, epoch): nothing else to keep for them
+            "augment_rng": {"kind": "numpy default_rng((seed, epoch, sample index))", "seed": self.config.seed},
+        }
+        write_state_file(path, payload)
+
+    def restore(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.best_state = state["best_state"]
+        known = {f.name for f in dataclasses.fields(RunState)}
+        self.run = RunState(**{k: v for k, v in state["run"].items() if k in known})
+        self.run.sessions += 1
+        rng = dict(state["rng"])
+        if self.ctx.enabled and rng.get("torch_per_rank"):
+            rng["torch"] = rng["torch_per_rank"][self.ctx.rank]
+        _set_rng_state(rng)
+
+    # -------------------------------------------------------- steps
+    def train_steps(self, stop: StopControl, state_path: Path) -> str | None:
+        """The rest of the current epoch's batches; returns why it stopped early, else None."""
+        cfg, run = self.config, self.run
+        self.data.train_ds.set_epoch(run.epoch)
+        order = epoch_order(len(self.data.train_ds), cfg.seed, run.epoch, self.ctx.rank, self.ctx.world_size)
+        batches = _Batches(order, cfg.batch_size, run.batch)
+        loader = DataLoader(self.data.train_ds, batch_sampler=batches, num_workers=cfg.workers,
+                            generator=torch.Generator().manual_seed(cfg.seed))
+        spe = self.steps_per_epoch()
+        self.net.train(True)
+        bar = tqdm(loader, desc=f"epoch {run.epoch}/{cfg.epochs}", unit="batch", leave=False,
+                   disable=not self.show, initial=run.batch, total=spe)
         t0 = time.monotonic()
-        train_ds.set_epoch(epoch)
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-        sse, n, _, _ = _run_epoch(net, train_loader, spec, device, optimizer, loss_fn,
-                                  desc=f"epoch {epoch}/{config.epochs}", show=show,
-                                  grad_clip_norm=config.grad_clip_norm)
-        sse, n = all_reduce_sum([sse, n], ctx, device)
+        for images, target in bar:
+            x = _batch_to_input(images, self.spec, self.device, cfg.fast_step)
+            y = target.to(self.device).view(-1, 1)
+            lr = cfg.lr * lr_factor(cfg, run.epoch, run.step, spe)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            loss = self.loss_fn(self.net(x), y)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip_norm:
+                torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip_norm)
+            self.optimizer.step()
+            run.sse += float(loss.detach()) * y.shape[0]
+            run.n += y.shape[0]
+            run.batch += 1
+            run.step += 1
+            if self.show:
+                bar.set_postfix(loss=f"{run.sse / max(run.n, 1):.4f}")
+            save, stop_now = stop.check()
+            if stop_now:                          # the caller writes the state
+                run.epoch_seconds += time.monotonic() - t0
+                run.train_seconds += time.monotonic() - t0
+                bar.close()
+                return stop.stop_reason()
+            if save:
+                now = time.monotonic()
+                run.epoch_seconds += now - t0
+                run.train_seconds += now - t0
+                t0 = now
+                self.write_state(state_path)
+                stop.last_state = time.monotonic()
+        bar.close()
+        run.epoch_seconds += time.monotonic() - t0
+        run.train_seconds += time.monotonic() - t0
+        return None
+
+    def validate(self) -> tuple[float | None, float | None]:
+        if self.data.val_ds is None:
+            return None, None
+        shard = Subset(self.data.val_ds, list(range(self.ctx.rank, len(self.data.val_ds), self.ctx.world_size)))
+        loader = DataLoader(shard, batch_size=max(64, self.config.batch_size), shuffle=False,
+                            num_workers=self.config.workers, generator=torch.Generator().manual_seed(0))
+        vsse, vn, vpsum, vpsq = _run_epoch(self.model, loader, self.spec, self.device, loss_fn=self.loss_fn,
+                                           channels_last=self.config.fast_step)
+        vsse, vn, vpsum, vpsq = all_reduce_sum([vsse, vn, vpsum, vpsq], self.ctx, self.device)
+        val_loss, val_pred_std = vsse / max(vn, 1), prediction_std(vpsum, vpsq, int(vn))
+        if self.ctx.is_main and val_pred_std < CONSTANT_OUTPUT_STD:
+            log.warning("epoch %d: the model predicts the same steering for every validation frame "
+                        "(std %.2g): its head has died; retrain with --grad-clip-norm 1.0 or a lower --lr",
+                        self.run.epoch, val_pred_std)
+        return val_loss, val_pred_std
+
+    def finish_epoch(self) -> bool:
+        """Validation, the closed loop, history, best epoch, checkpoint and curve; False: stop (diverged)."""
+        cfg, run = self.config, self.run
+        epoch = run.epoch
+        sse, n = all_reduce_sum([run.sse, run.n], self.ctx, self.device)
         train_loss = sse / max(n, 1)
-        val_loss = val_pred_std = None
-        if val_loader is not None:
-            vsse, vn, vpsum, vpsq = _run_epoch(model, val_loader, spec, device, loss_fn=loss_fn)
-            vsse, vn, vpsum, vpsq = all_reduce_sum([vsse, vn, vpsum, vpsq], ctx, device)
-            val_loss = vsse / max(vn, 1)
-            val_pred_std = prediction_std(vpsum, vpsq, int(vn))
-            if ctx.is_main and val_pred_std < CONSTANT_OUTPUT_STD:
-                log.warning("epoch %d: the model predicts the same steering for every validation frame "
-                            "(std %.2g): its head has died; retrain with --grad-clip-norm 1.0 or a lower --lr",
-                            epoch, val_pred_std)
-        if scheduler is not None:
-            scheduler.step()
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
-                        "val_pred_std": val_pred_std, "seconds": round(time.monotonic() - t0, 2)})
+        val_loss, val_pred_std = self.validate()
+        spe = self.steps_per_epoch()
+        run.history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
+                            "val_pred_std": val_pred_std, "seconds": round(run.epoch_seconds, 2),
+                            "step": run.step,
+                            "samples_seen": int(n) + (run.history[-1]["samples_seen"] if run.history else 0),
+                            "lr": cfg.lr * lr_factor(cfg, epoch, max(run.step - 1, 0), spe),
+                            "samples_per_s": round(int(n) / run.epoch_seconds, 1) if run.epoch_seconds > 0 else None,
+                            "val_zero_mse": self.data.val_zero_mse,
+                            "wall_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")})
         loop_score = None
-        if config.loop_data:
-            loop_score = _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx)
-            history[-1]["closed_loop"] = loop_score
-            if ctx.is_main:
+        if cfg.loop_data:
+            loop_score = _closed_loop_score(self.out, self.model, cfg, self.spec, self.arch_args, self.provenance,
+                                            run.history, epoch, self.ctx)
+            run.history[-1]["closed_loop"] = loop_score
+            if self.ctx.is_main:
                 log.info("epoch %d closed loop: %.2f interventions/min, autonomy %.1f %%", epoch,
                          loop_score["interventions_per_min"], loop_score["autonomy_pct"])
-        if ctx.is_main:
-            log.info("epoch %d/%d  train MSE %.5f  val MSE %s  (%.1f s)", epoch, config.epochs, train_loss,
-                     "-" if val_loss is None else f"{val_loss:.5f}", history[-1]["seconds"])
+        if self.ctx.is_main:
+            log.info("epoch %d/%d  train MSE %.5f  val MSE %s  (%.1f s)", epoch, cfg.epochs, train_loss,
+                     "-" if val_loss is None else f"{val_loss:.5f}", run.history[-1]["seconds"])
+        run.epoch, run.batch, run.sse, run.n, run.epoch_seconds = epoch + 1, 0, 0.0, 0, 0.0
         if not math.isfinite(train_loss) or (val_loss is not None and not math.isfinite(val_loss)):
-            diverged = True
-            if ctx.is_main:
-                log.error("loss is not finite at epoch %d (lr %g too high?): stopping", epoch, config.lr)
-            break
+            run.diverged = True
+            if self.ctx.is_main:
+                log.error("loss is not finite at epoch %d (lr %g too high?): stopping", epoch, cfg.lr)
+            return False
         score = (loop_score["interventions_per_min"] if loop_score is not None
                  else val_loss if val_loss is not None else train_loss)
-        if score < best_score or (val_loss is None and loop_score is None):
-            best_score, best_epoch = score, epoch
-            best_val = val_loss if val_loss is not None else train_loss
-            best_state = copy.deepcopy(model.state_dict())
-            if ctx.is_main:
-                _save(out, model, best_state, config, spec, arch_args, provenance, history, best_epoch,
-                      best_val if val_loss is not None else None, diverged, stopped_early)
-        if config.time_limit_min is not None and time.monotonic() - t_start > config.time_limit_min * 60:
-            stopped_early = epoch < config.epochs
-            if ctx.is_main and stopped_early:
-                log.warning("time limit of %.1f min reached after epoch %d: stopping", config.time_limit_min, epoch)
-            break
+        if score < run.best_score or (val_loss is None and loop_score is None):
+            run.best_score, run.best_epoch = score, epoch
+            run.best_val = val_loss if val_loss is not None else train_loss
+            self.best_state = {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()}
+            if self.ctx.is_main:
+                self.save_checkpoint()
+        if self.ctx.is_main:
+            write_curve(curve_path(self.out), run.history)
+        return True
 
+    def save_checkpoint(self) -> None:
+        run = self.run
+        best_val = run.best_val if self.data.val_ds is not None and run.best_epoch is not None else None
+        _save(self.out, self.model, self.best_state, self.config, self.spec, self.arch_args, self.provenance,
+              run.history, run.best_epoch, None if best_val == math.inf else best_val, run.diverged,
+              run.stopped_early)
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path                  # written once an epoch finished (the best so far)
+    state: Path
+    finished: bool
+    stopped: str | None = None        # why a run stopped before its end (resume it), else None
+
+
+def train(config: TrainConfig) -> Path:
+    """Train as configured; return the checkpoint path (written by rank 0)."""
+    return run_training(config).checkpoint
+
+
+def run_training(config: TrainConfig) -> TrainResult:
+    """train() with the outcome: finished, or stopped (time budget, signal) with a state to resume."""
+    t_start = time.monotonic()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    # Denormal floats slow CPU math many times over (the suspected cause of an NVIDIA-model epoch
+    # that ran 5x slower after a loss spike); flushing them to zero changes no result that matters.
+    torch.set_flush_denormal(True)
+    requested = config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    ctx: DistContext = init_distributed(torch.device(requested).type)
+    try:
+        return _train(config, ctx, t_start)
+    finally:
+        cleanup(ctx)
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % (1 << 32))
+    random.seed(seed)
+
+
+def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> TrainResult:
+    device = resolve_device(config.device, ctx.local_rank)
+    _seed_everything(config.seed)
+    if config.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {config.lr_schedule!r}")
+    state = read_state_file(config.resume) if config.resume else None
+    spec = get_preprocess(config.arch)
+    state_path = state_path_for(config)
+
+    data = prepare_data(config, spec, ctx, config.progress and ctx.is_main)
+    if state is not None:
+        check_resume(state, config, data.keys, ctx)
+    model, net, arch_args = build_model(config, device, ctx)
+    n_params = sum(p.numel() for p in model.parameters())
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    provenance = make_provenance(config, data, n_params, ctx, device)
+    trainer = Trainer(config, ctx, device, spec, data, model, net, optimizer, arch_args, provenance, RunState())
+    if state is not None:
+        trainer.restore(state)
+        if ctx.is_main:
+            log.info("resumed %s: epoch %d, batch %d of %d (session %d)", config.resume, trainer.run.epoch,
+                     trainer.run.batch, trainer.steps_per_epoch(), trainer.run.sessions)
+    elif ctx.is_main:
+        log.info("arch %s (%d parameters) on %s, world size %d, lr %g (%s), batch %d, %d epochs",
+                 config.arch, n_params, device, ctx.world_size, config.lr, config.lr_schedule,
+                 config.batch_size, config.epochs)
+
+    stopped = None
+    with StopControl(config, t_start, ctx, device) as stop:
+        while trainer.run.epoch <= config.epochs and not trainer.run.finished:
+            stopped = trainer.train_steps(stop, state_path)
+            if stopped is not None:
+                break                                       # mid-epoch: the next session finishes it
+            if not trainer.finish_epoch():
+                break                                       # diverged
+            if config.time_limit_min is not None and time.monotonic() - t_start > config.time_limit_min * 60:
+                trainer.run.stopped_early = trainer.run.epoch <= config.epochs
+                if ctx.is_main and trainer.run.stopped_early:
+                    log.warning("time limit of %.1f min reached after epoch %d: stopping", config.time_limit_min,
+                                trainer.run.epoch - 1)
+                break
+            if trainer.run.epoch <= config.epochs and (stop.signal is not None or stop.budget_spent()):
+                stopped = stop.stop_reason()
+                break
+            trainer.write_state(state_path)                 # every epoch's end is a resume point
+            stop.last_state = time.monotonic()
+        if stopped is not None:
+            trainer.write_state(state_path)
+            if ctx.is_main:
+                log.warning("stopped by the %s at epoch %d, batch %d of %d; state in %s", stopped,
+                            trainer.run.epoch, trainer.run.batch, trainer.steps_per_epoch(), state_path)
+                print(f"resume with: python -m models.train --resume {state_path}", flush=True)
+            barrier(ctx)
+            return TrainResult(trainer.out, state_path, False, stopped)
+
+    trainer.run.finished = True
     if ctx.is_main:
-        if best_state is None:  # diverged in the first epoch: keep what there is, flagged
-            best_state = copy.deepcopy(model.state_dict())
-        _save(out, model, best_state, config, spec, arch_args, provenance, history, best_epoch,
-              best_val if val_loader is not None and best_epoch is not None else None, diverged, stopped_early)
+        if trainer.best_state is None:  # diverged in the first epoch: keep what there is, flagged
+            trainer.best_state = copy.deepcopy(model.state_dict())
+        trainer.save_checkpoint()
         if config.plot:
-            _plot(history, loss_plot_path(out), plot_title(config.arch, config.lr, config.data), val_zero_mse)
-        log.info("wrote %s (best epoch %s, val MSE %s) in %.1f s", out, best_epoch,
-                 "-" if best_val == math.inf else f"{best_val:.5f}", time.monotonic() - t_start)
+            plot_curve(trainer.run.history, loss_plot_path(config.out),
+                       plot_title(config.arch, config.lr, config.data), data.val_zero_mse)
+        best = trainer.run.best_val
+        log.info("wrote %s (best epoch %s, val MSE %s) in %.1f s", config.out, trainer.run.best_epoch,
+                 "-" if best == math.inf else f"{best:.5f}", time.monotonic() - t_start)
+    trainer.write_state(state_path)
     barrier(ctx)
-    return out
+    return TrainResult(trainer.out, state_path, True)
+
+
+def plot_title(arch: str, lr: float, data: list[str]) -> str:
+    """The loss plot's title: the recordings by name when there are a few, else their count."""
+    names = ", ".join(Path(d).name for d in data)
+    if len(data) > 3 or len(names) > 60:
+        names = f"{len(data)} recordings"
+    return f"{arch}  lr {lr:g}  data {names}"
+
+
+def loss_plot_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.stem + "_loss.png")
 
 
 def parse_fold(text: str, n_recordings: int) -> tuple[int, int]:
@@ -476,7 +937,8 @@ def build_parser() -> argparse.ArgumentParser:
     a = AugmentConfig()
     p = argparse.ArgumentParser(prog="python -m models.train", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--data", nargs="+", required=True, help="recording folders (driving_log.csv + IMG/)")
+    p.add_argument("--data", nargs="+", default=None,
+                   help="recording folders (driving_log.csv + IMG/); required unless --resume")
     p.add_argument("--arch", default=d.arch, help="registered model name (see models.list_models())")
     p.add_argument("--arch-arg", action="append", default=[], type=_parse_arch_arg, metavar="KEY=VALUE",
                    help="architecture argument, e.g. dropout=0.3 (repeatable)")
@@ -484,10 +946,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate (the paper's 0.1 diverges)")
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=d.lr_schedule)
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule,
+                   help="cosine: per epoch; warmup-cosine: linear warm-up over --warmup-steps, then cosine per step")
+    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
+    p.add_argument("--min-lr-ratio", type=float, default=d.min_lr_ratio, help="warmup-cosine: final lr / --lr")
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--grad-clip-norm", type=float, default=None, help="clip the gradient L2 norm (off by default)")
-    p.add_argument("--out", default=d.out, help="checkpoint path (best epoch); a _loss.png goes beside it")
+    p.add_argument("--out", default=d.out, help="checkpoint path (best epoch); _loss.png, _curve.jsonl and "
+                                                ".state.pt go beside it")
     p.add_argument("--seed", type=int, default=d.seed)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--val-data", nargs="+", default=[], help="validation recordings (instead of a split)")
@@ -541,7 +1007,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default=str(default_cache_dir()),
                    help="disk-backed decode-once frame cache (memory-mapped, keyed by preprocessing and image "
                         "hash; the next run decodes nothing); 'memory': keep the decoded frames in RAM instead")
+    p.add_argument("--plain-step", action="store_true",
+                   help="the old training step (contiguous memory, ReLU before max-pool): same numbers, slower")
     p.add_argument("--time-limit-min", type=float, default=None, help="stop after the epoch that passes this")
+    p.add_argument("--time-budget-min", type=float, default=None,
+                   help="stop mid-epoch when this many minutes have passed, write the state, exit 0 (resume later)")
+    p.add_argument("--state-every-min", type=float, default=d.state_every_min,
+                   help="write the run's state this often (also at every epoch's end, the budget and SIGTERM/SIGINT)")
+    p.add_argument("--state", default=None, metavar="PATH", help="state file (default: <out stem>.state.pt)")
+    p.add_argument("--resume", default=None, metavar="STATE",
+                   help="go on from a state file; its settings are used, only --epochs (constant lr), "
+                        "--time-budget-min, --time-limit-min, --state-every-min, --threads, --workers, "
+                        "--device, --out, --state and cache options may be given anew")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -555,30 +1032,62 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         view_yaw_rad=args.view_yaw_rad, return_distance_m=args.return_distance_m, contrast=args.contrast,
         saturation=args.saturation, blur_prob=args.blur_prob, jpeg_prob=args.jpeg_prob)
     return TrainConfig(
-        data=args.data, arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
+        data=args.data or [], arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
-        weight_decay=args.weight_decay, grad_clip_norm=args.grad_clip_norm, out=args.out, seed=args.seed, val_data=args.val_data,
-        fold=args.fold, val_fraction=0.0 if (args.val_data or args.fold) else args.val_fraction, block_rows=args.block_rows,
+        warmup_steps=args.warmup_steps, min_lr_ratio=args.min_lr_ratio,
+        weight_decay=args.weight_decay, grad_clip_norm=args.grad_clip_norm, out=args.out, seed=args.seed,
+        val_data=args.val_data, fold=args.fold,
+        val_fraction=0.0 if (args.val_data or args.fold) else args.val_fraction, block_rows=args.block_rows,
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
         loop_data=args.loop_data, augment=aug,
         workers=args.workers, threads=args.threads, cache=not args.no_cache,
-        cache_dir=None if args.cache_dir == "memory" else args.cache_dir,
-        progress=not args.no_progress, time_limit_min=args.time_limit_min)
+        cache_dir=None if args.cache_dir == "memory" else args.cache_dir, fast_step=not args.plain_step,
+        progress=not args.no_progress, time_limit_min=args.time_limit_min, time_budget_min=args.time_budget_min,
+        state_every_min=args.state_every_min, state_path=args.state, resume=args.resume)
+
+
+def resume_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> TrainConfig:
+    """--resume STATE: the state's own settings, with the options given on this command line that a
+    resume may change; any other option given with another value than the state's is refused."""
+    saved = read_state_file(args.resume)["config"]
+    given = _plain_config(config_from_args(args))
+    default = _plain_config(config_from_args(parser.parse_args([])))
+    merged = dict(saved)
+    for k, v in given.items():
+        if v == default.get(k) and k != "resume":
+            continue                                     # not given on this command line
+        if k in RESUME_MAY_CHANGE or k in _CHECKED_BY_DATA_KEY:   # the recordings: the data key decides
+            merged[k] = v
+        elif saved.get(k) != v:
+            raise ValueError(f"--resume {args.resume}: --{k.replace('_', '-')} {v!r} differs from the run's "
+                             f"{saved.get(k)!r}; a resumed run keeps its settings")
+    return config_from_dict(merged)
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        path = train(config_from_args(args))
+        if args.resume:
+            config = resume_config_from_args(args, parser)
+        elif not args.data:
+            parser.error("--data is required (unless --resume STATE)")
+        else:
+            config = config_from_args(args)
+        result = run_training(config)
     except (ValueError, KeyError) as exc:
         log.error("%s", exc)
         return 2
-    print(path)
-    return 0
+    if result.finished:
+        print(result.checkpoint)
+        return 0
+    # stopped with its state written: the time budget is a normal end (0), a signal says which
+    return 0 if result.stopped is None or result.stopped.startswith("time budget") else \
+        128 + int(getattr(signal, result.stopped, signal.SIGTERM))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,224 @@
+"""Long training in pieces (models.train): a run stopped by its time budget, SIGTERM or SIGKILL and
+resumed from its state file ends with the same weights as one that never stopped; a resume on other
+data or settings is refused; the schedule, the faster step and the learning curve."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.augment import AugmentConfig
+from models.checkpoint import read_checkpoint_dict
+from models.dataset import SteeringDataset, make_samples
+from models.learning_curve import curve_path, main as curve_main, read_curve
+from models.recordings import read_recording
+from models.registry import create_model, get_preprocess
+from models.train import (TrainConfig, _Batches, commute_relu_pool, epoch_order, lr_factor, main, read_state_file,
+                          run_training)
+
+FIX = Path(__file__).parent / "fixtures"
+ROOT = Path(__file__).resolve().parents[1]
+# views, flips, photometric augmentation and dropout all on: every kind of randomness a run has
+AUG = AugmentConfig(view_prob=0.5, jpeg_prob=0.3, blur_prob=0.2)
+
+
+def _config(out: Path, **kw) -> TrainConfig:
+    base = dict(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=2, batch_size=16, out=str(out), seed=3,
+                val_fraction=0.25, block_rows=5, guard_rows=1, augment=AUG, threads=1, progress=False, plot=False,
+                lr_schedule="warmup-cosine", warmup_steps=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _weights(path: Path) -> dict:
+    return read_checkpoint_dict(path)["state_dict"]
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> Path:
+    """The reference: the same run without a stop."""
+    out = tmp_path_factory.mktemp("ref") / "ref.pt"
+    result = run_training(_config(out))
+    assert result.finished and result.stopped is None
+    return out
+
+
+def test_a_run_resumed_after_every_batch_gives_the_same_weights(tmp_path, uninterrupted):
+    out = tmp_path / "pieces.pt"
+    result = run_training(_config(out, time_budget_min=1e-9))     # the budget ends every session after one batch
+    sessions = 1
+    positions = []
+    while not result.finished:
+        state = read_state_file(result.state)
+        positions.append((state["run"]["epoch"], state["run"]["batch"]))
+        assert result.stopped.startswith("time budget")
+        result = run_training(_config(out, time_budget_min=1e-9, resume=str(result.state)))
+        sessions += 1
+    assert sessions >= 8 and positions[:3] == [(1, 1), (1, 2), (1, 3)]
+    assert _same(_weights(out), _weights(uninterrupted))
+    ref, got = read_state_file(uninterrupted.with_name("ref.state.pt")), read_state_file(result.state)
+    assert _same(got["model"], ref["model"])                       # the last epoch's weights too
+    assert [h["train_loss"] for h in got["run"]["history"]] == [h["train_loss"] for h in ref["run"]["history"]]
+    assert got["run"]["step"] == ref["run"]["step"] and got["run"]["sessions"] == sessions
+    # the learning curve holds each epoch once, however many sessions wrote it
+    assert [r["epoch"] for r in read_curve(curve_path(out))] == [1, 2]
+
+
+def _cli(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "models.train", "--data", str(FIX / "lake_a_40"), "--arch", "laksnet",
+            "--epochs", "2", "--batch-size", "16", "--out", str(out), "--seed", "3", "--val-fraction", "0.25",
+            "--block-rows", "5", "--guard-rows", "1", "--view-prob", "0.5", "--jpeg-prob", "0.3",
+            "--blur-prob", "0.2", "--threads", "1", "--no-progress", "--cache-dir", "memory",
+            "--lr-schedule", "warmup-cosine", "--warmup-steps", "3", *extra]
+
+
+def _start_and_hit(out: Path, sig: int, writes: int) -> subprocess.CompletedProcess:
+    """Start the CLI writing its state after every batch; send `sig` once the state was written
+    `writes` times."""
+    state = out.with_name(out.stem + ".state.pt")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(_cli(out, "--state-every-min", "0"), cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    seen, last = 0, None
+    deadline = time.monotonic() + 120
+    while seen < writes and time.monotonic() < deadline and proc.poll() is None:
+        if state.exists():
+            mtime = state.stat().st_mtime_ns
+            if mtime != last:
+                seen, last = seen + 1, mtime
+        time.sleep(0.005)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+
+
+def _resume_cli(out: Path) -> subprocess.CompletedProcess:
+    state = out.with_name(out.stem + ".state.pt")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "models.train", "--resume", str(state), "--no-progress"], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_sigterm_writes_the_state_and_the_resumed_run_matches(tmp_path, uninterrupted):
+    out = tmp_path / "term.pt"
+    hit = _start_and_hit(out, signal.SIGTERM, writes=2)
+    assert hit.returncode == 128 + signal.SIGTERM, hit.stderr[-2000:]
+    assert f"resume with: python -m models.train --resume {out.with_name('term.state.pt')}" in hit.stdout
+    run = read_state_file(out.with_name("term.state.pt"))["run"]
+    assert not run["finished"] and (run["epoch"], run["batch"]) >= (1, 2)
+    done = _resume_cli(out)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "resumed" in done.stderr and str(out) in done.stdout
+    assert _same(_weights(out), _weights(uninterrupted))
+
+
+def test_sigkill_between_state_writes_resumes_from_the_last_one(tmp_path, uninterrupted):
+    out = tmp_path / "kill.pt"
+    hit = _start_and_hit(out, signal.SIGKILL, writes=3)
+    assert hit.returncode == -signal.SIGKILL
+    run = read_state_file(out.with_name("kill.state.pt"))["run"]     # whole, whatever the kill interrupted
+    assert not run["finished"]
+    done = _resume_cli(out)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert _same(_weights(out), _weights(uninterrupted))
+    assert not list(tmp_path.glob(".kill.state.pt.tmp-*")) or read_state_file(out.with_name("kill.state.pt"))
+
+
+def test_a_resume_on_other_data_or_settings_is_refused(tmp_path, caplog):
+    out = tmp_path / "r.pt"
+    result = run_training(_config(out, time_budget_min=1e-9))
+    with pytest.raises(ValueError, match="other data"):
+        run_training(_config(out, data=[str(FIX / "jungle_a_20")], resume=str(result.state)))
+    with pytest.raises(ValueError, match="other settings.*lr"):
+        run_training(_config(out, lr=3e-4, resume=str(result.state)))
+    with pytest.raises(ValueError, match="would change the warmup-cosine schedule"):
+        run_training(_config(out, epochs=5, resume=str(result.state)))
+    assert main(["--resume", str(result.state), "--data", str(FIX / "jungle_a_20")]) == 2
+    assert "written for other data" in caplog.text
+    assert main(["--resume", str(result.state), "--batch-size", "8"]) == 2
+    assert "a resumed run keeps its settings" in caplog.text
+    assert main(["--resume", str(tmp_path / "nothing.state.pt")]) == 2
+    (tmp_path / "junk.state.pt").write_bytes(b"not a state")
+    assert main(["--resume", str(tmp_path / "junk.state.pt")]) == 2
+    assert "not a readable training state" in caplog.text
+
+
+def test_schedules_are_functions_of_the_position():
+    cfg = TrainConfig(data=[], epochs=4, lr_schedule="warmup-cosine", warmup_steps=10, min_lr_ratio=0.1)
+    f = [lr_factor(cfg, 1 + s // 25, s, 25) for s in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)        # linear warm-up
+    assert all(a >= b for a, b in zip(f[9:], f[10:])) and f[-1] == pytest.approx(0.1, abs=1e-3)
+    # "cosine" stays torch's per-epoch CosineAnnealingLR, as before
+    cos = TrainConfig(data=[], epochs=5, lr_schedule="cosine")
+    opt = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=5)
+    for epoch in range(1, 6):
+        assert lr_factor(cos, epoch, 0, 1) == pytest.approx(opt.param_groups[0]["lr"], abs=1e-12)
+        opt.step()
+        sched.step()
+
+
+def test_each_epoch_serves_every_sample_once_with_its_per_sample_augmentation():
+    spec = get_preprocess("laksnet")
+    ds = SteeringDataset(make_samples(read_recording(FIX / "lake_a_40").rows[:12], 0.2), spec, AUG, seed=5)
+    ds.set_epoch(2)
+    order = epoch_order(len(ds), 5, 2)
+    assert sorted(order.tolist()) == list(range(len(ds)))
+    assert not np.array_equal(order, epoch_order(len(ds), 5, 3))       # a new order each epoch
+    batches = list(_Batches(order, 8, start=2))
+    assert [i for b in batches for i in b] == order[16:].tolist()      # a resumed epoch skips what it did
+    loader = torch.utils.data.DataLoader(ds, batch_sampler=_Batches(order, 8))
+    for idx, (images, steering) in zip(_Batches(order, 8), loader):
+        for j, i in enumerate(idx):
+            img, s = ds[i]
+            assert torch.equal(images[j], img) and steering[j] == s
+    # two processes: disjoint halves of the same permutation, padded to equal length
+    r0, r1 = epoch_order(len(ds), 5, 2, 0, 2), epoch_order(len(ds), 5, 2, 1, 2)
+    assert len(r0) == len(r1) and set(r0) | set(r1) == set(range(len(ds)))
+
+
+@pytest.mark.parametrize("arch", ["laksnet", "ablation_3conv_3x3"])
+def test_the_fast_step_computes_the_same_numbers(arch):
+    spec = get_preprocess(arch)
+    ds = SteeringDataset(make_samples(read_recording(FIX / "lake_a_40").rows[:6], 0.2), spec)
+    x = torch.stack([ds[i][0] for i in range(len(ds))]).permute(0, 3, 1, 2).float() / 255.0
+    torch.manual_seed(0)
+    plain = create_model(arch, dropout=0.0).train()
+    fast = create_model(arch, dropout=0.0).train()
+    fast.load_state_dict(plain.state_dict())
+    assert commute_relu_pool(fast) >= 2
+    assert list(fast.state_dict()) == list(plain.state_dict())          # checkpoints unchanged
+    for model, inp in ((plain, x), (fast, x)):
+        model.zero_grad()
+        model(inp).square().sum().backward()
+    assert torch.equal(fast(x), plain(x))                               # pool-then-ReLU: the same numbers
+    for (name, a), (_, b) in zip(plain.named_parameters(), fast.named_parameters()):
+        assert torch.equal(a.grad, b.grad), name
+    cl = fast.to(memory_format=torch.channels_last)                     # channels-last: float rounding only
+    assert torch.allclose(cl(x.contiguous(memory_format=torch.channels_last)), plain(x), rtol=1e-5, atol=1e-6)
+
+
+def test_the_learning_curve_and_its_plot(tmp_path, uninterrupted, capsys):
+    rows = read_curve(curve_path(uninterrupted))
+    assert [r["epoch"] for r in rows] == [1, 2] and rows[1]["step"] > rows[0]["step"] > 0
+    assert all(math.isfinite(r["val_loss"]) and r["val_zero_mse"] > 0 and r["samples_per_s"] > 0 for r in rows)
+    assert rows[1]["samples_seen"] == 2 * rows[0]["samples_seen"]
+    assert 0 < rows[1]["lr"] < rows[0]["lr"]                             # warm-up then cosine decay
+    png = tmp_path / "curve.png"
+    assert curve_main([str(curve_path(uninterrupted)), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (tmp_path / "bad.jsonl").write_text("{not json\n")
+    assert curve_main([str(tmp_path / "bad.jsonl"), "--out", str(png)]) == 2
