@@ -1,7 +1,8 @@
 """Command line: python -m drive_server --model checkpoints/laksnet.pt
 
-Start-up errors (missing or unsafe checkpoint, port in use, bad option) are one line on
-stderr and exit status 2. Once listening, one line on stdout gives the real address
+Start-up errors (missing or unsafe checkpoint, port in use, an unwritable --log-dir, bad option)
+are one line on stderr and exit status 2. SIGINT, SIGTERM and SIGHUP stop it cleanly (every run
+log closed, its summary.json written). Once listening, one line on stdout gives the real address
 ("drive server listening on http://127.0.0.1:4567"), useful with --port 0.
 """
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 import errno
 import json
 import logging
+import os
 import shutil
 import signal
 import sys
@@ -70,6 +72,24 @@ def _setup_logging(level: str) -> None:
         logging.getLogger(name).setLevel(max(logging.WARNING, getattr(logging, level)))
 
 
+def check_writable(log_dir: Path) -> None:
+    """Raise StartupError unless a file can really be written in log_dir (a read-only or full
+    file system, a folder without write permission): os.access says yes to root everywhere."""
+    probe = log_dir / f".write-test-{os.getpid()}"
+    try:
+        with open(probe, "wb") as f:
+            f.write(b"\0" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        raise StartupError(f"cannot write in --log-dir {log_dir}: {exc.strerror or exc}") from None
+    finally:
+        try:
+            probe.unlink(missing_ok=True)
+        except OSError:
+            pass
+
+
 def _build(args):
     # Imported here so that --help and argument errors stay fast.
     from drive_server.server import DriveServer
@@ -85,6 +105,7 @@ def _build(args):
         log_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise StartupError(f"cannot create --log-dir {log_dir}: {exc.strerror or exc}") from None
+    check_writable(log_dir)
     if args.control_dt_s is not None and not (0 < args.control_dt_s <= 1):
         raise StartupError(f"--control-dt-s must be in (0, 1] seconds, got {args.control_dt_s}")
     fixed_dt_s = args.control_dt_s
@@ -128,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if hasattr(signal, "SIGHUP"):                # a closed terminal or a lost ssh session: a clean stop too
+        signal.signal(signal.SIGHUP, on_signal)
     url_host = f"[{server.bound_host}]" if ":" in server.bound_host else server.bound_host
     print(f"drive server listening on http://{url_host}:{server.bound_port} "
           f"(model {server.pilot.arch} from {args.model}, runtime {server.pilot.runtime} on {server.pilot.device}, "

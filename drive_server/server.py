@@ -35,9 +35,10 @@ from models.pilot import Pilot
 
 log = logging.getLogger("drive_server")
 
-#: A frame whose handling takes longer than this counts as a bad packet for the connection's
-#: rate limit (transport.BadPacketPacer): a valid JPEG can be made slow to handle, and one client
-#: sending such frames back to back must not take the CPU from the others.
+#: A frame whose handling takes longer than this, the model's inference aside, counts as a bad
+#: packet for the connection's rate limit (transport.BadPacketPacer): a valid JPEG can be made
+#: slow to handle, and one client sending such frames back to back must not take the CPU from
+#: the others. (A simulator frame takes ~1 ms; a large model's inference is not held against it.)
 SLOW_FRAME_MS = 10.0
 #: A run log that cannot open (a full or unwritable disk) is tried again after this long.
 LOG_RETRY_S = 1.0
@@ -187,7 +188,8 @@ class DriveServer:
         reply = self.frame_handler.handle(conn.state, args, t0)
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
-        if reply.record.error or (reply.record.latency_ms or 0.0) > SLOW_FRAME_MS:
+        rec = reply.record          # the input's own cost: the model's inference time is not the client's doing
+        if rec.error or (rec.latency_ms or 0.0) - (rec.inference_ms or 0.0) > SLOW_FRAME_MS:
             self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad or slow frames is slowed down
 
     def answer_broken_packet(self, sid: str, error: str) -> None:
