@@ -9,18 +9,33 @@ zero predictor's, correlation with the recorded and with the smoothed human stee
 DAVE-2 autonomy, time to the first intervention, and the feedback gains (models.feedback); the
 zero-steering baseline beside them.
 Writes OUT.json and OUT.md.
+
+    .venv/bin/python benchmarks/heldout_drivers.py --road-judges --speed-mph 10 \
+        --checkpoint laksnet.pt=checkpoints/laksnet.pt nvidia.pt=checkpoints/nvidia.pt --data REC [REC ...] \
+        [--road-dir data/road_truth] [--out benchmarks/results/heldout_road] [--old benchmarks/results/heldout_drivers.json]
+
+With --road-judges: the closed loop at the drive server's speed (10 mph) with the Unity car, judged
+three ways side by side (the driver's path, 1 m from the road centre, a wheel over the road's
+edge; models.closedloop), for the checkpoints and the baselines zero, bias and the road-centre
+servo. The road truth of each recording is models.road's estimate, read from
+ROAD_DIR/<recording>.json, or estimated and written there first (data/ is git-ignored). The
+recorded-speed numbers of the same labels in --old stand beside them.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.recipes_real import score_checkpoint  # noqa: E402
+from models.closedloop import JUDGES, LoopConfig, evaluate_closed_loop  # noqa: E402
+
+ROAD_BASELINES = ("zero", "bias", "road_servo")
 
 
 def markdown(rows: list[dict]) -> str:
@@ -36,6 +51,89 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def road_truth(rec: str, road_dir: Path, max_rows: int | None = None) -> tuple[list, float]:
+    """models.road's estimate for one recording's first max_rows rows (all: None), cached as
+    ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache)."""
+    from models.recordings import read_recording
+    from models.road import estimate_rows, read_json, write_json
+
+    path = road_dir / (f"{Path(rec).name}_first{max_rows}.json" if max_rows else f"{Path(rec).name}.json")
+    if path.exists():
+        return read_json(path), 0.0
+    rows = read_recording(rec).rows[:max_rows] if max_rows else read_recording(rec).rows
+    t0 = time.perf_counter()
+    poses = estimate_rows(rows)
+    seconds = time.perf_counter() - t0
+    road_dir.mkdir(parents=True, exist_ok=True)
+    write_json(poses, rows, path)
+    return read_json(path), seconds
+
+
+def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
+    """Per recording and policy: the recorded-speed number of the earlier loop beside the three
+    judges at speed_mph; a summary over all recordings first (interventions per km of the whole
+    distance)."""
+    old_by = {(r["label"], r["recording"]): r for r in old}
+    labels = list(dict.fromkeys(r["label"] for r in rows))
+    out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges); "
+           "interventions per km over all recordings:", "",
+           "| policy | km | driver's path per km | road centre per km | road departures per km | mean abs offset from the road centre m |",
+           "| --- | --- | --- | --- | --- | --- |"]
+    for label in labels:
+        mine = [r for r in rows if r["label"] == label]
+        km = sum(r["distance_km"] for r in mine)
+        per = lambda j: sum(r["judges"][j]["interventions"] for r in mine) / km if km else 0.0  # noqa: E731
+        road = [r["judges"]["road_centre"]["mean_abs_road_offset_m"] for r in mine
+                if r["judges"]["road_centre"]["mean_abs_road_offset_m"] is not None]
+        mean_road = f"{sum(road) / len(road):.2f}" if road else "n/a"
+        out.append(f"| {label} | {km:.2f} | {per('driver_path'):.2f} | {per('road_centre'):.2f} | "
+                   f"{per('road_departure'):.2f} | {mean_road} |")
+    out += ["", "| recording | policy | road truth % of frames | recorded speed, earlier loop: per min | "
+            f"{speed_mph:g} mph: km | driver's path: per km / per min / autonomy % | road centre: per km / per min / autonomy % | "
+            "road departures: per km / first s | fallback frames |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in sorted(rows, key=lambda r: (r["recording"], labels.index(r["label"]))):
+        j = r["judges"]
+        o = old_by.get((r["label"], r["recording"]))
+        before = f"{o['interventions_per_min']:.1f}" if o else "n/a"
+        first = j["road_departure"]["first_intervention_s"]
+        first = "none" if first is None else f"{first:.1f}"
+        three = lambda name: (f"{j[name]['interventions_per_km']:.1f} / {j[name]['interventions_per_min']:.1f} / "  # noqa: E731
+                              f"{j[name]['autonomy_pct']:.0f}")
+        out.append(f"| {r['recording']} | {r['label']} | {r['road_coverage_pct']:.0f} | {before} | {r['distance_km']:.2f} | "
+                   f"{three('driver_path')} | {three('road_centre')} | "
+                   f"{j['road_departure']['interventions_per_km']:.1f} / {first} | {j['road_departure']['fallback_frames']} |")
+    return "\n".join(out) + "\n"
+
+
+def road_judges(args) -> int:
+    """The --road-judges run: one recording at a time, the results written after each."""
+    out = Path(args.out)
+    old = json.loads(Path(args.old).read_text()) if args.old and Path(args.old).exists() else []
+    rows: list[dict] = json.loads(out.with_suffix(".json").read_text())["rows"] if args.add else []
+    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
+    items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
+    timing: dict[str, float] = {}
+    for rec in args.data:
+        truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows)
+        timing[Path(rec).name] = round(est_s, 1)
+        name = Path(rec).name
+        rows = [r for r in rows if r["recording"] != name]
+        t0 = time.perf_counter()
+        results = evaluate_closed_loop([p for _, p in items], [rec], baselines=ROAD_BASELINES, config=cfg,
+                                       road=[truth], judges=JUDGES, threads=args.threads)
+        labels = {**{b: b for b in ROAD_BASELINES}, **{p: label for label, p in items}}
+        rows += [{**r, "label": labels[r["checkpoint"]]} for r in results]
+        print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps({"speed_mph": args.speed_mph, "max_rows": args.max_rows,
+                                                        "road_estimate_s": timing,
+                                                        "rows": rows}, indent=1, allow_nan=False) + "\n")
+        out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph))
+    print(out.with_suffix(".md").read_text())
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", nargs="+", required=True, metavar="LABEL=PATH")
@@ -43,7 +141,20 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/heldout_drivers")
     ap.add_argument("--add", action="store_true",
                     help="keep the rows already in OUT.json (other checkpoints, scored before) and add these")
+    ap.add_argument("--road-judges", action="store_true",
+                    help="the closed loop at --speed-mph with the road judges and baselines (see above)")
+    ap.add_argument("--speed-mph", type=float, default=10.0)
+    ap.add_argument("--road-dir", default="data/road_truth", help="models.road estimates per recording (cache)")
+    ap.add_argument("--old", default="benchmarks/results/heldout_drivers.json",
+                    help="recorded-speed results to show beside (--road-judges)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-rows", type=int, default=None,
+                    help="--road-judges: only the first rows of each recording (a subset, to save CPU)")
     args = ap.parse_args()
+    if args.road_judges:
+        if args.out == ap.get_default("out"):
+            args.out = "benchmarks/results/heldout_road"
+        return road_judges(args)
     out = Path(args.out)
     rows: list[dict] = json.loads(out.with_suffix(".json").read_text()) if args.add else []
     have_zero = any(r["label"] == "zero" for r in rows)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -195,3 +197,158 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "does not exist" in proc.stderr
+
+
+# --- the Unity car, the server's speed, the road judges ------------------------------------------
+
+from models.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
+                               RoadTruth, reference_policy, road_servo_policy)
+
+JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames"}
+
+
+def _truth(ref, offset_m, heading_rad=0.0, width_m=8.0):
+    n = len(ref.rows)
+    return RoadTruth(np.full(n, float(offset_m)), np.full(n, float(heading_rad)), np.full(n, float(width_m)))
+
+
+@pytest.fixture(scope="module")
+def loop10():
+    return ClosedLoop(config=LoopConfig(speed_mph=10.0))
+
+
+def test_the_loop_s_car_is_the_unity_car_of_the_simulator_source():
+    loop = ClosedLoop()
+    assert loop.wheelbase_m == UNITY_WHEELBASE_M == 2.87
+    assert loop.camera_m == UNITY_CAMERA_AHEAD_M == 2.6
+    builtin = ClosedLoop(config=LoopConfig(car="builtin"))
+    assert builtin.wheelbase_m == pytest.approx(2.93, abs=0.01) and builtin.camera_m == 0.0
+    with pytest.raises(ValueError, match="recorded speed"):
+        ClosedLoop(config=LoopConfig(car="builtin", speed_mph=10.0))
+    with pytest.raises(ValueError, match="30"):
+        ClosedLoop(config=LoopConfig(speed_mph=45.0))
+
+
+def test_at_10_mph_the_car_covers_the_recorded_path_in_three_times_the_time(curve, loop10):
+    at_recorded = ClosedLoop()
+    recorded = at_recorded.drive(reference_policy(at_recorded), curve, "human", views=False)
+    r = loop10.drive(reference_policy(loop10), curve, "human", views=False)
+    assert (r.interventions, r.speed_mph, recorded.max_abs_offset_m) == (0, 10.0, 0.0)
+    assert r.max_abs_offset_m < 1e-9
+    assert r.distance_km == pytest.approx(recorded.distance_km, rel=1e-6)      # the same path
+    assert r.elapsed_s == pytest.approx(r.distance_km * 1000 / (10 * 0.44704), rel=1e-6)
+    assert r.elapsed_s > 2.5 * recorded.elapsed_s                               # recorded at ~30 mph
+    assert r.steps == pytest.approx(r.elapsed_s / curve.typical_dt_s, abs=2)
+
+
+def test_the_view_at_10_mph_is_the_frame_behind_warped_forward(curve, loop10):
+    steps = loop10.steps(curve)
+    assert (np.diff(steps.frame) >= 0).all() and (steps.delta_m >= 0).all()
+    assert 2.5 < len(steps.frame) / len(curve.rows) < 3.5                      # each frame seen about 3 times
+    # on a straight path the camera moves straight ahead; on a curve it also turns by kappa * delta
+    lat, fwd, yaw = loop10.view_pose(0.0, 0.0, 0.0, 0.4)
+    assert (lat, fwd, yaw) == pytest.approx((0.0, 0.4, 0.0))
+    lat, fwd, yaw = loop10.view_pose(0.0, 0.0, 0.1, 0.4)
+    assert yaw == pytest.approx(0.04) and lat > 0 and fwd == pytest.approx(0.4, abs=0.01)
+    # the camera sits ahead of the rear axle: a heading error moves it sideways by 2.6 sin(psi)
+    lat, _, yaw = loop10.view_pose(0.0, 0.05, 0.0, 0.0)
+    assert lat == pytest.approx(2.6 * math.sin(0.05)) and yaw == 0.05
+
+
+def test_the_view_from_one_frame_s_arc_ahead_looks_like_the_next_frame(curve, loop10):
+    """The loop's view from frame k at the arc of frame k + 1 (warped forward by the distance the car
+    drove, turned by the path's curvature from the recorded steering) is closer to the recorded
+    frame k + 1 than frame k is, on the jungle bends (road rows, blurred gray)."""
+    vs = ViewSynthesizer(UNITY_CAMERA)
+    frames = [read_image(r.center) for r in curve.rows]
+    better = 0
+    for k in range(len(frames) - 1):
+        ahead_m = curve.rows[k].speed_mph * 0.44704 * curve.dt_s[k]
+        lat, fwd, yaw = loop10.view_pose(0.0, 0.0, loop10._curvature(curve.rows[k].steering), ahead_m)
+        warped = vs.warp(frames[k], lateral_m=lat, forward_m=fwd, yaw_rad=yaw).copy()
+        better += road_error(warped, frames[k + 1], ROAD_ROWS) < road_error(frames[k], frames[k + 1], ROAD_ROWS)
+    assert better >= 0.7 * (len(frames) - 1)
+
+
+def test_a_driver_off_the_road_centre_is_judged_by_the_road_not_by_the_driver(loop10):
+    """The driver keeps the road centre, then drifts to 1.5 m right of it: replaying the driver never
+    leaves the driver's path, but the road-centre judge intervenes there once and puts the car 0.8 m
+    towards the centre, where it stays 0.7 m off; the road-centre servo drives the centre (1.5 m
+    from the driver's path, which the driver's-path judge counts against it)."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    drift = np.clip((np.arange(len(ref.rows)) - 10) / 15.0, 0.0, 1.0) * 1.5     # frames 10 to 25: 0 to 1.5 m
+    truth = _truth(ref, 0.0)
+    truth.offset_m[:] = drift
+    half_s = float(ref.dt_s[:20].sum()) * ref.rows[0].speed_mph / 10.0    # when the car reaches frame 20 (1 m)
+    human = reference_policy(loop10)
+    assert loop10.drive(human, ref, "human", views=False, judge="driver_path", road=truth).interventions == 0
+    centre = loop10.drive(human, ref, "human", views=False, judge="road_centre", road=truth)
+    assert centre.interventions == 1 and abs(centre.first_intervention_s - half_s) < 1.0
+    assert 0.2 < centre.mean_abs_road_offset_m < 0.7
+    servo = road_servo_policy(loop10)
+    on_road = loop10.drive(servo, ref, "servo", views=False, judge="road_centre", road=truth)
+    assert on_road.interventions == 0 and on_road.mean_abs_road_offset_m < 0.2
+    assert loop10.drive(servo, ref, "servo", views=False, judge="driver_path", road=truth).interventions >= 1
+    # a 4.5 m road leaves 1.25 m from the centre to a wheel over its edge: the driver's 1.5 m is a departure
+    narrow = _truth(ref, 0.0, width_m=4.5)
+    narrow.offset_m[:] = drift
+    assert loop10.drive(human, ref, "human", views=False, judge="road_departure", road=narrow).interventions == 1
+    assert loop10.drive(servo, ref, "servo", views=False, judge="road_departure", road=narrow).interventions == 0
+    # a judge starts the car where it would put it back: towards the centre, at most 0.8 m from the driver
+    start_off = loop10.drive(human, ref, "human", views=False, judge="road_centre", road=_truth(ref, 1.5))
+    assert start_off.interventions == 0 and start_off.mean_abs_road_offset_m == pytest.approx(0.7, abs=0.05)
+
+
+def test_the_road_offset_minds_the_lever_arm_from_camera_to_axles(loop10):
+    ref = prepare_reference(FIX / "lake_a_40")
+    truth = _truth(ref, 0.0, heading_rad=0.05)          # camera on the centre line, yawed right of the road
+    rear = loop10.road_offset_m(truth, 0, 0.0, 0.0, 0.0, 0.0)
+    front = loop10.road_offset_m(truth, 0, 0.0, 0.0, 0.0, UNITY_WHEELBASE_M)
+    assert rear == pytest.approx(-2.6 * math.sin(0.05)) and front == pytest.approx(0.27 * math.sin(0.05))
+
+
+def test_frames_without_road_truth_fall_back_to_the_driver_s_path_and_are_counted(loop10):
+    ref = prepare_reference(FIX / "lake_a_40")
+    truth = _truth(ref, 2.5)                            # the driver is 2.5 m off centre ...
+    truth.offset_m[20:] = np.nan                         # ... then unknown
+    human = reference_policy(loop10)
+    r = loop10.drive(human, ref, "human", views=False, judge="road_centre", road=truth)
+    assert 15 <= r.fallback_frames <= 20
+    # started 0.8 m from the driver, still 1.7 m off: held, not counted; then on the driver's rule
+    assert r.interventions == 0 and r.held_steps > 0
+    zero = loop10.drive_judged(constant_policy(0.0), ref, "zero", road=None, views=False)
+    assert set(zero["judges"]) == set(JUDGES)
+    assert all(JUDGE_KEYS <= set(j) for j in zero["judges"].values())
+    assert zero["judges"]["road_centre"]["interventions"] == zero["interventions"]
+    assert zero["judges"]["road_centre"]["fallback_frames"] == len(ref.rows)    # every frame driven over
+
+
+def test_a_model_trained_on_the_recording_beats_zero_steering_at_10_mph(curve, loop10, trained_on_curve):
+    zero = loop10.drive(constant_policy(0.0), curve, "zero", views=False)
+    model = loop10.drive(pilot_policy(Pilot(trained_on_curve, device="cpu")), curve, "model")
+    print("at 10 mph, interventions per km: zero", zero.interventions_per_km, "model", model.interventions_per_km)
+    assert model.interventions < zero.interventions
+
+
+def test_command_at_10_mph_reports_every_judge(tmp_path):
+    out = tmp_path / "cl.json"
+    proc = subprocess.run([sys.executable, "-m", "models.closedloop", "--data", str(FIX / "lake_a_40"),
+                           "--speed-mph", "10", "--baselines", "zero,human,road_servo", "--json", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(out.read_text())
+    assert [r["checkpoint"] for r in results] == ["zero", "human", "road_servo"]
+    for r in results:
+        assert KEYS <= set(r) and r["speed_mph"] == 10.0 and r["distance_km"] > 0.07
+        assert set(r["judges"]) == set(JUDGES) and all(JUDGE_KEYS <= set(j) for j in r["judges"].values())
+    assert results[1]["interventions"] == 0
+
+
+@pytest.mark.parametrize("args, message", [(["--speed-mph", "0"], "must be in (0, 30]"),
+                                           (["--car", "builtin", "--speed-mph", "10"], "recorded speed"),
+                                           (["--judges", "lane"], "unknown judge")])
+def test_command_refuses_bad_loop_options_in_one_line(args, message):
+    proc = subprocess.run([sys.executable, "-m", "models.closedloop", "--data", str(FIX / "lake_a_40"), *args],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and message in proc.stderr
