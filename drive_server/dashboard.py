@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import base64
 import collections
+import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -49,6 +51,13 @@ log = logging.getLogger("drive_server")
 
 #: How often the page asks for the numbers (ms); it asks again only once an answer came back.
 POLL_MS = 100
+#: Pictures change at most this often (ms), for every page together: a new model input is
+#: rendered at most once per PICTURE_MS, and a page asks for pictures at most once per PICTURE_MS
+#: (the numbers keep their POLL_MS). docs/server.md, "Dashboard": the measured cost.
+PICTURE_MS = 250
+#: /dashboard.json answers (the numbers) are reused for this long (s): many pages, or a client
+#: polling in a loop, cost one answer per STATE_CACHE_S.
+STATE_CACHE_S = 0.05
 #: Latency values in the sparkline.
 LATENCY_POINTS = 150
 #: Frames a page may still ask for by number (the ones it was told about most recently).
@@ -62,6 +71,17 @@ COMMON_HEADERS = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosnif
 
 def _r(value, digits: int = 4):
     return None if value is None else round(float(value), digits)
+
+
+def _finite(obj):
+    """obj with every NaN or infinity replaced by None (strict JSON)."""
+    if isinstance(obj, float):
+        return obj if obj == obj and abs(obj) != float("inf") else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def model_input_bmp(jpeg: bytes, spec) -> bytes:
@@ -99,10 +119,14 @@ class Dashboard:
         self._latest = None             # (seq, sid, FrameRecord) of the last answered frame
         self._image = None              # (seq, sid, telemetry dict) of the last frame that was steered on
         self._pinned: collections.OrderedDict = collections.OrderedDict()   # seq -> (sid, dict)
-        self._input_img: tuple[int, bytes] | None = None
-        self._input_b64: tuple[int, str] | None = None
+        self._input_img: tuple[int, bytes, str] | None = None   # (seq, BMP, its base64)
         self._camera: tuple[int, bytes] | None = None
+        self._pictures: dict | None = None      # the latest pictures handed to pages (seq, data URLs)
         self._render_lock = threading.Lock()
+        self._render_at = -1e9                  # time.monotonic() of the last model-input render
+        self._state_cache: tuple[float, dict, bytes] | None = None
+        self._last_error = None                 # (sid, time.monotonic(), text) of the newest error frame
+        self._niced_threads: set[int] = set()
         self._fps_samples: collections.deque = collections.deque(maxlen=64)
         self.renders = 0                # model inputs decoded + preprocessed + encoded for pages
         self.camera_served = 0          # camera images handed out (base64-decoded, never re-encoded)
@@ -117,21 +141,51 @@ class Dashboard:
         """Called once per answered telemetry, after its reply went out: references only."""
         self.seq += 1
         self._latest = (self.seq, sid, rec)
-        if args and rec.event == "steer" and not rec.error:
+        if rec.error:
+            self._last_error = (sid, time.monotonic(), rec.error)
+        elif args and rec.event == "steer":
             self._image = (self.seq, sid, args[0])
 
     # ------------------------------------------------------------------ what a poll returns
     def state(self, pictures_shown: str | None = None) -> dict:
         """The numbers; with pictures_shown (the seq of the pictures the page has, or 'none'),
-        also the pictures of the latest frame as data URLs when it is another frame."""
-        srv = self.server
-        now = time.monotonic()
+        also the latest pictures as data URLs when they are of a newer frame (new pictures are
+        made at most once per PICTURE_MS)."""
+        out = dict(self._numbers()[0])
+        pictures = self.pictures_for(pictures_shown)
+        if pictures is not None:
+            out["pictures"] = pictures
+        return out
+
+    def state_json(self, pictures_shown: str | None = None) -> bytes:
+        """state() as the JSON bytes a poll gets; the numbers' JSON is reused for STATE_CACHE_S."""
+        _, body = self._numbers()
+        pictures = self.pictures_for(pictures_shown)
+        if pictures is None:
+            return body
+        return body[:-1] + b', "pictures": ' + json.dumps(pictures).encode("ascii") + b"}"
+
+    def _numbers(self) -> tuple[dict, bytes]:
         self.polls += 1
+        now = time.monotonic()
+        cached = self._state_cache
+        if cached is not None and now - cached[0] < STATE_CACHE_S:
+            return cached[1], cached[2]
+        numbers = self._compute_numbers(now)
+        try:
+            body = json.dumps(numbers, allow_nan=False).encode("utf-8")
+        except ValueError:        # a non-finite number somewhere: JSON has none, the page shows "–"
+            body = json.dumps(_finite(numbers), allow_nan=False).encode("utf-8")
+        self._state_cache = (now, numbers, body)
+        return numbers, body
+
+    def _compute_numbers(self, now: float) -> dict:
+        srv = self.server
         totals = srv.totals.snapshot()
         fps = self._frames_per_s(now, totals["telemetry_total"])
         latest, image = self._latest, self._image
         if image is not None:
-            self._pin(image)
+            self._pin(image)          # a script told image_seq can fetch that frame's pictures
         rec = latest[2] if latest else None
         conn = srv.connections.get(latest[1]) if latest else None
         pilot = srv.pilot
@@ -151,6 +205,7 @@ class Dashboard:
             "frames_per_s": _r(fps, 1),
             "errors": totals["errors_total"],
             "last_error": totals["last_error"],
+            "last_error_from": self._error_origin(now),
             "log_faults": getattr(srv, "log_faults_total", 0),          # writes the disk refused (run logs)
             "last_log_fault": getattr(srv, "last_log_fault", ""),
             "latency_ms": {"p50": totals["latency_ms_p50_recent"], "p99": totals["latency_ms_p99_recent"],
@@ -158,11 +213,15 @@ class Dashboard:
             "frame": None,
             "image_seq": image[0] if image else None,
             "connections": [self._connection(c) for c in list(srv.connections.values())],
-            "dashboard": {"renders": self.renders, "camera_served": self.camera_served, "polls": self.polls},
+            "dashboard": {"renders": self.renders, "camera_served": self.camera_served, "polls": self.polls,
+                          "picture_ms": PICTURE_MS},
         }
         if rec is not None:
             out["frame"] = {
-                "seq": latest[0], "sid": latest[1], "event": rec.event, "time_s": _r(rec.time_s, 3),
+                # seq: the server's count (every connection); number: this connection's frame, as in
+                # its row of the table, its run log's `frame` column and its frames/ file names
+                "seq": latest[0], "number": conn.stats.frames if conn is not None else None,
+                "sid": latest[1], "event": rec.event, "time_s": _r(rec.time_s, 3),
                 "error": rec.error,
                 "steering": {"predicted": _r(rec.predicted_steering), "sent": _r(rec.sent_steering),
                              "reported": _r(reported / MAX_STEER_ANGLE_DEG) if reported is not None else None,
@@ -175,24 +234,51 @@ class Dashboard:
                               "inference": _r(rec.inference_ms, 3)},
                 "run_time_s": self._run_time(conn) if conn is not None else None,
             }
-        if pictures_shown is not None and image is not None and pictures_shown != str(image[0]):
-            out["pictures"] = self.pictures(image)
         return out
 
-    def pictures(self, image) -> dict | None:
+    def _error_origin(self, now: float) -> dict | None:
+        """Which connection the last error came from, how long ago, and whether it is still connected."""
+        last = self._last_error
+        if last is None:
+            return None
+        sid, at, _ = last
+        return {"sid": sid, "age_s": round(now - at, 1), "connected": sid in self.server.connections}
+
+    def pictures_for(self, pictures_shown: str | None) -> dict | None:
+        """The pictures for a page that shows those of frame `pictures_shown` ('none': none yet):
+        the latest ones handed out if they are newer, new ones if PICTURE_MS has passed, else
+        None (the page keeps what it has)."""
+        if pictures_shown is None:
+            return None
+        try:
+            shown = int(pictures_shown)
+        except ValueError:
+            shown = 0               # 'none' (or junk): the page has no pictures
+        image = self._image
+        if image is None or image[0] <= shown:
+            return None
+        current = self._pictures
+        if current is None or time.monotonic() - self._render_at >= PICTURE_MS / 1e3:
+            made = self._make_pictures(image)
+            current = made or current
+        if current is None or current["seq"] <= shown:
+            return None
+        return current
+
+    def _make_pictures(self, image) -> dict | None:
         """Frame `image`'s camera picture (the telemetry's own base64: no decode, no encode) and
         its model input (rendered once, in a native thread), as data URLs."""
         seq, _, data = image
+        self._pin(image)
         camera_b64 = data["image"]
         rendered = self.model_input(seq)
         if rendered is None or rendered[0] != seq:
             return None
-        if self._input_b64 is None or self._input_b64[0] != seq:
-            self._input_b64 = (seq, base64.b64encode(rendered[1]).decode("ascii"))
         self.camera_served += 1
         head = base64.b64decode(camera_b64[:12])
-        return {"seq": seq, "camera": f"data:{_image_type(head)};base64,{camera_b64}",
-                "input": f"data:image/bmp;base64,{self._input_b64[1]}"}
+        self._pictures = {"seq": seq, "camera": f"data:{_image_type(head)};base64,{camera_b64}",
+                          "input": f"data:image/bmp;base64,{rendered[2]}"}
+        return self._pictures
 
     def _connection(self, conn) -> dict:
         st = conn.stats
@@ -250,37 +336,55 @@ class Dashboard:
             self.camera_served += 1
         return found
 
-    def model_input(self, seq: int | None) -> tuple[int, bytes] | None:
+    def model_input(self, seq: int | None) -> tuple[int, bytes, str] | None:
+        """(seq, BMP, base64 of the BMP) of frame seq's model input (the latest frame when seq is
+        not pinned). At most one render per PICTURE_MS for all clients together: a request
+        sooner gets the last rendered frame (its seq says which)."""
         cached = self._input_img
-        if cached is not None and cached[0] == seq:
+        if cached is not None and (cached[0] == seq or
+                                   time.monotonic() - self._render_at < PICTURE_MS / 1e3):
             return cached
         found = self._frame_bytes(seq)
         if found is None:
-            return None
+            return cached
         seq, jpeg = found
-        img = self._offload(self._render, seq, jpeg)
-        if img is None:
-            return None
-        self._input_img = (seq, img)
+        self._render_at = time.monotonic()
+        rendered = self._offload(self._render, seq, jpeg)
+        if rendered is None:
+            return cached
+        self._input_img = (seq, *rendered)
         return self._input_img
 
-    def _render(self, seq: int, jpeg: bytes) -> bytes | None:
-        """In a native thread: one render per frame, however many pages ask at once."""
+    def _render(self, seq: int, jpeg: bytes) -> tuple[bytes, str] | None:
+        """In a native thread at the lowest CPU priority (the frame path comes first): one render
+        per frame, however many pages ask at once; the base64 text is made here too."""
+        self._lower_priority()
         with self._render_lock:
             cached = self._input_img
             if cached is not None and cached[0] == seq:
-                return cached[1]
+                return cached[1], cached[2]
             try:
                 img = model_input_bmp(jpeg, self.server.pilot.spec)
             except Exception:  # noqa: BLE001 - a page must never take the server down
                 log.warning("dashboard: could not render frame %d", seq, exc_info=True)
                 return None
             self.renders += 1
-            return img
+            return img, base64.b64encode(img).decode("ascii")
+
+    def _lower_priority(self) -> None:
+        """Nice 19 for the calling native thread (Linux: a thread's own priority), once per thread."""
+        tid = threading.get_native_id()
+        if tid in self._niced_threads:
+            return
+        self._niced_threads.add(tid)
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, 19)
+        except (AttributeError, OSError):        # not Linux, or not allowed: the render still works
+            pass
 
     # ------------------------------------------------------------------ Flask routes
     def register(self, app) -> None:
-        from flask import Response, jsonify, request
+        from flask import Response, request
 
         def respond(body, mimetype: str, **extra) -> Response:
             resp = Response(body, mimetype=mimetype)
@@ -303,9 +407,7 @@ class Dashboard:
 
         def state():
             _no_delay(request.environ)
-            resp = jsonify(self.state(request.args.get("pictures")))
-            resp.headers.update(COMMON_HEADERS)
-            return resp
+            return respond(self.state_json(request.args.get("pictures")), "application/json")
 
         app.add_url_rule("/dashboard.json", "dashboard_json", state)
         app.add_url_rule("/dashboard.js", "dashboard_js",
@@ -313,7 +415,8 @@ class Dashboard:
         app.add_url_rule("/dashboard.css", "dashboard_css",
                          lambda: respond(PAGE_CSS, "text/css"))
         app.add_url_rule("/dashboard/camera.jpg", "dashboard_camera", lambda: image(self.camera(seq_arg())))
-        app.add_url_rule("/dashboard/input.bmp", "dashboard_input", lambda: image(self.model_input(seq_arg())))
+        app.add_url_rule("/dashboard/input.bmp", "dashboard_input",
+                         lambda: image((lambda r: r[:2] if r else None)(self.model_input(seq_arg()))))
 
     def page(self):
         from flask import Response

@@ -1,8 +1,10 @@
 """The dashboard page (drive_server.dashboard): static HTML, CSS and JS, no client text in them.
 
-The page polls /dashboard.json?pictures=SEQ every POLL_MS (after each answer); SEQ is the frame
-whose pictures it shows, and the answer carries the latest frame's two pictures (data URLs) only
-when that is another frame: one request per update.
+The page polls /dashboard.json every POLL_MS (after each answer), and at most once per PICTURE_MS
+it adds ?pictures=SEQ (SEQ: the frame whose pictures it shows); the answer then carries the
+latest pictures (data URLs) when they are of a newer frame: one request per update. While the
+page is hidden (another tab, a minimised window: the Page Visibility API) it sends nothing, and
+it polls again at once when it is shown.
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
 """
@@ -24,8 +26,9 @@ PAGE_HTML = """<!doctype html>
   <section class="card wide">
     <h2>Camera, as received <small>(yellow box: the model's crop)</small></h2>
     <div class="frame"><img id="camera" alt="latest camera frame"><div id="crop"></div></div>
-    <p class="caption">frame <span id="frame-seq">–</span> · t <span id="frame-time">–</span> s ·
-      <span id="frame-event">–</span> · <span id="frame-sid" class="path">–</span></p>
+    <p class="caption">frame <span id="frame-seq">–</span> of connection <span id="frame-sid" class="path">–</span>
+      (its own count, as in its row below and its run log) · t <span id="frame-time">–</span> s ·
+      <span id="frame-event">–</span></p>
   </section>
   <section class="card wide">
     <h2>Model input <small>(what the network sees)</small></h2>
@@ -83,7 +86,7 @@ PAGE_HTML = """<!doctype html>
   <section class="card">
     <h2>Errors</h2>
     <p class="big"><span id="errors">–</span> <small>frames with an error</small></p>
-    <p class="k">last error</p>
+    <p class="k">last error <span id="last-error-from"></span></p>
     <pre id="last-error" class="error">–</pre>
     <p class="k">this frame</p>
     <pre id="frame-error" class="error">–</pre>
@@ -122,10 +125,11 @@ h2 small { text-transform:none; letter-spacing:0; font-weight:400; }
 .pill.live { background:#174d2e; color:#6ff0a4; } .pill.wait { background:#3b3415; color:#ffd65c; }
 .pill.down { background:#4d1717; color:#ff8c8c; }
 main { display:grid; grid-template-columns:repeat(auto-fill, minmax(300px, 1fr)); gap:12px; padding:12px 16px; }
-.card { background:var(--card); border:1px solid var(--line); border-radius:8px; padding:10px 12px; min-width:0; }
+.card { background:var(--card); border:1px solid var(--line); border-radius:8px; padding:10px 12px; min-width:0;
+  contain:layout paint; }
 .card.wide { grid-column:span 2; }
 @media (max-width: 700px) { .card.wide { grid-column:span 1; } }
-.frame { position:relative; width:100%; aspect-ratio:2/1; background:#000; }
+.frame { position:relative; width:100%; aspect-ratio:2/1; background:#000; overflow:hidden; }
 .frame img, .input img { position:absolute; inset:0; width:100%; height:100%; }
 #crop { position:absolute; border:2px solid #ffe14d; box-shadow:0 0 0 9999px rgba(0,0,0,.28); pointer-events:none; }
 .input { position:relative; width:100%; aspect-ratio:200/66; background:#000; }
@@ -160,6 +164,7 @@ svg text { fill:var(--dim); font-size:10px; }
 pre.error { white-space:pre-wrap; word-break:break-all; margin:0 0 6px; padding:6px; background:#0d1117;
   border-radius:4px; min-height:1.6em; font-size:12px; color:var(--bad); }
 pre.error.none { color:var(--dim); }
+pre.error.old { color:var(--dim); text-decoration:line-through; }
 table.conns { width:100%; border-collapse:collapse; font-size:12px; }
 .conns th, .conns td { text-align:left; padding:3px 6px; border-bottom:1px solid var(--line); }
 .conns td { font-family:ui-monospace, monospace; word-break:break-all; }
@@ -173,8 +178,10 @@ PAGE_JS = r"""
 "use strict";
 (function () {
   const $ = (id) => document.getElementById(id);
-  let pollMs = 100;
+  let pollMs = 100, pictureMs = 250;
   let shownSeq = null;        // frame whose pictures are on the page
+  let lastPictureAsk = -1e9;  // performance.now() when pictures were last asked for
+  let timer = null, polling = false;
   let lastFrameSeq = null, lastFrameChange = 0;
   const updateTimes = [];
 
@@ -223,10 +230,12 @@ PAGE_JS = r"""
     $("input").src = p.input;
     shownSeq = p.seq;
     document.body.dataset.imageSeq = String(p.seq);
+    document.body.dataset.pictureUpdates = String(Number(document.body.dataset.pictureUpdates || 0) + 1);
   }
 
   function render(s) {
     pollMs = (s.server && s.server.poll_ms) || pollMs;
+    pictureMs = (s.dashboard && s.dashboard.picture_ms) || pictureMs;
     const m = s.model;
     setText("model-arch", m.arch);
     setText("model-runtime", m.runtime + " on " + m.device + (m.threads ? ", " + m.threads + " thread(s)" : ""));
@@ -245,7 +254,7 @@ PAGE_JS = r"""
 
     const f = s.frame;
     if (f) {
-      setText("frame-seq", f.seq);
+      setText("frame-seq", f.number === null || f.number === undefined ? "–" : f.number);
       setText("frame-time", num(f.time_s, 2));
       setText("frame-event", f.event);
       setText("frame-sid", f.sid);
@@ -291,6 +300,10 @@ PAGE_JS = r"""
     setText("errors", s.errors);
     setText("last-error", s.last_error || "none");
     $("last-error").classList.toggle("none", !s.last_error);
+    const from = s.last_error_from;
+    $("last-error").classList.toggle("old", !!(s.last_error && from && !from.connected));
+    setText("last-error-from", !s.last_error || !from ? "" : "(connection " + from.sid + ", " +
+            (from.connected ? "connected" : "ended") + ", " + duration(from.age_s) + " ago)");
     setText("log-faults", s.log_faults ? s.log_faults + ": " + s.last_log_fault : "none");
     $("log-faults").classList.toggle("none", !s.log_faults);
     setText("n-connections", s.connections.length);
@@ -330,18 +343,35 @@ PAGE_JS = r"""
   }
 
   async function poll() {
+    timer = null;
+    if (document.hidden || polling) return;       // hidden: nothing is sent until it is shown
+    polling = true;
     const t0 = performance.now();
+    let url = "/dashboard.json";
+    if (t0 - lastPictureAsk >= pictureMs) {        // pictures at a lower rate than the numbers
+      lastPictureAsk = t0;
+      url += "?pictures=" + (shownSeq === null ? "none" : shownSeq);
+    }
     try {
-      const r = await fetch("/dashboard.json?pictures=" + (shownSeq === null ? "none" : shownSeq),
-                            { cache: "no-store" });
+      const r = await fetch(url, { cache: "no-store" });
       if (!r.ok) throw new Error("HTTP " + r.status);
       render(await r.json());
       counted();
     } catch (e) {
       setStatus("down", "server unreachable");
     }
-    setTimeout(poll, Math.max(0, pollMs - (performance.now() - t0)));
+    polling = false;
+    if (!document.hidden) timer = setTimeout(poll, Math.max(0, pollMs - (performance.now() - t0)));
   }
+  document.addEventListener("visibilitychange", () => {
+    document.body.dataset.visibility = document.visibilityState;
+    if (document.hidden) {
+      if (timer !== null) { clearTimeout(timer); timer = null; }
+      setStatus("wait", "paused while hidden");
+    } else if (timer === null && !polling) {
+      poll();
+    }
+  });
   poll();
 })();
 """

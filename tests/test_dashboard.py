@@ -20,9 +20,11 @@ from drive_server import protocol
 from drive_server.simclient import SimulatorClient
 
 from chromium_cdp import Chromium, find_chromium
+from drive_server.dashboard import PICTURE_MS
 from conftest import start_server, wait_for
 
 HOSTILE = "<img src=x onerror=alert(1)>"
+STATE_WAIT_S = 0.06          # longer than dashboard.STATE_CACHE_S: the next answer is a fresh one
 
 
 class FrameStream(threading.Thread):
@@ -143,6 +145,7 @@ def test_pictures_are_the_received_frame_and_the_pilots_model_input(dash_server,
     bmp = inp.read()
     assert inp.headers["Content-Type"] == "image/bmp" and inp.headers["X-Frame-Seq"] == str(seq)
     assert get(dash_server, f"/dashboard/input.bmp?seq={seq}").read() == bmp
+    time.sleep(STATE_WAIT_S)
     assert state(dash_server)["dashboard"]["renders"] == before + 1          # made once per frame
     shown = cv2.imdecode(np.frombuffer(bmp, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     spec = load_checkpoint(Path(s["model"]["checkpoint"])).preprocess
@@ -157,7 +160,7 @@ def test_the_page_gets_both_pictures_in_its_poll_only_for_a_new_frame(dash_serve
 
     s = json.loads(get(dash_server, "/dashboard.json?pictures=none").read())
     p = s["pictures"]
-    assert p["seq"] == s["image_seq"]
+    assert p["seq"] >= s["image_seq"]           # the numbers may be up to STATE_CACHE_S old
     assert p["camera"].startswith("data:image/jpeg;base64,") and p["input"].startswith("data:image/bmp;base64,")
     jpeg = base64.b64decode(p["camera"].split(",", 1)[1], validate=True)
     assert jpeg in fixture_frames                      # the simulator's own bytes
@@ -169,6 +172,82 @@ def test_the_page_gets_both_pictures_in_its_poll_only_for_a_new_frame(dash_serve
     last = state(dash_server)["image_seq"]
     assert "pictures" not in json.loads(get(dash_server, f"/dashboard.json?pictures={last}").read())
     assert "pictures" not in state(dash_server)        # numbers only, unless asked
+
+
+def test_pictures_change_at_most_every_picture_ms(dash_server, stream):
+    """Frames at 40/s and a client asking for pictures at ~25/s: new pictures (and renders of the
+    model input) at most once per PICTURE_MS; the numbers still change at every poll."""
+    from drive_server.dashboard import PICTURE_MS
+
+    before = state(dash_server)["dashboard"]["renders"]
+    shown, changes, seqs = "none", 0, set()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.0:
+        s = json.loads(get(dash_server, f"/dashboard.json?pictures={shown}").read())
+        if "pictures" in s:
+            changes += 1
+            shown = s["pictures"]["seq"]
+        seqs.add(s["frame"]["seq"])
+        time.sleep(0.04)
+    elapsed = time.monotonic() - t0
+    time.sleep(0.06)
+    renders = state(dash_server)["dashboard"]["renders"] - before
+    limit = int(elapsed * 1000 / PICTURE_MS) + 1
+    assert 3 <= changes <= limit, (changes, limit)
+    assert 1 <= renders <= limit, (renders, limit)
+    assert len(seqs) > 2 * changes           # numbers of many more frames than pictures
+
+
+def test_json_answer_is_reused_for_a_short_time(dash_server, stream):
+    """A client polling in a loop gets the same answer for STATE_CACHE_S: the server makes at
+    most one answer per STATE_CACHE_S however fast it is asked."""
+    from drive_server.dashboard import STATE_CACHE_S
+
+    bodies = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.5:
+        bodies.append(get(dash_server, "/dashboard.json").read())
+    elapsed = time.monotonic() - t0
+    distinct = len(set(bodies))
+    assert len(bodies) > distinct, "no answer was reused"
+    assert distinct <= elapsed / STATE_CACHE_S + 2, (distinct, len(bodies))
+    json.loads(bodies[-1])                       # still the strict JSON the page reads
+
+
+def test_caption_frame_number_is_the_connections_count(dash_server, stream):
+    """The caption's frame number is the connection's own count: the number its table row shows
+    (and its run log's `frame` column), not the server's count over every connection."""
+    time.sleep(STATE_WAIT_S)
+    s = state(dash_server)
+    f, (row,) = s["frame"], s["connections"]
+    assert f["sid"] == row["sid"] and f["number"] == row["frames"]
+    assert f["seq"] > f["number"]           # the module's earlier connections count in seq only
+
+
+def test_an_earlier_connections_error_is_marked_as_such(dash_server, fixture_frames):
+    first = FrameStream(dash_server.host, dash_server.port, fixture_frames, fps=40)
+    first.start()
+    assert first.connected.wait(20), first.error
+    marker = "earlier-connection-error"
+    first.extra.append({"steering_angle": "0", "throttle": "0", "speed": marker, "image": "x"})
+    s = wait_for(lambda: (lambda v: v if marker in v["last_error"] else None)(state(dash_server)),
+                 timeout_s=20, what="the first connection's error")
+    sid = s["last_error_from"]["sid"]
+    assert s["last_error_from"]["connected"] is True and sid in [c["sid"] for c in s["connections"]]
+    first.stop()
+    second = FrameStream(dash_server.host, dash_server.port, fixture_frames, fps=40)
+    second.start()
+    try:
+        assert second.connected.wait(20), second.error
+        wait_for(lambda: second.sent >= 5, timeout_s=20, what="the second connection's frames")
+        time.sleep(1.1)
+        s = state(dash_server)
+        assert marker in s["last_error"]
+        frm = s["last_error_from"]
+        assert frm["sid"] == sid and frm["connected"] is False and frm["age_s"] >= 1.0
+        assert sid not in [c["sid"] for c in s["connections"]]
+    finally:
+        second.stop()
 
 
 def test_other_origins_and_hosts_are_refused(dash_server):
@@ -250,6 +329,23 @@ def page_values(browser: Chromium) -> dict:
     return browser.evaluate(PAGE_VALUES_JS)
 
 
+# What the browser does when a tab goes to the background or comes back (Page Visibility API)
+SET_VISIBILITY_JS = """(() => {
+    Object.defineProperty(document, 'visibilityState', {value: '%s', configurable: true});
+    Object.defineProperty(document, 'hidden', {value: %s, configurable: true});
+    document.dispatchEvent(new Event('visibilitychange'));
+    return document.visibilityState;
+})()"""
+
+
+def _polls_over(sp, seconds: float) -> int:
+    """Requests for /dashboard.json that others made during `seconds` (ours excluded)."""
+    time.sleep(STATE_WAIT_S)
+    p0 = state(sp)["dashboard"]["polls"]
+    time.sleep(seconds)
+    return state(sp)["dashboard"]["polls"] - p0 - 1
+
+
 def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixture_frames, tmp_path):
     browser = open_chromium()
     fs = FrameStream(dash_server.host, dash_server.port, fixture_frames, fps=30)
@@ -266,6 +362,8 @@ def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixtur
         assert int(later["telemetry"]) > int(first["telemetry"])
         assert later["rate"] >= 5, f"only {later['rate']} updates/s"
         assert later["updates"] - first["updates"] >= 12                   # >= 5/s over 2.5 s
+        pictures = later["pictureUpdates"] - first["pictureUpdates"]      # pictures at <= 1 per PICTURE_MS
+        assert 3 <= pictures <= int(2.5 * 1000 / PICTURE_MS) + 2, pictures
         assert later["status"] == "live" and later["rows"] == 1 and later["spark"] > 10
         for key in ("speed", "p50", "fps", "steer"):
             assert later[key] not in ("", "–"), (key, later)
@@ -281,6 +379,16 @@ def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixtur
         assert browser.evaluate("document.getElementById('last-error').children.length") == 0
         errors = [e for e in browser.page_errors() if "favicon" not in e]
         assert not errors, errors
+
+        # hidden (another tab, a minimised window): the page sends nothing; shown: it polls again
+        browser.evaluate(SET_VISIBILITY_JS % ("hidden", "true"))
+        time.sleep(0.3)                       # a request in flight finishes
+        polls = _polls_over(dash_server, 1.5)
+        assert polls == 0, f"{polls} polls while hidden"
+        assert page_values(browser)["status"] == "paused while hidden"
+        browser.evaluate(SET_VISIBILITY_JS % ("visible", "false"))
+        polls = _polls_over(dash_server, 1.0)
+        assert polls >= 5, f"only {polls} polls/s once shown again"
     finally:
         fs.stop()
         browser.close()
