@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 import socket
 import time
@@ -81,12 +82,18 @@ class TransportSettings:
     max_websockets: int = 32         # WebSocket sessions at once; more: the least recently driving one goes
     header_timeout_s: float = 10.0   # a request line and its headers must arrive within this
     socket_timeout_s: float = 10.0   # any read or write of the HTTP phase waiting longer closes it
+    request_timeout_s: float = 20.0  # a whole non-WebSocket request, head to the response's end
+    send_timeout_s: float = 5.0      # one reply written to a WebSocket; longer: that WebSocket is closed
+    websocket_send_buffer_bytes: int = 64 * 1024   # SO_SNDBUF of a WebSocket (replies are ~60 bytes)
+    streaming_s: float = 5.0         # a session with a telemetry this recent is never displaced
 
     def __post_init__(self) -> None:
-        for name in ("max_message_bytes", "max_fragments", "max_connections", "max_websockets"):
+        for name in ("max_message_bytes", "max_fragments", "max_connections", "max_websockets",
+                     "websocket_send_buffer_bytes"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
-        if not (self.header_timeout_s > 0 and self.socket_timeout_s > 0):
+        if not all(t > 0 for t in (self.header_timeout_s, self.socket_timeout_s, self.request_timeout_s,
+                                   self.send_timeout_s, self.streaming_s)):
             raise ValueError("timeouts must be positive")
 
     @property
@@ -134,6 +141,23 @@ class BadPacketPacer:
         return self.pause_s if self._count > self.free else 0.0
 
 
+class NotUtf8Text(str):
+    """A text frame whose bytes are not UTF-8 (its text with U+FFFD where they were): wait()
+    drops it. eventlet decodes text frames outside every handler, so such a frame used to end
+    the connection with 1011, no reply and no log line."""
+
+
+class _TolerantUtf8:
+    """The decoder of a text message: strict UTF-8, or a NotUtf8Text (never an exception)."""
+
+    @staticmethod
+    def decode(data: bytes, final: bool = False) -> str:
+        try:
+            return data.decode("utf-8")
+        except UnicodeDecodeError:
+            return NotUtf8Text(data.decode("utf-8", "replace"))
+
+
 class CappedWebSocket(_ews.RFC6455WebSocket):
     """eventlet's RFC 6455 WebSocket with whole-buffer unmasking and a whole-message cap.
 
@@ -160,6 +184,8 @@ class CappedWebSocket(_ews.RFC6455WebSocket):
         # of the whole message and its number of fragments are checked after each frame, adding
         # only the new chunks (linear in the message).
         message = super()._recv_frame(message)
+        if message.opcode == 1 and message.decoder is not None:
+            message.decoder = _TolerantUtf8    # the whole message is decoded once, at its end
         if not message.opcode & 8:
             counted = getattr(message, "_chunks_counted", 0)
             total = getattr(message, "_bytes_counted", 0) + sum(len(c) for c in message.data[counted:])
@@ -214,6 +240,8 @@ def engine_packet_problem(message) -> str:
     is base64. Those are tried here with every exception caught."""
     if isinstance(message, (bytes, bytearray, memoryview)):
         return f"binary frame of {len(message)} bytes (the simulator sends text frames only)"
+    if isinstance(message, NotUtf8Text):
+        return f"text frame of {len(message)} characters that is not UTF-8"
     if not message:
         return "empty frame"
     if message[0] != "b" and (len(message) == 1 or "0" <= message[1] <= "9"):
@@ -273,9 +301,14 @@ def websocket_wsgi_class(settings: TransportSettings, server: "SimulatorSocketSe
 
         def __call__(self, environ, start_response):
             try:
-                environ["eventlet.input"].get_socket().setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock = environ["eventlet.input"].get_socket()
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                # A bounded send buffer (the kernel would grow it to 4 MB): a client that does
+                # not read is found within send_timeout_s of ~1,000 replies, not of 4 MB of them,
+                # and holds that much kernel memory at most.
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, settings.websocket_send_buffer_bytes)
             except (KeyError, AttributeError, OSError) as exc:
-                log.debug("TCP_NODELAY not set: %s", exc)
+                log.debug("TCP_NODELAY / SO_SNDBUF not set: %s", exc)
             try:
                 return super().__call__(environ, start_response)
             except Exception:  # noqa: BLE001
@@ -299,10 +332,28 @@ class _HeaderTimeout(BaseException):
     """The request head did not arrive in time (raised by GuardedHttpProtocol's timer)."""
 
 
+class _RequestTimeout(BaseException):
+    """A non-WebSocket request took longer than request_timeout_s (GuardedHttpProtocol's timer)."""
+
+
+class SendError(OSError):
+    """A reply could not be written whole to a WebSocket (an error or send_timeout_s): that
+    WebSocket has been closed, since the bytes already written may end mid-frame."""
+
+
+def _is_websocket_request(environ) -> bool:
+    path = environ.get("PATH_INFO", "")
+    return ((path == "/socket.io" or path.startswith("/socket.io/"))
+            and environ.get("HTTP_UPGRADE", "").lower() == "websocket")
+
+
 def http_protocol_class(settings: TransportSettings) -> type:
     """eventlet.wsgi's HttpProtocol for one server: at most settings.max_connections served at
-    once (one more gets 503 and is closed), and a request line + headers that take longer than
-    settings.header_timeout_s (idle, half-open or drip-fed connections) close the connection."""
+    once; when full, the connection that has waited longest for its request head makes room,
+    else the oldest non-WebSocket request, else the newcomer gets 503. A request line + headers
+    that take longer than settings.header_timeout_s (idle, half-open or drip-fed connections)
+    and a non-WebSocket request that takes longer than settings.request_timeout_s close the
+    connection; a request body is never drained (the connection closes after the response)."""
 
     class GuardedHttpProtocol(eventlet.wsgi.HttpProtocol):
         active = 0          # connections being served (class-wide: one class per server)
@@ -311,19 +362,25 @@ def http_protocol_class(settings: TransportSettings) -> type:
         displaced = 0
         _counted = False    # this connection holds one of the served slots
         waiting: dict = {}  # connections still waiting for a request head, oldest first
+        busy: dict = {}     # connections in a non-WebSocket request (head read), oldest first
         _head_timer = None
+        _request_timer = None
 
         def handle(self):
             cls = type(self)
-            if cls.active >= settings.max_connections and cls.waiting:
+            pool = cls.waiting or cls.busy
+            if cls.active >= settings.max_connections and pool:
                 # Full: the connection that has waited longest without sending a request makes
-                # room, so that idle or half-open sockets cannot lock a simulator out.
-                oldest = next(iter(cls.waiting.values()))
-                cls.waiting.pop(id(oldest), None)
+                # room, so that idle or half-open sockets cannot lock a simulator out; then the
+                # oldest plain HTTP request (a dripped body, a slow reader of /status). A
+                # WebSocket is never displaced here (max_websockets decides among those).
+                oldest = next(iter(pool.values()))
+                pool.pop(id(oldest), None)
                 cls.displaced += 1
                 greenio.shutdown_safe(oldest.connection)
-                oldest._counted = False     # its slot is free now, not when its greenthread next runs
-                cls.active -= 1
+                if oldest._counted:
+                    oldest._counted = False     # its slot is free now, not when its greenthread next runs
+                    cls.active -= 1
             if cls.active >= settings.max_connections:
                 cls.refused += 1
                 if cls.refused <= LOGGED_REFUSALS or cls.refused % 1000 == 0:
@@ -355,17 +412,37 @@ def http_protocol_class(settings: TransportSettings) -> type:
                 log.debug("%s: no complete request head in %.0f s; closed", self.client_address,
                           settings.header_timeout_s)
                 self.close_connection = True
+            except _RequestTimeout:
+                cls.timed_out += 1
+                log.warning("%s: request not done in %.0f s; closed", self.client_address[0] if
+                            self.client_address else "?", settings.request_timeout_s)
+                self.close_connection = True
             finally:
                 self._head_timer.cancel()
+                if self._request_timer is not None:
+                    self._request_timer.cancel()
+                    self._request_timer = None
                 cls.waiting.pop(id(self), None)
+                cls.busy.pop(id(self), None)
 
         def get_environ(self):
+            cls = type(self)
             if self._head_timer is not None:
-                self._head_timer.cancel()      # the head is complete: the response may take its time
-            type(self).waiting.pop(id(self), None)
-            return super().get_environ()
+                self._head_timer.cancel()      # the head is complete: now the request's own deadline
+            cls.waiting.pop(id(self), None)
+            environ = super().get_environ()
+            if not _is_websocket_request(environ):
+                self._request_timer = eventlet.Timeout(settings.request_timeout_s, _RequestTimeout())
+                cls.busy[id(self)] = self
+                if environ.get("CONTENT_LENGTH", "0") not in ("", "0") or "chunked" in \
+                        environ.get("HTTP_TRANSFER_ENCODING", "").lower():
+                    # No route reads a body: answer, then close instead of draining it (a body
+                    # dripped one byte at a time would hold the connection for as long as it lasts).
+                    self.close_connection = 1
+            return environ
 
     GuardedHttpProtocol.waiting = {}
+    GuardedHttpProtocol.busy = {}
     return GuardedHttpProtocol
 
 
@@ -388,19 +465,28 @@ class SimulatorSocketServer(socketio.Server):
         self.on_unparseable_telemetry = on_unparseable_telemetry
         self.on_websocket_open = on_websocket_open
         self.websockets: dict[str, CappedWebSocket] = {}    # open WebSockets, oldest first
-        self.last_telemetry: dict[str, int] = {}            # sid -> sequence number of its last telemetry
-        self._telemetry_seq = 0
+        self.last_telemetry: dict[str, float] = {}          # sid -> time.monotonic() of its last telemetry
         self.displaced = 0
+        self.refused_websockets = 0
+        self.send_failures = 0
         # engineio keeps its driver table shared between servers: give this one its own copy.
         self.eio._async = dict(self.eio._async, websocket=websocket_wsgi_class(settings, self))
 
     # ------------------------------------------------------------------ WebSocket sessions
     def websocket_opened(self, sid: str, ws) -> bool:
-        """Admit a new WebSocket (False: refuse it). When max_websockets are open, the session
-        whose last telemetry is the oldest (never one first) is closed to make room."""
+        """Admit a new WebSocket (False: refuse it, the caller closes it with 1013). When
+        max_websockets are open, the session whose last telemetry is the oldest (never one first)
+        is closed to make room, unless it is streaming (a telemetry in the last streaming_s):
+        a simulator that drives is never displaced, the newcomer is refused instead."""
         if len(self.websockets) >= self.settings.max_websockets:
-            victim = min(self.websockets, key=lambda s: self.last_telemetry.get(s, -1), default=None)
+            recent = time.monotonic() - self.settings.streaming_s
+            idle = [s for s in self.websockets if self.last_telemetry.get(s, -math.inf) < recent]
+            victim = min(idle, key=lambda s: self.last_telemetry.get(s, -math.inf), default=None)
             if victim is None:
+                self.refused_websockets += 1
+                if self.refused_websockets <= LOGGED_REFUSALS or self.refused_websockets % 1000 == 0:
+                    log.warning("%d WebSocket sessions open, all streaming: a new one refused (1013; %d so far)",
+                                len(self.websockets), self.refused_websockets)
                 return False
             self.displaced += 1
             log.warning("%d WebSocket sessions open: closing %s (least recently driving) for a new one",
@@ -428,8 +514,28 @@ class SimulatorSocketServer(socketio.Server):
         if ws is None:
             return False
         text = _sio_packet.Packet(_sio_packet.EVENT, data=[event, payload], namespace="/").encode()
-        ws.send("4" + text)
+        timer = eventlet.Timeout(self.settings.send_timeout_s)
+        try:
+            ws.send("4" + text)
+        except eventlet.Timeout as exc:
+            if exc is not timer:
+                raise
+            self._drop_websocket(sid, ws)
+            raise SendError(f"not written in {self.settings.send_timeout_s:g} s (a client that does not read); "
+                            "WebSocket closed") from None
+        except OSError as exc:
+            self._drop_websocket(sid, ws)
+            raise SendError(f"{exc.strerror or exc}; WebSocket closed") from None
+        finally:
+            timer.cancel()
         return True
+
+    def _drop_websocket(self, sid: str, ws) -> None:
+        """Close sid's WebSocket after a failed send: part of a frame may be on the wire, so
+        nothing more may be written to it (its reader ends the session)."""
+        self.send_failures += 1
+        self.websockets.pop(sid, None)
+        greenio.shutdown_safe(ws.socket)
 
     # ------------------------------------------------------------------ packets
     def _handle_event(self, sid, namespace, id, data):
@@ -439,8 +545,7 @@ class SimulatorSocketServer(socketio.Server):
             log.info("%s: event outside the default namespace; joining it again", sid)
             self._handle_connect(sid, "/")
         if data and data[0] == "telemetry":
-            self._telemetry_seq += 1
-            self.last_telemetry[sid] = self._telemetry_seq
+            self.last_telemetry[sid] = time.monotonic()
         return super()._handle_event(sid, namespace, id, data)
 
     def _handle_eio_message(self, sid, data):
