@@ -701,7 +701,8 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
             j = res["judges"]
             log.info("%s on %s: %d interventions (%.1f /km), autonomy %.1f %%, first at %s s; road centre %s, "
                      "departures %s (%.0f steps/s)", name, ref.name, res["interventions"], res["interventions_per_km"],
-                     res["autonomy_pct"], res["first_intervention_s"],
+                     res["autonomy_pct"], None if res["first_intervention_s"] is None else
+                     round(res["first_intervention_s"], 2),
                      j.get("road_centre", {}).get("interventions"), j.get("road_departure", {}).get("interventions"),
                      res["frames_per_s"])
             results.append(res)
