@@ -67,6 +67,16 @@ def timestamp_name(camera: str, t: dt.datetime) -> str:
     return f"{camera}_{t.strftime('%Y_%m_%d_%H_%M_%S')}_{t.microsecond // 1000:03d}.jpg"
 
 
+def road_direction_rad(track, s_m: float) -> float:
+    """The road's direction at arc length s_m (world frame, counter-clockwise), interpolated
+    between the centre line's samples (their headings step by up to 0.04 rad on tight bends)."""
+    s_m = s_m % track.length_m
+    j = int(np.searchsorted(track.s, s_m, side="right") - 1) % track.n
+    t = min(max((s_m - track.s[j]) / max(track.seg_len[j], 1e-9), 0.0), 1.0)
+    h0 = float(track.heading[j])
+    return h0 + t * float(wrap_angle(track.heading[(j + 1) % track.n] - h0))
+
+
 def road_pose(world: World, camera: str = "center") -> dict:
     """Where `camera` is on the road now, exactly: its lateral offset from the centre line (m,
     + = right), its heading relative to the road direction (rad, + = yawed right, i.e. clockwise;
@@ -77,8 +87,8 @@ def road_pose(world: World, camera: str = "center") -> dict:
     c, s = math.cos(st.heading_rad), math.sin(st.heading_rad)
     x = st.x_m + c * cam.forward_m - s * cam.lateral_m
     y = st.y_m + s * cam.forward_m + c * cam.lateral_m
-    s_m, cte, idx = world.track.locate_many(np.array([[x, y]]), world.index)
-    heading = -float(wrap_angle(st.heading_rad - world.track.heading[int(idx[0])]))
+    s_m, cte, _ = world.track.locate_many(np.array([[x, y]]), world.index)
+    heading = -float(wrap_angle(st.heading_rad - road_direction_rad(world.track, float(s_m[0]))))
     return {"offset_m": round(float(cte[0]), 4), "heading_rad": round(heading, 5),
             "road_width_m": round(2.0 * world.track.half_width_m, 3), "confidence": 1.0,
             "s_m": round(float(s_m[0]), 3)}
