@@ -352,3 +352,35 @@ def test_command_refuses_bad_loop_options_in_one_line(args, message):
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and message in proc.stderr
+
+
+def test_a_driver_at_a_known_constant_offset_gives_that_road_offset(loop10):
+    ref = prepare_reference(FIX / "lake_a_40")
+    r = loop10.drive(reference_policy(loop10), ref, "human", views=False, judge="driver_path",
+                     road=_truth(ref, -0.6))
+    assert r.interventions == 0 and r.mean_abs_road_offset_m == pytest.approx(0.6, abs=1e-6)
+
+
+def test_command_reads_road_truth_from_models_road_json(tmp_path):
+    from models.road import RoadPose, write_json
+
+    rows = read_recording(FIX / "lake_a_40").rows
+    road = tmp_path / "road.json"
+    # the driver 1.5 m right of the centre on a 6 m road; the first 10 frames unknown
+    write_json([RoadPose(1.5, 0.0, 6.0, 1.0) if i >= 10 else RoadPose(None, None, None, 0.0) for i in range(len(rows))],
+               rows, road)
+    out = tmp_path / "cl.json"
+    proc = subprocess.run([sys.executable, "-m", "models.closedloop", "--data", str(FIX / "lake_a_40"),
+                           "--speed-mph", "10", "--baselines", "human,road_servo", "--road-json", str(road),
+                           "--json", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    human, servo = json.loads(out.read_text())
+    assert human["road_coverage_pct"] == 75.0
+    assert human["judges"]["road_centre"]["mean_abs_road_offset_m"] == pytest.approx(0.7, abs=0.05)
+    assert 5 <= human["judges"]["road_centre"]["fallback_frames"] <= 10
+    assert servo["judges"]["road_departure"]["interventions"] == 0 and servo["judges"]["driver_path"]["interventions"] >= 1
+    wrong = tmp_path / "short.json"
+    wrong.write_text(json.dumps(json.loads(road.read_text())[:20]))
+    proc = subprocess.run([sys.executable, "-m", "models.closedloop", "--data", str(FIX / "lake_a_40"),
+                           "--road-json", str(wrong)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "20 entries for 40 rows" in proc.stderr
