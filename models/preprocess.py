@@ -13,7 +13,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 FRAME_HEIGHT = 160
 FRAME_WIDTH = 320
@@ -195,6 +194,7 @@ def crop_resize(rgb: np.ndarray, spec: PreprocessSpec) -> np.ndarray:
 
 def to_input_tensor(images: np.ndarray | torch.Tensor, spec: PreprocessSpec) -> torch.Tensor:
     """uint8 (N, h, w, 3) or (h, w, 3) images from crop_resize -> normalized float32 (N, 3, h, w)."""
+    import torch  # imported here: reading specs and decoding frames needs no torch
     t = torch.as_tensor(images)
     if t.ndim == 3:
         t = t.unsqueeze(0)
