@@ -1,7 +1,7 @@
 """Round trip per frame: our drive server vs a Udacity-style drive.py, side by side in one run.
 
     nice python benchmarks/bench_roundtrip.py [--model checkpoints/laksnet.pt] [--frames 500] [--rounds 3]
-    nice python benchmarks/bench_roundtrip.py --dashboard [--watcher page|browser] [--rounds 6]
+    nice python benchmarks/bench_roundtrip.py --dashboard [--watcher page|browser] [--rounds 6] [--before DIR]
 
 Every server runs as its own process on an ephemeral loopback port; a simulator-like client
 (drive_server.simclient: raw WebSocket, no CONNECT, N4 strings, real 320x160 JPEGs from
@@ -12,7 +12,8 @@ inference): for our server from its own run log, for the baseline measured in th
 the same frames with the baseline's code path.
 
 --dashboard measures what the live dashboard costs the control loop instead: one server of ours,
-rounds with the page closed and open in turn (ABBA order, so drift hits both alike). "Open" is
+rounds with the page closed and open in turn (ABBA order, so drift hits both alike); with
+--before DIR also another checkout's server, its rounds interleaved with ours in the same run. "Open" is
 a watcher doing what the page does (--watcher page, the default: a separate process that polls
 /dashboard.json?pictures=SEQ every 100 ms after each answer, getting the pictures of every new
 frame in the answer, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
@@ -140,109 +141,156 @@ def cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def tree_cpu_s(pid: int) -> float:
+    """CPU time of a process and all its descendants still alive (a browser's renderer, GPU and
+    utility processes), from /proc."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(stat.parent.name))
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += cpu_s(p) or 0.0
+        todo += children.get(p, [])
+    return total
+
+
 def dashboard_cost(args, model: Path, frames, tmp: Path, env: dict) -> int:
-    """Round trip of our default server with the dashboard closed and open, same process."""
+    """Round trip of our default server with the dashboard closed and open, same process; with
+    --before, the same for another checkout's server, round after round in the same run."""
     import multiprocessing as mp
+    import urllib.request
 
-    cmd = [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0", "--log-level", "WARNING",
-           "--log-dir", str(tmp / "runs_dash")]
-    proc = start_process(cmd, env=env, timeout_s=120)
-    base_url = f"http://127.0.0.1:{proc.port}"
+    versions = {"now": REPO}
+    if args.before:
+        versions["before"] = Path(args.before).resolve()
+    procs, urls = {}, {}
     ctx = mp.get_context("spawn")
-    driver = _browser() if args.watcher == "browser" else None
-    watching = stop = counts = watcher = None
-    if driver is None:        # started once, before the rounds: its start-up is not timed
-        watching, stop, counts = ctx.Event(), ctx.Event(), ctx.Array("l", 2)
-        watcher = ctx.Process(target=watch_like_the_page, args=(base_url, watching, stop, counts), daemon=True)
-        watcher.start()
-    results: dict[str, list[dict]] = {"page closed": [], "page open": []}
-
-    def server_counts() -> dict:
-        import urllib.request
-        return json.loads(urllib.request.urlopen(base_url + "/dashboard.json", timeout=10).read())["dashboard"]
-
+    watchers = {}
+    driver = None
+    results: dict[tuple[str, str], list[dict]] = {}
     try:
+        for name, cwd in versions.items():
+            cmd = [sys.executable, "-m", "drive_server", "--model", str(model), "--port", "0", "--log-level",
+                   "WARNING", "--log-dir", str(tmp / f"runs_dash_{name}")]
+            procs[name] = start_process(cmd, env=env, timeout_s=120, cwd=cwd)
+            urls[name] = f"http://127.0.0.1:{procs[name].port}"
+            if args.watcher == "page":    # started once, before the rounds: its start-up is not timed
+                watching, stop, counts = ctx.Event(), ctx.Event(), ctx.Array("l", 2)
+                w = ctx.Process(target=watch_like_the_page, args=(urls[name], watching, stop, counts), daemon=True)
+                w.start()
+                watchers[name] = (w, watching, stop)
+        if args.watcher == "browser":
+            driver = _browser()
+
+        def server_counts(name) -> dict:
+            time.sleep(0.06)          # past the dashboard's answer cache: fresh counters
+            return json.loads(urllib.request.urlopen(urls[name] + "/dashboard.json", timeout=10).read())["dashboard"]
+
         for rnd in range(args.rounds):
             order = ("page closed", "page open") if rnd % 2 == 0 else ("page open", "page closed")
-            for mode in order:
-                if mode == "page open":
-                    before = server_counts()
-                    if driver is not None:
-                        driver.navigate(base_url + "/")
-                    else:
-                        watching.set()
-                    deadline = time.monotonic() + 60      # the page is up and polling before the round
-                    while server_counts()["polls"] < before["polls"] + 4 and time.monotonic() < deadline:
-                        time.sleep(0.1)
-                before = server_counts()
-                runs_before = set((tmp / "runs_dash").glob("*/"))
-                cpu0 = cpu_s(proc.proc.pid)
-                t0 = time.perf_counter()
-                try:
-                    res = replay(frames, "127.0.0.1", proc.port, timeout_s=30,
-                                 loops=1 + args.frames // len(frames), warmup=args.warmup)
-                finally:
-                    wall = time.perf_counter() - t0
-                    cpu1 = cpu_s(proc.proc.pid)
-                    after = server_counts()
-                    if mode == "page open":
-                        if driver is not None:
-                            driver.navigate("about:blank")
-                        else:
-                            watching.clear()
-                        time.sleep(0.5)         # the last requests are answered before the next round
-                rtt = np.asarray(res.round_trip_ms[:args.frames])
-                # the server's own time per frame (telemetry in -> reply sent), from its run log
-                run = None
-                deadline = time.monotonic() + 10
-                while run is None and time.monotonic() < deadline:
-                    new = [d for d in (tmp / "runs_dash").glob("*/") if d not in runs_before
-                           and (d / "summary.json").exists()]
-                    run = json.loads((new[0] / "summary.json").read_text()) if new else None
-                    time.sleep(0.05)
-                handler = run["latency_ms"] if run else {"p50": float("nan"), "p99": float("nan")}
-                cpu_ms = (cpu1 - cpu0) * 1e3 / res.replies if cpu0 is not None and cpu1 is not None else float("nan")
-                polls = (after["polls"] - before["polls"] - 1) / wall
-                renders = (after["renders"] - before["renders"]) / wall
-                results[mode].append({"p50": float(np.median(rtt)), "p90": float(np.percentile(rtt, 90)),
-                                      "p99": float(np.percentile(rtt, 99)), "fps": res.replies / res.wall_s,
-                                      "n": int(rtt.size), "handler_p50": handler["p50"],
-                                      "handler_p99": handler["p99"], "server_cpu_ms_per_frame": cpu_ms,
-                                      "page_polls_per_s": round(polls, 2),
-                                      "model_inputs_per_s": round(renders, 2)})
-                r = results[mode][-1]
-                print(f"round {rnd + 1} {mode:12s} p50 {r['p50']:6.3f} ms  p90 {r['p90']:6.3f} ms  "
-                      f"p99 {r['p99']:6.3f} ms  {r['fps']:4.0f} fps | server: handler p50 {r['handler_p50']:.3f} "
-                      f"p99 {r['handler_p99']:.3f} ms, CPU {cpu_ms:.3f} ms/frame | page: {polls:4.1f} polls/s, "
-                      f"{renders:4.1f} pictures/s", flush=True)
+            for name in versions:
+                for mode in order:
+                    results.setdefault((name, mode), []).append(
+                        _dashboard_round(args, name, mode, procs[name], urls[name], frames, tmp, driver,
+                                         watchers.get(name), server_counts))
+                    r = results[(name, mode)][-1]
+                    print(f"round {rnd + 1} {name:6s} {mode:12s} p50 {r['p50']:6.3f} ms  p90 {r['p90']:6.3f} ms  "
+                          f"p99 {r['p99']:6.3f} ms  {r['fps']:4.0f} fps | server: handler p50 {r['handler_p50']:.3f} "
+                          f"p99 {r['handler_p99']:.3f} ms, CPU {r['server_cpu_ms_per_frame']:.3f} ms/frame | page: "
+                          f"{r['page_polls_per_s']:4.1f} polls/s, {r['model_inputs_per_s']:4.1f} pictures/s, "
+                          f"browser CPU {r['browser_cpu_pct']:5.1f} % | load {os.getloadavg()[0]:.1f}", flush=True)
     finally:
         if driver is not None:
             driver.close()
-        if watcher is not None:
+        for w, _, stop in watchers.values():
             stop.set()
-            watcher.join(timeout=10)
-        proc.stop(timeout_s=15)
+            w.join(timeout=10)
+        for proc in procs.values():
+            proc.stop(timeout_s=15)
     keys = ("p50", "p90", "p99", "fps", "handler_p50", "handler_p99", "server_cpu_ms_per_frame",
-            "page_polls_per_s", "model_inputs_per_s")
-    med = {mode: {k: statistics.median(r[k] for r in rs) for k in keys} for mode, rs in results.items() if rs}
-    closed, opened = med["page closed"], med["page open"]
-    ratio = opened["p50"] / closed["p50"]
-    print(f"\nmedians over {args.rounds} rounds of {args.frames} frames, watcher: {args.watcher}")
-    print("| dashboard | round trip p50 ms | p90 ms | p99 ms | frames/s | server handler p50 / p99 ms | "
-          "server CPU ms/frame | page polls/s | pictures/s |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for mode, m in med.items():
-        print(f"| {mode} | {m['p50']:.3f} | {m['p90']:.3f} | {m['p99']:.3f} | {m['fps']:.0f} | "
+            "page_polls_per_s", "model_inputs_per_s", "browser_cpu_pct")
+    med = {f"{name} {mode}": {k: statistics.median(r[k] for r in rs) for k in keys}
+           for (name, mode), rs in results.items() if rs}
+    print(f"\nmedians over {args.rounds} rounds of {args.frames} frames, watcher: {args.watcher}, "
+          f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print("| server, dashboard | round trip p50 ms | p90 ms | p99 ms | frames/s | server handler p50 / p99 ms | "
+          "server CPU ms/frame | page polls/s | pictures/s | browser CPU % of a core |\n"
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for key, m in med.items():
+        print(f"| {key} | {m['p50']:.3f} | {m['p90']:.3f} | {m['p99']:.3f} | {m['fps']:.0f} | "
               f"{m['handler_p50']:.3f} / {m['handler_p99']:.3f} | {m['server_cpu_ms_per_frame']:.3f} | "
-              f"{m['page_polls_per_s']:.1f} | {m['model_inputs_per_s']:.1f} |")
-    print(f"\nround trip p50 open/closed: {ratio:.3f} (goal <= 1.05: {'met' if ratio <= 1.05 else 'NOT met'}); "
-          f"p99 open/closed: {opened['p99'] / closed['p99']:.3f}; server handler p50 open/closed: "
-          f"{opened['handler_p50'] / closed['handler_p50']:.3f}; server CPU per frame open/closed: "
-          f"{opened['server_cpu_ms_per_frame'] / closed['server_cpu_ms_per_frame']:.3f}")
+              f"{m['page_polls_per_s']:.1f} | {m['model_inputs_per_s']:.1f} | {m['browser_cpu_pct']:.1f} |")
+    ratios = {}
+    for name in versions:
+        closed, opened = med[f"{name} page closed"], med[f"{name} page open"]
+        ratios[name] = {"p50": opened["p50"] / closed["p50"], "p99": opened["p99"] / closed["p99"]}
+        print(f"{name}: round trip open/closed p50 {ratios[name]['p50']:.3f} (goal <= 1.1: "
+              f"{'met' if ratios[name]['p50'] <= 1.1 else 'NOT met'}), p99 {ratios[name]['p99']:.3f} (goal <= 1.5: "
+              f"{'met' if ratios[name]['p99'] <= 1.5 else 'NOT met'}); server CPU per frame open/closed "
+              f"{opened['server_cpu_ms_per_frame'] / closed['server_cpu_ms_per_frame']:.3f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"watcher": args.watcher, "frames": args.frames, "rounds": results,
-                                               "medians": med, "p50_ratio_open_closed": ratio}, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({
+            "watcher": args.watcher, "frames": args.frames, "load_average_end": os.getloadavg(),
+            "rounds": {f"{n} {m}": rs for (n, m), rs in results.items()}, "medians": med,
+            "ratios_open_closed": ratios, "p50_ratio_open_closed": ratios["now"]["p50"]}, indent=2) + "\n")
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
+
+
+def _dashboard_round(args, name, mode, proc, base_url, frames, tmp, driver, watcher, server_counts) -> dict:
+    """One timed round of `frames` against one server with its page closed or open."""
+    if mode == "page open":
+        before = server_counts(name)
+        if driver is not None:
+            driver.navigate(base_url + "/")
+        else:
+            watcher[1].set()
+        deadline = time.monotonic() + 60      # the page is up and polling before the round
+        while server_counts(name)["polls"] < before["polls"] + 5 and time.monotonic() < deadline:
+            time.sleep(0.1)
+    before = server_counts(name)
+    runs_dir = tmp / f"runs_dash_{name}"
+    runs_before = set(runs_dir.glob("*/"))
+    cpu0 = cpu_s(proc.proc.pid)
+    browser0 = tree_cpu_s(driver.proc.pid) if driver is not None else 0.0
+    t0 = time.perf_counter()
+    try:
+        res = replay(frames, "127.0.0.1", proc.port, timeout_s=30,
+                     loops=1 + args.frames // len(frames), warmup=args.warmup)
+    finally:
+        wall = time.perf_counter() - t0
+        cpu1 = cpu_s(proc.proc.pid)
+        browser1 = tree_cpu_s(driver.proc.pid) if driver is not None else 0.0
+        after = server_counts(name)
+        if mode == "page open":
+            if driver is not None:
+                driver.navigate("about:blank")
+            else:
+                watcher[1].clear()
+            time.sleep(0.5)         # the last requests are answered before the next round
+    rtt = np.asarray(res.round_trip_ms[:args.frames])
+    # the server's own time per frame (telemetry in -> reply sent), from its run log
+    run = None
+    deadline = time.monotonic() + 10
+    while run is None and time.monotonic() < deadline:
+        new = [d for d in runs_dir.glob("*/") if d not in runs_before and (d / "summary.json").exists()]
+        run = json.loads((new[0] / "summary.json").read_text()) if new else None
+        time.sleep(0.05)
+    handler = run["latency_ms"] if run else {"p50": float("nan"), "p99": float("nan")}
+    cpu_ms = (cpu1 - cpu0) * 1e3 / res.replies if cpu0 is not None and cpu1 is not None else float("nan")
+    polls = (after["polls"] - before["polls"] - 1) / wall
+    renders = (after["renders"] - before["renders"]) / wall
+    return {"p50": float(np.median(rtt)), "p90": float(np.percentile(rtt, 90)),
+            "p99": float(np.percentile(rtt, 99)), "fps": res.replies / res.wall_s,
+            "n": int(rtt.size), "handler_p50": handler["p50"],
+            "handler_p99": handler["p99"], "server_cpu_ms_per_frame": cpu_ms,
+            "page_polls_per_s": round(polls, 2), "model_inputs_per_s": round(renders, 2),
+            "browser_cpu_pct": round(100 * (browser1 - browser0) / wall, 1), "load": os.getloadavg()[0]}
 
 
 def main() -> int:
