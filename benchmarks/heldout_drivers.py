@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -88,10 +90,11 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
         mean_road = f"{sum(road) / len(road):.2f}" if road else "n/a"
         out.append(f"| {label} | {km:.2f} | {per('driver_path'):.2f} | {per('road_centre'):.2f} | "
                    f"{per('road_departure'):.2f} | {mean_road} |")
-    out += ["", "| recording | policy | road truth % of frames | recorded speed, earlier loop: per min | "
+    out += ["", "| recording | policy | road truth % of frames | recorded speed, all frames, earlier loop: per min | "
+            "recorded speed, these frames: earlier loop / Unity car per min | "
             f"{speed_mph:g} mph: km | driver's path: per km / per min / autonomy % | road centre: per km / per min / autonomy % | "
             "road departures: per km / first s | fallback frames |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in sorted(rows, key=lambda r: (r["recording"], labels.index(r["label"]))):
         j = r["judges"]
         o = old_by.get((r["label"], r["recording"]))
@@ -100,10 +103,72 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
         first = "none" if first is None else f"{first:.1f}"
         three = lambda name: (f"{j[name]['interventions_per_km']:.1f} / {j[name]['interventions_per_min']:.1f} / "  # noqa: E731
                               f"{j[name]['autonomy_pct']:.0f}")
-        out.append(f"| {r['recording']} | {r['label']} | {r['road_coverage_pct']:.0f} | {before} | {r['distance_km']:.2f} | "
+        fmt = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731
+        same = f"{fmt(r.get('recorded_builtin_per_min'))} / {fmt(r.get('recorded_unity_per_min'))}"
+        out.append(f"| {r['recording']} | {r['label']} | {r['road_coverage_pct']:.0f} | {before} | {same} | {r['distance_km']:.2f} | "
                    f"{three('driver_path')} | {three('road_centre')} | "
                    f"{j['road_departure']['interventions_per_km']:.1f} / {first} | {j['road_departure']['fallback_frames']} |")
     return "\n".join(out) + "\n"
+
+
+def _median5(a: np.ndarray) -> np.ndarray:
+    """Median over 5 frames, ignoring unknown (NaN) entries; unknown stays unknown."""
+    pad = np.pad(a, 2, constant_values=np.nan)
+    win = np.stack([pad[i:i + len(a)] for i in range(5)])
+    with np.errstate(all="ignore"):
+        out = np.nanmedian(win, axis=0) if np.isfinite(win).any() else a.copy()
+    out[~np.isfinite(a)] = np.nan
+    return out
+
+
+def diagnose_servo(args) -> int:
+    """Why the road-centre servo leaves the road on estimated truth: the estimate's consistency
+    with the driver's own motion (a driver yawed h from the road moves ds * sin(h) across it per
+    ds of arc: the residual of the estimated offset change), the servo's interventions and how
+    many of them sit within 2 frames of a jump in the estimate (an offset change 0.3 m more than
+    that motion explains, or the truth appearing or vanishing) beside the share of all frames
+    that do, and the servo on the estimate smoothed over 5 frames."""
+    from models.closedloop import ClosedLoop, RoadTruth, prepare_reference, road_servo_policy
+    from models.vehicle import MPS_PER_MPH
+
+    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
+    loop = ClosedLoop(config=cfg)
+    out = ["| recording | road truth % | offset-change residual m: median / p90 | corr(d offset, ds sin h) | "
+           "frames near a jump % | "
+           "servo road centre: interventions (view limit) / near a jump | servo departures (view limit) / near a jump | "
+           "servo on the estimate smoothed over 5 frames: road centre / departures |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for rec in args.data:
+        poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows)
+        ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
+        truth = RoadTruth.from_poses(poses, ref, min_confidence=cfg.road_min_confidence)
+        o, h = truth.offset_m, truth.heading_rad
+        ds = np.array([r.speed_mph * MPS_PER_MPH for r in ref.rows]) * ref.dt_s
+        both = np.isfinite(o[:-1]) & np.isfinite(o[1:]) & (ds[:-1] > 0)
+        resid = np.abs(np.diff(o) - ds[:-1] * np.sin(h[:-1]))[both]
+        corr = float(np.corrcoef(np.diff(o)[both], (ds[:-1] * np.sin(h[:-1]))[both])[0, 1]) if both.sum() > 2 else float("nan")
+        known = np.isfinite(o)
+        jump = np.zeros(len(o), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            jump[1:] = (np.abs(np.diff(o) - ds[:-1] * np.sin(h[:-1])) > 0.3) | (known[1:] != known[:-1])
+        near = np.convolve(jump, np.ones(5), mode="same") > 0
+        cells = []
+        for judge in ("road_centre", "road_departure"):
+            r = loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=judge, road=truth)
+            n_near = sum(bool(near[k]) for k in r.intervention_frames)
+            cells.append(f"{r.interventions} ({r.view_limit_resets}) / {n_near}")
+        smooth = RoadTruth(_median5(o), _median5(h), _median5(truth.width_m))
+        sm = [loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=j, road=smooth).interventions
+              for j in ("road_centre", "road_departure")]
+        med, p90 = (float(np.median(resid)), float(np.percentile(resid, 90))) if resid.size else (float("nan"),) * 2
+        out.append(f"| {ref.name} | {100 * truth.coverage():.0f} | {med:.3f} / {p90:.3f} | {corr:.2f} | "
+                   f"{100 * near.mean():.0f} | {cells[0]} | "
+                   f"{cells[1]} | {sm[0]} / {sm[1]} |")
+        print(out[-1], file=sys.stderr, flush=True)
+    text = "\n".join(out) + "\n"
+    Path(args.out).with_suffix(".md").write_text(text)
+    print(text)
+    return 0
 
 
 def road_judges(args) -> int:
@@ -114,16 +179,28 @@ def road_judges(args) -> int:
     cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
     items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
     timing: dict[str, float] = {}
+    from models.pilot import Pilot
+    pilots = {p: Pilot(p, device="cpu", threads=args.threads) for _, p in items}   # loaded (and exported) once
     for rec in args.data:
         truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows)
         timing[Path(rec).name] = round(est_s, 1)
         name = Path(rec).name
         rows = [r for r in rows if r["recording"] != name]
         t0 = time.perf_counter()
-        results = evaluate_closed_loop([p for _, p in items], [rec], baselines=ROAD_BASELINES, config=cfg,
-                                       road=[truth], judges=JUDGES, threads=args.threads)
+        ckpts = [p for _, p in items]
+        results = evaluate_closed_loop(ckpts, [rec], baselines=ROAD_BASELINES, config=cfg,
+                                       road=[truth], judges=JUDGES, threads=args.threads, pilots=pilots)
+        # the same frames at the recorded speed, with the Unity car and with the earlier loop's car
+        recorded = {car: {r["checkpoint"]: r for r in evaluate_closed_loop(
+                        ckpts, [rec], baselines=ROAD_BASELINES[:2], threads=args.threads, judges=("driver_path",),
+                        config=LoopConfig(car=car, max_rows=args.max_rows), pilots=pilots)}
+                    for car in ("builtin", "unity")}
         labels = {**{b: b for b in ROAD_BASELINES}, **{p: label for label, p in items}}
-        rows += [{**r, "label": labels[r["checkpoint"]]} for r in results]
+        for r in results:
+            rec_speed = {f"recorded_{car}_per_min": (recorded[car][r["checkpoint"]]["interventions_per_min"]
+                                                      if r["checkpoint"] in recorded[car] else None)
+                         for car in recorded}
+            rows.append({**r, "label": labels[r["checkpoint"]], **rec_speed})
         print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps({"speed_mph": args.speed_mph, "max_rows": args.max_rows,
@@ -136,7 +213,7 @@ def road_judges(args) -> int:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", nargs="+", required=True, metavar="LABEL=PATH")
+    ap.add_argument("--checkpoint", nargs="+", default=[], metavar="LABEL=PATH")
     ap.add_argument("--data", nargs="+", required=True)
     ap.add_argument("--out", default="benchmarks/results/heldout_drivers")
     ap.add_argument("--add", action="store_true",
@@ -150,7 +227,15 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-rows", type=int, default=None,
                     help="--road-judges: only the first rows of each recording (a subset, to save CPU)")
+    ap.add_argument("--diagnose-servo", action="store_true",
+                    help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     args = ap.parse_args()
+    if args.diagnose_servo:
+        if args.out == ap.get_default("out"):
+            args.out = "benchmarks/results/heldout_road_servo"
+        return diagnose_servo(args)
+    if not args.checkpoint:
+        ap.error("--checkpoint is required (except with --diagnose-servo)")
     if args.road_judges:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road"

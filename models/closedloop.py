@@ -261,6 +261,7 @@ class LoopResult:
     max_abs_offset_m: float
     mean_abs_heading_deg: float
     intervention_times_s: list[float] = field(default_factory=list)
+    intervention_frames: list[int] = field(default_factory=list)   # the recorded frame at each
     reference: dict = field(default_factory=dict)
     frames_per_s: float = 0.0
     judge: str = "driver_path"
@@ -286,7 +287,7 @@ class LoopResult:
         d = self.to_dict()
         return {k: d[k] for k in ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
                                   "first_intervention_s", "fallback_frames", "view_limit_resets", "held_steps",
-                                  "mean_abs_offset_m", "mean_abs_road_offset_m")}
+                                  "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames")}
 
 
 class ClosedLoop:
@@ -465,6 +466,7 @@ class ClosedLoop:
         e = psi = 0.0
         elapsed = distance = 0.0
         times: list[float] = []
+        where: list[int] = []
         abs_off_sum = abs_head_sum = road_sum = road_time = 0.0
         max_off = 0.0
         pending: list[float] = []            # commands not yet applied (delay_frames)
@@ -530,6 +532,7 @@ class ClosedLoop:
             if view_lost or (rule and not held):
                 if not held:
                     times.append(elapsed)
+                    where.append(k2)
                     view_resets += int(view_lost and not rule)
                 e, psi = self._reset_pose(judge, road, k2, d2)
                 model_act.reset(st.human_wheel[j])
@@ -546,7 +549,7 @@ class ClosedLoop:
             interventions_per_min=n / (elapsed / 60.0) if elapsed > 0 else 0.0,
             mean_abs_offset_m=abs_off_sum / elapsed if elapsed > 0 else 0.0, max_abs_offset_m=max_off,
             mean_abs_heading_deg=math.degrees(abs_head_sum / elapsed) if elapsed > 0 else 0.0,
-            intervention_times_s=times, reference=ref.report(),
+            intervention_times_s=times, intervention_frames=where, reference=ref.report(),
             frames_per_s=len(st.frame) / seconds if seconds > 0 else 0.0,
             judge=judge, speed_mph=cfg.speed_mph, car=cfg.car, steps=len(st.frame), distance_km=distance / 1000.0,
             interventions_per_km=n / (distance / 1000.0) if distance > 0 else 0.0, fallback_frames=len(fallback),
@@ -660,10 +663,12 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
                          video_path: str | None = None, config: LoopConfig = LoopConfig(),
                          calibration: str | Path = CALIBRATION_FILE, road: Sequence | None = None,
                          judges: Sequence[str] = JUDGES,
-                         servo_return_distance_m: float = SERVO_RETURN_DISTANCE_M) -> list[dict]:
+                         servo_return_distance_m: float = SERVO_RETURN_DISTANCE_M,
+                         pilots: dict | None = None) -> list[dict]:
     """Every checkpoint and baseline through every recording; one dict per pair. `road`: one entry
     per recording, each None or its road truth (a sequence with one models.road.RoadPose or
-    read_json dict per row)."""
+    read_json dict per row). `pilots`: checkpoint -> models.pilot.Pilot already loaded (to
+    reuse them across calls)."""
     from models.pilot import Pilot
 
     loop = ClosedLoop(calibration, config)
@@ -680,7 +685,8 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
         raise ValueError(f"unknown baseline {unknown[0]!r} ({', '.join(BASELINES)})")
     # each checkpoint is loaded (and exported to ONNX) once, whatever the number of recordings
     policies: list[tuple[str, Policy]] = [(b, baseline_policies[b]) for b in baselines]
-    policies += [(str(c), pilot_policy(Pilot(c, device=device, runtime=runtime, threads=threads)))
+    pilots = pilots or {}
+    policies += [(str(c), pilot_policy(pilots.get(str(c)) or Pilot(c, device=device, runtime=runtime, threads=threads)))
                  for c in checkpoints]
     results = []
     video = None
