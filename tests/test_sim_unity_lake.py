@@ -3,6 +3,7 @@ of the Unity simulator's source (drive_server/sim/data/unity_lake.json, read fro
 udacity/self-driving-car-sim at the pinned commit by drive_server.sim.unity_source)."""
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -298,3 +299,19 @@ def test_data_file_matches_the_source():
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert DATA_FILE.is_file()
+
+
+def test_shipped_checkpoint_drives_unity_lake_through_the_main_command(tmp_path):
+    ckpt = ROOT / "checkpoints" / "laksnet-builtin.pt"
+    proc = subprocess.run(
+        [sys.executable, "-m", "drive_server", "--model", str(ckpt), "--simulator", "builtin",
+         "--track", "unity_lake", "--duration", "30", "--log-dir", str(tmp_path / "runs"),
+         "--sim-out", str(tmp_path / "sim"), "--log-level", "WARNING"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    summary = json.loads(proc.stdout[proc.stdout.index("\n{") + 1:])
+    assert summary["track"] == "unity_lake" and summary["car_profile"] == "unity"
+    assert summary["track_length_m"] == pytest.approx(1138.9, abs=0.5)
+    assert summary["end_reason"] == "duration" and summary["off_track"] is False, summary
+    assert summary["mean_abs_cte_m"] < 1.0
+    assert (tmp_path / "sim" / "sim_track.png").exists()
