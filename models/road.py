@@ -35,7 +35,7 @@ import json
 import logging
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -48,14 +48,15 @@ from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH
 
 log = logging.getLogger(__name__)
 
-NEAR_M, FAR_M = 3.0, 20.0        # ground band used (distance ahead of the camera)
+NEAR_M, FAR_M = 3.0, 12.0        # ground band used (distance ahead of the camera)
 MAX_LATERAL_M = 12.0              # lateral half-width of the bird's-eye view
 BIN_M = 0.1                       # lateral histogram bin
 MIN_LINE_PIXELS = 12              # a line needs at least this many pixels...
 MIN_LINE_SPAN_M = 2.5             # ...spread over at least this much road length
 ROAD_WIDTH_RANGE_M = (5.0, 13.0)  # plausible road widths between the two edge lines
 DEFAULT_WIDTH_M = 8.0             # one-edge frames without a recording median
-MAX_COAST_S = 0.6                 # the filter predicts over gaps up to this long
+MAX_COAST_S = 0.4                 # the filter predicts over gaps up to this long
+MAX_HEADING_RAD = 0.35            # a larger heading reading is taken as a misread (or a sharp curve)
 
 
 @dataclass(frozen=True)
@@ -80,7 +81,7 @@ class Line:
     a_m: float          # lateral position at the camera (Z = 0)
     pixels: int
     span_m: float       # road length it covers
-    fill: float         # share of its span with pixels (a dashed line ~0.5, a solid one ~1)
+    fill: float         # share of the image rows it spans that hold its pixels (dashed ~0.5, solid ~1)
     yellow: float       # share of yellow pixels
     red: float          # share of red (curb) pixels
     road_left: float    # share of asphalt-grey pixels in the band 0.4-1.5 m left of it
@@ -116,6 +117,7 @@ class _Grid:
         self.ok = ok[self.r0:self.r1]
         self.x = x[self.r0:self.r1]
         self.z = z[self.r0:self.r1]
+        self.v = v[self.r0:self.r1].astype(np.int16)
 
 
 _GRIDS: dict[CameraModel, _Grid] = {}
@@ -135,8 +137,8 @@ def line_masks(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
     thin = cv2.getStructuringElement(cv2.MORPH_RECT, (_TOPHAT_PX, 1))
-    yellowish = np.where((h >= 15) & (h <= 38), s, 0).astype(np.uint8)
-    yellow = (cv2.morphologyEx(yellowish, cv2.MORPH_TOPHAT, thin) >= 45) & (v >= 90)
+    yellowish = np.where((h >= 15) & (h <= 32), s, 0).astype(np.uint8)
+    yellow = (cv2.morphologyEx(yellowish, cv2.MORPH_TOPHAT, thin) >= 30) & (s >= 50) & (v >= 90)
     red = ((h <= 8) | (h >= 170)) & (s >= 80) & (v >= 70)
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     white = (cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, thin) >= 40) & (s <= 45) & (v >= 170)
@@ -147,8 +149,9 @@ _TOPHAT_PX = 21
 
 
 def line_points(rgb: np.ndarray, cam: CameraModel):
-    """(X_m, Z_m, kind) of every line pixel on the road plane (kind 0 white, 1 yellow, 2 red),
-    and (X_m, Z_m, asphalt) of every road-plane pixel (asphalt: grey, not a line)."""
+    """(X_m, Z_m, kind, image row) of every line pixel on the road plane (kind 0 white,
+    1 yellow, 2 red), and (X_m, Z_m, asphalt) of every road-plane pixel (asphalt: grey, not a
+    line)."""
     g = _grid(cam)
     band = rgb[g.r0:g.r1]
     yellow, white, red = (m & g.ok for m in line_masks(band))
@@ -159,13 +162,13 @@ def line_points(rgb: np.ndarray, cam: CameraModel):
     sel = kind >= 0
     hsv = cv2.cvtColor(np.ascontiguousarray(band), cv2.COLOR_RGB2HSV)
     asphalt = (hsv[..., 1] <= 45) & (hsv[..., 2] >= 40) & ~sel
-    return (g.x[sel], g.z[sel], kind[sel]), (g.x[g.ok], g.z[g.ok], asphalt[g.ok])
+    return (g.x[sel], g.z[sel], kind[sel], g.v[sel]), (g.x[g.ok], g.z[g.ok], asphalt[g.ok])
 
 
 # --- step 3: the parallel lines -------------------------------------------------------------------
 
 _SLOPES = np.arange(-0.6, 0.6001, 0.03)
-_CURVS = np.arange(-0.04, 0.04001, 0.004)
+_CURVS = np.arange(-0.02, 0.02001, 0.002)
 _NBINS = int(round(2 * MAX_LATERAL_M / BIN_M))
 
 
@@ -188,11 +191,11 @@ def _best_slope_curvature(x: np.ndarray, z: np.ndarray, slopes: np.ndarray, curv
 def find_lines(rgb: np.ndarray, cam: CameraModel | None = None) -> FrameLines | None:
     """The frame's painted lines (step 3), or None when too few line pixels are seen."""
     cam = cam or UNITY_CAMERA
-    (x, z, kind), (gx, gz, asphalt) = line_points(rgb, cam)
+    (x, z, kind, vrow), (gx, gz, asphalt) = line_points(rgb, cam)
     if len(x) < 2 * MIN_LINE_PIXELS:
         return None
-    if len(x) > 6000:   # plenty: subsample for the search (the refit below uses all)
-        pick = np.random.default_rng(0).choice(len(x), 6000, replace=False)
+    if len(x) > 3000:   # plenty: subsample for the search (the refit below uses all)
+        pick = np.random.default_rng(0).choice(len(x), 3000, replace=False)
         xs, zs = x[pick], z[pick]
     else:
         xs, zs = x, z
@@ -205,12 +208,13 @@ def find_lines(rgb: np.ndarray, cam: CameraModel | None = None) -> FrameLines | 
     hist = np.bincount(idx[ok], minlength=_NBINS).astype(float)
     sm = np.convolve(hist, np.ones(3), mode="same")
     ga = gx - b * gz - c * gz * gz
-    lines = []
+    lines: list[Line] = []
+    members: list[np.ndarray] = []
     taken = np.zeros(_NBINS, bool)
     for i in np.argsort(-sm):
         if sm[i] < MIN_LINE_PIXELS:
             break
-        if taken[max(0, i - 4):i + 5].any():
+        if taken[max(0, i - 5):i + 6].any():
             continue
         taken[i] = True
         centre = -MAX_LATERAL_M + (i + 0.5) * BIN_M
@@ -221,7 +225,8 @@ def find_lines(rgb: np.ndarray, cam: CameraModel | None = None) -> FrameLines | 
         span = float(zs_line.max() - zs_line.min())
         if span < MIN_LINE_SPAN_M:
             continue
-        filled = np.unique(np.floor(zs_line / 0.5)).size * 0.5
+        rows_hit = vrow[near]
+        fill = np.unique(rows_hit).size / float(rows_hit.max() - rows_hit.min() + 1)
         k = kind[near]
         a_line = float(np.median(a[near]))
         in_span = (gz >= zs_line.min()) & (gz <= zs_line.max())
@@ -230,38 +235,97 @@ def find_lines(rgb: np.ndarray, cam: CameraModel | None = None) -> FrameLines | 
             m = in_span & (ga >= lo) & (ga <= hi)
             sides.append(float(asphalt[m].mean()) if m.sum() >= 20 else 0.0)
         lines.append(Line(a_m=a_line, pixels=int(near.sum()), span_m=span,
-                          fill=min(1.0, filled / max(span, 0.5)),
+                          fill=fill,
                           yellow=float(np.mean(k == 1)), red=float(np.mean(k == 2)),
                           road_left=sides[0], road_right=sides[1]))
+        members.append(np.nonzero(near)[0])
+    if lines:
+        lines, b, c = _refine(lines, members, x, z, b, c)
     lines.sort(key=lambda ln: ln.a_m)
     return FrameLines(tuple(lines), b, c)
 
 
+def _refine(lines: list[Line], members: list[np.ndarray], x: np.ndarray, z: np.ndarray,
+            b: float, c: float) -> tuple[list[Line], float, float]:
+    """Each strong line refitted on its own pixels, X = a_k + b_k Z + c_k Z^2, three times over:
+    its pixels are re-collected within 0.3 m of its own curve each time, so the fit converges
+    to the whole line whatever the Hough grid's shared (b, c) was (the road's lines are not
+    exactly parallel curves in the bird's-eye view, and a shared slope would make each line's
+    position at the camera depend on which part of it is in view). Lines shorter than 8 m keep
+    the shared curvature. The frame's slope and curvature are the pixel-weighted means."""
+    out = list(lines)
+    bs, cs, ws = [], [], []
+    for k, ln in enumerate(lines):
+        m = members[k]
+        if ln.pixels < 25:
+            out[k] = replace(ln, a_m=float(np.median(x[m] - b * z[m] - c * z[m] ** 2)))
+            continue
+        coef = (float(np.median(x[m] - b * z[m] - c * z[m] ** 2)), b, c)
+        for _ in range(3):
+            zz, xx = z[m], x[m]
+            if len(m) < 8:
+                break
+            if zz.max() - zz.min() >= 8.0:
+                A = np.stack([np.ones_like(zz), zz, zz * zz], axis=1)
+                coef = tuple(np.linalg.lstsq(A, xx, rcond=None)[0])
+            else:
+                A = np.stack([np.ones_like(zz), zz], axis=1)
+                a_k, b_k = np.linalg.lstsq(A, xx - coef[2] * zz * zz, rcond=None)[0]
+                coef = (a_k, b_k, coef[2])
+            pred = coef[0] + coef[1] * z + coef[2] * z * z
+            m = np.nonzero(np.abs(x - pred) <= 0.3)[0]
+        out[k] = replace(ln, a_m=float(coef[0]))
+        bs.append(coef[1])
+        cs.append(coef[2])
+        ws.append(ln.pixels)
+    if ws:
+        w = np.asarray(ws, float)
+        b = float(np.dot(bs, w) / w.sum())
+        c = float(np.dot(cs, w) / w.sum())
+    return out, b, c
+
+
 # --- step 4 and 5: the road from its lines --------------------------------------------------------
+
+def _side(edges: list[Line], sign: int) -> list[Line]:
+    side = [ln for ln in edges if ln.a_m * sign > 0]
+    if not side:
+        return []
+    top = max(ln.pixels for ln in side)
+    return sorted((ln for ln in side if ln.pixels >= 0.4 * top), key=lambda ln: abs(ln.a_m))
+
 
 def pose_from_lines(fl: FrameLines | None, width_prior_m: float | None = None) -> RoadPose:
     """The road's centre, heading and width from a frame's lines (UNKNOWN when they do not
     bound a road).
 
     Edges are the nearest strong lines left and right of the camera whose distance is a
-    plausible road width; a white line with asphalt on both sides between them is the centre
-    line (the jungle's), and then the centre is that line. With one edge and a centre line the
-    centre line is used; with one edge alone the width prior (if given) places the centre."""
+    plausible road width (yellow ones only when yellow lines are seen on both sides: the lake's
+    asphalt texture makes weak white streaks); a white line with asphalt on both sides is a
+    centre line (the jungle's). The centre is, in this order: a centre line between two edges;
+    the middle of two edges; a centre line half a plausible lane from an edge; one edge and the
+    width prior (if given)."""
     if fl is None or not fl.lines:
         return UNKNOWN
     heading = -math.atan(fl.slope)
+    if abs(heading) > MAX_HEADING_RAD:
+        return UNKNOWN
     cos_h = math.cos(heading)
-    strong = [ln for ln in fl.lines if ln.pixels >= 25 and ln.span_m >= 4.0]
-    centres = [ln for ln in strong if ln.is_centre_line and ln.span_m >= 6.0]
+    strong = [ln for ln in fl.lines if ln.pixels >= 25 and ln.span_m >= 3.0 and ln.fill >= 0.5]
+    yellow = [ln for ln in strong if ln.yellow >= 0.5 or ln.red >= 0.3]
+    if any(ln.a_m < 0 for ln in yellow) and any(ln.a_m > 0 for ln in yellow):
+        strong = yellow
+    centres = [ln for ln in strong if ln.is_centre_line]
     edges = [ln for ln in strong if not ln.is_centre_line]
     lo, hi = ROAD_WIDTH_RANGE_M
-    left = sorted((ln for ln in edges if ln.a_m < 0), key=lambda ln: -ln.a_m)   # nearest first
-    right = sorted((ln for ln in edges if ln.a_m > 0), key=lambda ln: ln.a_m)
+    # nearest first, skipping fragments (a line with less than 40 % of the pixels of the
+    # strongest one on its side)
+    left = _side(edges, -1)
+    right = _side(edges, +1)
     L = R = None
     for cand_l in left[:3]:
         for cand_r in right[:3]:
-            w = (cand_r.a_m - cand_l.a_m) * cos_h
-            if lo <= w <= hi:
+            if lo <= (cand_r.a_m - cand_l.a_m) * cos_h <= hi:
                 L, R = cand_l, cand_r
                 break
         if L is not None:
@@ -272,19 +336,16 @@ def pose_from_lines(fl: FrameLines | None, width_prior_m: float | None = None) -
         centre = mid[0].a_m if mid else 0.5 * (L.a_m + R.a_m)
         conf = min(1.0, 0.5 + 0.5 * min(L.span_m, R.span_m) / 12.0)
         return RoadPose(offset_m=-centre * cos_h, heading_rad=heading, road_width_m=w, confidence=conf)
-    if centres:
-        c = max(centres, key=lambda ln: ln.pixels)
-        width = None
-        if edges:
-            e = min(edges, key=lambda ln: abs(ln.a_m - c.a_m))
-            half = abs(e.a_m - c.a_m) * cos_h
-            if lo / 2 <= half <= hi / 2:
-                width = 2 * half
-        return RoadPose(offset_m=-c.a_m * cos_h, heading_rad=heading, road_width_m=width,
-                        confidence=0.6 if width else 0.4)
-    if width_prior_m is None or not edges:
+    for c in sorted(centres, key=lambda ln: -ln.pixels):
+        near = [e for e in edges if lo / 2 <= abs(e.a_m - c.a_m) * cos_h <= hi / 2
+                and (e.a_m - c.a_m) * e.a_m > 0]          # the edge lies beyond the centre line
+        if near:
+            e = min(near, key=lambda ln: abs(ln.a_m))
+            return RoadPose(offset_m=-c.a_m * cos_h, heading_rad=heading,
+                            road_width_m=2 * abs(e.a_m - c.a_m) * cos_h, confidence=0.6)
+    if width_prior_m is None:
         return UNKNOWN
-    solid = [ln for ln in edges if ln.span_m >= 6.0 and ln.fill >= 0.7]
+    solid = [ln for ln in edges if ln.span_m >= 5.0 and ln.fill >= 0.7]
     if not solid:
         return UNKNOWN
     e = max(solid, key=lambda ln: ln.pixels)
@@ -403,15 +464,21 @@ def smooth(readings: list[RoadPose], rows, filt: RoadFilter | None = None) -> li
 
 def estimate_recording(path, camera: str = "center", calibration: CameraModel | None = None,
                        filtered: bool = True) -> list[RoadPose]:
-    """One RoadPose per row of models.recordings.read_recording(path), in that order: every
-    frame of the named camera read (`find_lines`), one-edge frames placed with the recording's
-    own median width, then filtered over time (`smooth`; filtered=False: the raw readings).
-    Rows without that camera's image are unknown."""
+    """One RoadPose per row of models.recordings.read_recording(path), in that order (see
+    estimate_rows)."""
+    return estimate_rows(read_recording(path).rows, camera, calibration, filtered)
+
+
+def estimate_rows(rows, camera: str = "center", calibration: CameraModel | None = None,
+                  filtered: bool = True) -> list[RoadPose]:
+    """One RoadPose per row, in order: every frame of the named camera read (`find_lines`),
+    one-edge frames placed with these rows' own median width, then filtered over time
+    (`smooth`; filtered=False: the raw readings). Rows without that camera's image, or whose
+    image cannot be read, are unknown. The side cameras use the same camera model: their
+    offset is what the validation checks."""
     if camera not in CAMERAS:
         raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
     cam = calibration or UNITY_CAMERA
-    # the side cameras: the same camera model (their offset is what the validation checks)
-    rows = read_recording(path).rows
     found: list[FrameLines | None] = []
     for r in rows:
         p = r.camera(camera)
@@ -424,7 +491,7 @@ def estimate_recording(path, camera: str = "center", calibration: CameraModel | 
             log.warning("%s: %s", p, e)
             found.append(None)
             continue
-        found.append(find_lines(rgb, cam) if rgb.shape[:2] == (FRAME_HEIGHT, FRAME_WIDTH) else None)
+        found.append(find_lines(rgb, cam) if rgb.shape == (FRAME_HEIGHT, FRAME_WIDTH, 3) else None)
     first = [pose_from_lines(fl) for fl in found]
     widths = [p.road_width_m for p in first if p.road_width_m is not None]
     prior = float(np.median(widths)) if len(widths) >= 10 else DEFAULT_WIDTH_M
@@ -479,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
     for rec in args.recordings:
         try:
             rows = read_recording(rec).rows
-            poses = estimate_recording(rec, args.camera, filtered=not args.raw)
+            poses = estimate_rows(rows, args.camera, filtered=not args.raw)
         except (OSError, ValueError) as e:
             print(f"models.road: {rec}: {e}", file=sys.stderr)
             return 2

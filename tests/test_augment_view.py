@@ -50,8 +50,9 @@ def test_side_camera_labels_are_the_viewpoint_rule_at_the_measured_offset():
 def test_corrective_steering_turns_back_toward_the_path_and_matches_the_classic_02_at_8_m():
     assert corrective_steering(0.0, 0.5, 0.0, 2.9, 10.0) < 0 < corrective_steering(0.0, -0.5, 0.0, 2.9, 10.0)
     assert corrective_steering(0.0, 0.0, 0.05, 2.9, 10.0) < 0           # yawed right: steer left
-    # the usual +-0.2 side-camera correction is this rule with a return distance of about 7.8 m
-    assert corrective_steering(0.0, -UNITY_CAMERA.side_offset_m, 0.0, UNITY_WHEELBASE_M, 7.8) == pytest.approx(0.2, abs=0.01)
+    # the usual +-0.2 side-camera correction is this rule with a return distance of about 7.4 m
+    # (the side cameras sit 0.806 / 0.825 m from the centre one)
+    assert corrective_steering(0.0, -UNITY_CAMERA.side_offset_m, 0.0, UNITY_WHEELBASE_M, 7.4) == pytest.approx(0.2, abs=0.01)
     # straight ahead on the path: the driver's own steering
     assert corrective_steering(0.3, 0.0, 0.0, 2.9, 10.0) == pytest.approx(0.3)
     assert corrective_steering(0.9, -3.0, 0.0, 2.9, 5.0) == 1.0          # clamped

@@ -1,0 +1,187 @@
+"""Validation of models.road that cannot be fooled: the side cameras' known offsets, and views
+synthesized at known offsets.
+
+    .venv/bin/python benchmarks/road_validation.py [--block 50 --blocks 6] [--out benchmarks/results/road_validation] [REC ...]
+
+The left and right cameras are the centre camera moved -0.806 m and +0.825 m sideways
+(Unity's CarWaypointBased.prefab): on every row that has all three images, estimate(left) -
+estimate(centre) must read -0.806 m and estimate(right) - estimate(centre) +0.825 m. Each
+camera is estimated on its own, with the same time filter (models.road.estimate_rows over
+BLOCKS runs of BLOCK consecutive rows per recording); the error is the difference minus the known offset, over the rows where
+both estimates are known. Coverage is the share of rows with a known centre estimate.
+The synthesized check warps centre frames by a known lateral shift (models.camera) and reads
+the shift back from the per-frame estimates.
+Writes OUT.json and OUT.md; default: the held-out recordings that are present under data/.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from models import road  # noqa: E402
+from models.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
+from models.data import PUBLIC_SOURCES  # noqa: E402
+from models.preprocess import read_image  # noqa: E402
+from models.recordings import read_recording  # noqa: E402
+
+HELDOUT = ["data/udacity/lake_a", "data/udacity/jungle_a_1200", "data/udacity/lake_w_150"] + [
+    f"data/public/{s.name}" for s in PUBLIC_SOURCES if s.role == "heldout"]
+SHIFTS_M = (-1.0, -0.5, 0.5, 1.0)
+
+
+def track_of(rec: str) -> str:
+    name = Path(rec).name
+    for s in PUBLIC_SOURCES:
+        if s.name == name:
+            return s.track
+    return "jungle" if "jungle" in name else "lake"
+
+
+def _stats(err: list[float]) -> dict:
+    if not err:
+        return {"pairs": 0, "median_abs_m": None, "p90_abs_m": None, "mean_signed_m": None}
+    e = np.asarray(err)
+    return {"pairs": int(len(e)), "median_abs_m": round(float(np.median(np.abs(e))), 3),
+            "p90_abs_m": round(float(np.percentile(np.abs(e), 90)), 3),
+            "mean_signed_m": round(float(np.mean(e)), 3)}
+
+
+def blocks(rows: list, block: int, count: int) -> list[list]:
+    """`count` runs of `block` consecutive rows, evenly spaced over the recording (all rows
+    when it is shorter than that): the time filter needs consecutive frames, the CPU budget
+    does not allow every frame of every recording."""
+    if len(rows) <= block * count:
+        return [rows]
+    starts = np.linspace(0, len(rows) - block, count).astype(int)
+    return [rows[s:s + block] for s in starts]
+
+
+def side_rows(rec: str, every: int):
+    return [r for r in read_recording(rec).rows[::every] if r.left is not None and r.right is not None]
+
+
+def estimate_blocks(runs: list[list], camera: str, filtered: bool) -> list:
+    return [p for run in runs for p in road.estimate_rows(run, camera, filtered=filtered)]
+
+
+def side_check(rows, est: dict) -> dict:
+    errs: dict[str, list[float]] = {"left": [], "right": []}
+    for i in range(len(rows)):
+        c = est["center"][i]
+        for side in ("left", "right"):
+            s = est[side][i]
+            if c.known and s.known:
+                errs[side].append(s.offset_m - c.offset_m - UNITY_CAMERA.camera_offset_m(side))
+    known = sum(p.known for p in est["center"])
+    return {"rows": len(rows), "coverage_pct": round(100.0 * known / max(1, len(rows)), 1),
+            "both": _stats(errs["left"] + errs["right"]), "left": _stats(errs["left"]),
+            "right": _stats(errs["right"]), "_errors": errs["left"] + errs["right"],
+            "centre_offsets_m": [None if p.offset_m is None else round(p.offset_m, 3) for p in est["center"]]}
+
+
+def synth_check(recs: list[str], frames_per_rec: int) -> dict:
+    vs = ViewSynthesizer(UNITY_CAMERA)
+    errs = []
+    for rec in recs:
+        rows = read_recording(rec).rows
+        for r in rows[:: max(1, len(rows) // frames_per_rec)][:frames_per_rec]:
+            rgb = read_image(r.center)
+            base = road.estimate_frame(rgb)
+            if not base.known:
+                continue
+            for d in SHIFTS_M:
+                p = road.estimate_frame(vs.warp(rgb, lateral_m=d).copy())
+                if p.known:
+                    errs.append(p.offset_m - base.offset_m - d)
+    return _stats(errs)
+
+
+def markdown(res: dict) -> str:
+    out = ["| recording | track | rows | coverage % | pairs | median error m | p90 error m | mean signed m (left / right) | raw: median / p90 m |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    for r in res["recordings"]:
+        fl, raw = r["filtered"], r["raw"]
+        out.append(f"| {r['recording']} | {r['track']} | {fl['rows']} | {fl['coverage_pct']:.1f} | {fl['both']['pairs']} | "
+                   f"{f(fl['both']['median_abs_m'])} | {f(fl['both']['p90_abs_m'])} | "
+                   f"{f(fl['left']['mean_signed_m'])} / {f(fl['right']['mean_signed_m'])} | "
+                   f"{f(raw['both']['median_abs_m'])} / {f(raw['both']['p90_abs_m'])} |")
+    for track, t in res["by_track"].items():
+        out.append(f"| **all {track}** | {track} | {t['rows']} | {t['coverage_pct']:.1f} | {t['pairs']} | "
+                   f"{f(t['median_abs_m'])} | {f(t['p90_abs_m'])} | | |")
+    s = res["synthesized"]
+    out.append("")
+    out.append(f"Synthesized views (centre frames warped by {', '.join(f'{d:+.1f}' for d in SHIFTS_M)} m, per-frame "
+               f"estimates): {s['pairs']} read back, median error {f(s['median_abs_m'])} m, p90 {f(s['p90_abs_m'])} m, "
+               f"mean signed {f(s['mean_signed_m'])} m.")
+    out.append("")
+    out.append(f"{res['blocks']} blocks of {res['block']} consecutive rows per recording (every {res['every']}. row); "
+               f"{res['seconds']:.0f} s; command: `{res['command']}`")
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("recordings", nargs="*", metavar="REC")
+    ap.add_argument("--every", type=int, default=1, help="use every N-th row (default 1)")
+    ap.add_argument("--block", type=int, default=50, help="consecutive rows per block (default 50)")
+    ap.add_argument("--blocks", type=int, default=6, help="blocks per recording (default 6; 0 = all rows)")
+    ap.add_argument("--synth-frames", type=int, default=20, help="frames per recording for the synthesized check")
+    ap.add_argument("--out", default="benchmarks/results/road_validation")
+    args = ap.parse_args()
+    recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
+    if not recs:
+        print("road_validation: no recordings (give REC or put the held-out ones under data/)", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    if args.blocks <= 0:
+        args.blocks, args.block = 1, 10 ** 9
+    res = {"every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
+           "camera": UNITY_CAMERA.to_dict(), "recordings": []}
+    for rec in recs:
+        runs = blocks(side_rows(rec, args.every), args.block, args.blocks)
+        rows = [r for run in runs for r in run]
+        raw = {c: estimate_blocks(runs, c, False) for c in ("center", "left", "right")}
+        filt = {}
+        for c in raw:
+            filt[c], i = [], 0
+            for run in runs:
+                filt[c] += road.smooth(raw[c][i:i + len(run)], run)
+                i += len(run)
+        entry = {"recording": Path(rec).name, "track": track_of(rec),
+                 "filtered": side_check(rows, filt), "raw": side_check(rows, raw)}
+        res["recordings"].append(entry)
+        b = entry["filtered"]["both"]
+        print(f"{rec}: coverage {entry['filtered']['coverage_pct']}% pairs {b['pairs']} median {b['median_abs_m']} p90 {b['p90_abs_m']}", flush=True)
+    res["by_track"] = {}
+    for track in ("lake", "jungle"):
+        ents = [e for e in res["recordings"] if e["track"] == track]
+        if not ents:
+            continue
+        errs = [x for e in ents for x in e["filtered"]["_errors"]]
+        rows = sum(e["filtered"]["rows"] for e in ents)
+        known = sum(e["filtered"]["coverage_pct"] * e["filtered"]["rows"] / 100.0 for e in ents)
+        res["by_track"][track] = {"rows": rows, "coverage_pct": round(100.0 * known / max(1, rows), 1), **_stats(errs)}
+    for e in res["recordings"]:
+        for k in ("filtered", "raw"):
+            e[k].pop("_errors")
+    res["synthesized"] = synth_check(recs, args.synth_frames)
+    res["seconds"] = time.perf_counter() - t0
+    out = ROOT / args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    out.with_suffix(".md").write_text(markdown(res))
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
