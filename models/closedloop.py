@@ -472,7 +472,7 @@ class ClosedLoop:
         pending: list[float] = []            # commands not yet applied (delay_frames)
         fallback: set[int] = set()
         view_resets = held_steps = 0
-        held = False
+        held = was_fallback = False
         started = time.perf_counter()
         for j in range(len(st.frame)):
             k = int(st.frame[j])
@@ -481,7 +481,7 @@ class ClosedLoop:
                 e, psi = self._reset_pose(judge, road, k, 0.0)
                 model_act.reset(row.steering)
                 pending = [row.steering] * self.delay_frames
-                held = self._violations(judge, road, k, 0.0, e, psi)[0]
+                held, _, was_fallback = self._violations(judge, road, k, 0.0, e, psi)
             delta = float(st.delta_m[j])
             arc = float(st.v_mps[j] * st.dt_s[j])
             self.step_steering = (math.degrees(math.atan(float(st.turn_rad[j]) * L / arc)) / MAX_STEER_ANGLE_DEG
@@ -527,6 +527,9 @@ class ClosedLoop:
             rule, view_lost, fell_back = self._violations(judge, road, k2, d2, e, psi)
             if fell_back:
                 fallback.add(k2)
+            if fell_back != was_fallback and rule and not view_lost:
+                held = True                  # the rule switched under the car (truth appeared or vanished)
+            was_fallback = fell_back
             if held and not rule:
                 held = False
             if view_lost or (rule and not held):

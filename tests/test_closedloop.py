@@ -376,7 +376,11 @@ def test_command_reads_road_truth_from_models_road_json(tmp_path):
     assert proc.returncode == 0, proc.stderr
     human, servo = json.loads(out.read_text())
     assert human["road_coverage_pct"] == 75.0
-    assert human["judges"]["road_centre"]["mean_abs_road_offset_m"] == pytest.approx(0.7, abs=0.05)
+    # the truth appears at frame 10 with the car 1.5 m off centre: the rule switched under it, so the
+    # judge holds (counts nothing) until the car is inside, which the replayed driver never is
+    centre = human["judges"]["road_centre"]
+    assert centre["interventions"] == 0 and centre["held_steps"] > 0
+    assert centre["mean_abs_road_offset_m"] == pytest.approx(1.5, abs=0.01)
     assert 5 <= human["judges"]["road_centre"]["fallback_frames"] <= 10
     assert servo["judges"]["road_departure"]["interventions"] == 0 and servo["judges"]["driver_path"]["interventions"] >= 1
     wrong = tmp_path / "short.json"
@@ -384,3 +388,14 @@ def test_command_reads_road_truth_from_models_road_json(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "models.closedloop", "--data", str(FIX / "lake_a_40"),
                            "--road-json", str(wrong)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "20 entries for 40 rows" in proc.stderr
+
+
+def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):
+    """The servo drives the centre, 1.5 m from the driver; then the road is unknown and the judge
+    falls back to the driver's 1 m rule, which the car breaks the moment the rule switches: that is
+    the judge's switch, not the driving, so it holds instead of counting."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    truth = _truth(ref, 1.5, width_m=8.0)
+    truth.offset_m[20:] = np.nan
+    r = loop10.drive(road_servo_policy(loop10), ref, "servo", views=False, judge="road_centre", road=truth)
+    assert r.interventions == 0 and r.held_steps > 0 and r.fallback_frames >= 15
