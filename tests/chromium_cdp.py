@@ -124,8 +124,14 @@ class Chromium:
             time.sleep(0.05)
         raise BrowserError(f"{url} did not load within {timeout_s or self.timeout_s:.0f} s")
 
-    def screenshot(self, path: str) -> None:
-        data = self.call("Page.captureScreenshot", format="png")["data"]
+    def screenshot(self, path: str, full_page: bool = True) -> None:
+        """A PNG of the page (the whole page, not only the window, with full_page)."""
+        params = {"format": "png"}
+        if full_page:
+            size = self.call("Page.getLayoutMetrics")["cssContentSize"]
+            params.update(captureBeyondViewport=True, clip={"x": 0, "y": 0, "width": size["width"],
+                                                              "height": size["height"], "scale": 1})
+        data = self.call("Page.captureScreenshot", **params)["data"]
         with open(path, "wb") as f:
             f.write(base64.b64decode(data))
 
