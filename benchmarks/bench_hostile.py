@@ -14,7 +14,13 @@ loopback only):
   fragments  messages in 2,000 one-byte fragments
   broken     telemetries nesting 100,000 deep, speeds of 1.7e308, PNG bombs (16384x16384)
   polling    long-polling and JSONP requests, oversize POSTs
-Prints p50/p90/p99/max of both phases and what the server refused (its log).
+  headerwalk valid JPEGs whose frame header hides behind 600 KB of 0xFF fill bytes or 150,000
+             empty comment segments (issue 18: 71 ms each in the old header walk)
+  bodydrip   POST /status with Content-Length: 100000, then one body byte per second
+  slowreader a WebSocket that streams {} telemetries and never reads a reply (a small receive
+             window), reconnecting when the server closes it
+Prints p50/p90/p99/max of both phases and what the server refused (its log). --kinds picks some
+(e.g. --kinds headerwalk: the simulator's p99 beside that kind alone).
 """
 from __future__ import annotations
 
@@ -33,7 +39,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 HOST = "127.0.0.1"            # loopback only, never another address
-KINDS = ("idle", "slowloris", "squatter", "garbage", "fragments", "broken", "polling")
+KINDS = ("idle", "slowloris", "squatter", "garbage", "fragments", "broken", "polling",
+         "headerwalk", "bodydrip", "slowreader")
 WS_PATH = "/socket.io/?EIO=4&transport=websocket"
 
 
@@ -53,6 +60,33 @@ def _ws(port: int):
     return ws
 
 
+def _masked_text(text: bytes) -> bytes:
+    """One masked WebSocket text frame (a client's)."""
+    mask = b"\x01\x02\x03\x04"
+    n = len(text)
+    head = bytes([0x81, 0x80 | n]) if n < 126 else bytes([0x81, 0xFE]) + struct.pack("!H", n)
+    return head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(text))
+
+
+def _slow_reader(port: int) -> socket.socket:
+    """A raw WebSocket with a 4 KiB receive buffer that will never read after the handshake."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.settimeout(10)
+    s.connect((HOST, port))
+    s.sendall(b"GET " + WS_PATH.encode() + b" HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+              b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+              b"Sec-WebSocket-Version: 13\r\n\r\n")
+    head = b""
+    while b"\r\n\r\n" not in head:
+        chunk = s.recv(1)
+        if not chunk:
+            raise OSError("closed during the handshake")
+        head += chunk
+    s.settimeout(0.5)
+    return s
+
+
 def _hostile(kind: str, port: int, stop_at: float, period_s: float, jpeg: bytes) -> dict:
     """One hostile connection of `kind`, until stop_at; returns how often it acted."""
     import base64
@@ -70,6 +104,11 @@ def _hostile(kind: str, port: int, stop_at: float, period_s: float, jpeg: bytes)
     broken = ['42["telemetry",' + "[" * 100_000, protocol.encode_event("telemetry", {**good, "speed": "1.7e308"}),
               protocol.encode_event("telemetry", {**good, "image": bomb_b64})]
     garbage_deep = "4" + "[" * 10_000
+    walks = []
+    if kind == "headerwalk":     # valid JPEGs, slow headers; made once (the client's CPU is the server's too)
+        for slow in (jpeg[:2] + b"\xff" * 600_000 + jpeg[2:], jpeg[:2] + b"\xff\xfe\x00\x02" * 150_000 + jpeg[2:]):
+            walks.append(protocol.encode_event("telemetry", protocol.format_telemetry(0.0, 0.0, 5.0, slow)))
+    unread = _masked_text(protocol.encode_event("telemetry", {}).encode()) * 50
     left = b""
     conn = None
     while time.monotonic() < stop_at:
@@ -129,6 +168,39 @@ def _hostile(kind: str, port: int, stop_at: float, period_s: float, jpeg: bytes)
                     done["reconnects"] += 1
                 conn.send(broken[done["actions"] % 3])
                 done["actions"] += 1
+                time.sleep(period_s)
+            elif kind == "headerwalk":
+                if conn is None:
+                    conn = _ws(port)
+                    done["reconnects"] += 1
+                conn.send(walks[done["actions"] % 2])
+                conn.recv()                      # its (safe) reply
+                done["actions"] += 1
+                time.sleep(period_s)
+            elif kind == "bodydrip":
+                if conn is None:
+                    conn = socket.create_connection((HOST, port), timeout=30)
+                    conn.sendall(b"POST /status HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100000\r\n\r\n")
+                    conn.settimeout(1.0)
+                    done["reconnects"] += 1
+                try:
+                    conn.sendall(b"x")
+                    done["actions"] += 1
+                    if conn.recv(4096) == b"":      # answered and closed (it used to be drained)
+                        conn.close()
+                        conn = None
+                except socket.timeout:
+                    pass
+                time.sleep(1.0)
+            elif kind == "slowreader":
+                if conn is None:
+                    conn = _slow_reader(port)
+                    done["reconnects"] += 1
+                try:
+                    conn.sendall(unread)
+                    done["actions"] += 50
+                except socket.timeout:
+                    pass                         # the server stopped reading us: it is waiting to write
                 time.sleep(period_s)
             elif kind == "polling":
                 s = socket.create_connection((HOST, port), timeout=10)
@@ -251,7 +323,7 @@ def main(argv=None) -> int:
         summary_path = run / "summary.json"
         if summary_path.exists():
             summary = json.loads(summary_path.read_text())
-            if summary.get("frames", 0) >= args.frames:
+            if summary.get("steer_frames", 0) >= args.frames:     # the simulator's runs (not a slow reader's {})
                 server_side.append(summary["latency_ms"])
     res = {"frames": args.frames, "hostile": args.hostile, "alone": _pct(alone), "with_hostile": _pct(beside),
            "server_handler_ms": server_side, "server_alive": alive, "traceback_in_log": "Traceback" in log,

@@ -35,10 +35,13 @@ from models.pilot import Pilot
 
 log = logging.getLogger("drive_server")
 
-#: A frame whose handling takes longer than this, the model's inference aside, counts as a bad
-#: packet for the connection's rate limit (transport.BadPacketPacer): a valid JPEG can be made
-#: slow to handle, and one client sending such frames back to back must not take the CPU from
-#: the others. (A simulator frame takes ~1 ms; a large model's inference is not held against it.)
+#: A frame whose handling costs more CPU time than this, the model's inference aside, counts as
+#: a bad packet for the connection's rate limit (transport.BadPacketPacer): a valid JPEG can be
+#: made slow to handle, and one client sending such frames back to back must not take the CPU
+#: from the others. CPU time of this thread, not wall time: on a loaded machine a simulator's
+#: ~1 ms frame often takes 10+ ms of wall time (the first version, on wall time, paused the
+#: simulator itself 0.2 s several times a second at load ~10); a large model's inference is not
+#: held against the frame either.
 SLOW_FRAME_MS = 10.0
 #: A run log that cannot open (a full or unwritable disk) is tried again after this long.
 LOG_RETRY_S = 1.0
@@ -185,11 +188,13 @@ class DriveServer:
         conn = self._connection(sid)
         if conn is None:
             return
+        cpu0 = time.thread_time()
         reply = self.frame_handler.handle(conn.state, args, t0)
+        cost_ms = (time.thread_time() - cpu0) * 1e3     # CPU time: a busy machine's preemption is not the frame's
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
-        rec = reply.record          # the input's own cost: the model's inference time is not the client's doing
-        if rec.error or (rec.latency_ms or 0.0) - (rec.inference_ms or 0.0) > SLOW_FRAME_MS:
+        rec = reply.record          # the input's own cost: the model's inference is not the client's doing
+        if rec.error or cost_ms - (rec.inference_ms or 0.0) > SLOW_FRAME_MS:
             self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad or slow frames is slowed down
 
     def answer_broken_packet(self, sid: str, error: str) -> None:

@@ -291,3 +291,41 @@ def test_a_request_has_a_total_deadline_and_a_stuck_one_makes_room():
     finally:
         gt.kill()
         sock.close()
+
+
+# ---------------------------------------------------------------------------- slow frames count as bad ones
+def test_a_frame_that_costs_over_10_ms_of_cpu_counts_as_a_bad_one(tmp_path):
+    """CPU time spent on the input (not the model's inference, not a busy machine's preemption)
+    beyond server.SLOW_FRAME_MS: the frame is answered, and the connection's rate limit counts it."""
+    from test_server_inprocess import StandInPilot, make_server, telemetry
+
+    from drive_server.server import SLOW_FRAME_MS
+    from models.pilot import Prediction
+
+    def burn_ms(ms: float) -> None:
+        end = time.thread_time() + ms / 1e3
+        while time.thread_time() < end:
+            pass
+
+    class SlowInput(StandInPilot):          # 15 ms of CPU before inference: a header that is costly to walk
+        def predict_jpeg(self, jpeg):
+            burn_ms(1.5 * SLOW_FRAME_MS)
+            return super().predict_jpeg(jpeg)
+
+    class SlowModel(StandInPilot):          # 15 ms of CPU in the model itself: not the client's doing
+        def predict_jpeg(self, jpeg):
+            burn_ms(1.5 * SLOW_FRAME_MS)
+            return Prediction(steering=-0.5, raw_steering=-0.5, decode_ms=0.1, preprocess_ms=0.1,
+                              inference_ms=2 * SLOW_FRAME_MS)
+
+    for pilot, expected in ((SlowInput(), 3), (SlowModel(), 0), (StandInPilot(), 0)):
+        server, sent = make_server(tmp_path / type(pilot).__name__)
+        server.frame_handler.pilot = pilot
+        paced = []
+        server.sio.pace_bad_packet = paced.append
+        server.on_websocket_open("a", {})
+        for _ in range(3):
+            server.on_telemetry("a", telemetry())
+        assert len(sent) == 3 and all(event == "steer" for _, event, _ in sent)
+        assert len(paced) == expected, (type(pilot).__name__, paced)
+        server.close_all("test")
