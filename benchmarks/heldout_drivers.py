@@ -127,7 +127,8 @@ def diagnose_servo(args) -> int:
     ds of arc: the residual of the estimated offset change), the servo's interventions and how
     many of them sit within 2 frames of a jump in the estimate (an offset change 0.3 m more than
     that motion explains, or the truth appearing or vanishing) beside the share of all frames
-    that do, and the servo on the estimate smoothed over 5 frames."""
+    that do, the servo on the estimate smoothed over 5 frames, and on the estimated offset alone
+    (the estimated heading set to 0: the truth's heading says the driver is yawed from the road)."""
     from models.closedloop import ClosedLoop, RoadTruth, prepare_reference, road_servo_policy
     from models.vehicle import MPS_PER_MPH
 
@@ -136,8 +137,9 @@ def diagnose_servo(args) -> int:
     out = ["| recording | road truth % | offset-change residual m: median / p90 | corr(d offset, ds sin h) | "
            "frames near a jump % | "
            "servo road centre: interventions (view limit) / near a jump | servo departures (view limit) / near a jump | "
-           "servo on the estimate smoothed over 5 frames: road centre / departures |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "servo on the estimate smoothed over 5 frames: road centre / departures | "
+           "servo on the estimated offset only (heading 0): road centre / departures |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for rec in args.data:
         poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows)
         ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
@@ -160,10 +162,14 @@ def diagnose_servo(args) -> int:
         smooth = RoadTruth(_median5(o), _median5(h), _median5(truth.width_m))
         sm = [loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=j, road=smooth).interventions
               for j in ("road_centre", "road_departure")]
+        # the same servo blind to the estimated heading: the road's offset, the car's heading from the driver's path
+        no_heading = RoadTruth(o, np.where(np.isfinite(o), 0.0, np.nan), truth.width_m)
+        nh = [loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=j, road=no_heading)
+              for j in ("road_centre", "road_departure")]
         med, p90 = (float(np.median(resid)), float(np.percentile(resid, 90))) if resid.size else (float("nan"),) * 2
         out.append(f"| {ref.name} | {100 * truth.coverage():.0f} | {med:.3f} / {p90:.3f} | {corr:.2f} | "
                    f"{100 * near.mean():.0f} | {cells[0]} | "
-                   f"{cells[1]} | {sm[0]} / {sm[1]} |")
+                   f"{cells[1]} | {sm[0]} / {sm[1]} | {nh[0].interventions} / {nh[1].interventions} |")
         print(out[-1], file=sys.stderr, flush=True)
     text = "\n".join(out) + "\n"
     Path(args.out).with_suffix(".md").write_text(text)
