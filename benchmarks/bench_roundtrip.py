@@ -15,8 +15,8 @@ the same frames with the baseline's code path.
 rounds with the page closed and open in turn (ABBA order, so drift hits both alike); with
 --before DIR also another checkout's server, its rounds interleaved with ours in the same run. "Open" is
 a watcher doing what the page does (--watcher page, the default: a separate process that polls
-/dashboard.json?pictures=SEQ every 100 ms after each answer, getting the pictures of every new
-frame in the answer, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
+/dashboard.json every 100 ms after each answer, adding ?pictures=SEQ at most once per
+PICTURE_MS and getting the pictures of a newer frame in that answer, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
 puts the browser's own CPU use on the machine).
 """
 from __future__ import annotations
@@ -93,12 +93,12 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
 
 def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
     """What dashboard.js does, in a separate process, while `watching` is set: poll the numbers
-    every POLL_MS after each answer, saying which frame's pictures it has (the answer then
-    carries the pictures of a newer frame). counts: [polls, picture pairs]."""
+    every POLL_MS after each answer and, at most once per PICTURE_MS, say which frame's pictures
+    it has (that answer then carries the pictures of a newer frame). counts: [polls, picture pairs]."""
     import http.client
     from urllib.parse import urlsplit
 
-    from drive_server.dashboard import POLL_MS
+    from drive_server.dashboard import PICTURE_MS, POLL_MS
 
     u = urlsplit(base_url)
     conn = http.client.HTTPConnection(u.hostname, u.port, timeout=10)   # keep-alive, as a browser
@@ -108,12 +108,15 @@ def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
         resp = conn.getresponse()
         return resp.read()
 
-    shown = None
+    shown, asked_at = None, -1e9
     while not stop.is_set():
         if not watching.wait(0.05):
             continue
         t0 = time.perf_counter()
-        pictures = json.loads(fetch(f"/dashboard.json?pictures={shown or 'none'}")).get("pictures")
+        query = ""
+        if t0 - asked_at >= PICTURE_MS / 1e3:       # pictures at most once per PICTURE_MS, like the page
+            asked_at, query = t0, f"?pictures={shown or 'none'}"
+        pictures = json.loads(fetch(f"/dashboard.json{query}")).get("pictures")
         counts[0] += 1
         if pictures:
             counts[1] += 1
