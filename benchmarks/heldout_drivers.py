@@ -233,6 +233,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-rows", type=int, default=None,
                     help="--road-judges: only the first rows of each recording (a subset, to save CPU)")
+    ap.add_argument("--car", default="builtin", choices=("builtin", "unity"),
+                    help="the recorded-speed table's car (builtin: the earlier loop, as in the README's table)")
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     args = ap.parse_args()
@@ -253,7 +255,8 @@ def main() -> int:
         label, _, path = item.rpartition("=")
         label = label or path
         rows = [r for r in rows if r["label"] != label]           # a label scored again replaces its rows
-        for r in score_checkpoint(path, args.data, baselines=("zero",) if i == 0 and not have_zero else ()):
+        for r in score_checkpoint(path, args.data, baselines=("zero",) if i == 0 and not have_zero else (),
+                                  config=LoopConfig(car=args.car)):
             rows.append({**r, "label": "zero" if r["checkpoint"] == "zero" else label})
     out.with_suffix(".json").write_text(json.dumps(rows, indent=2, allow_nan=False) + "\n")
     out.with_suffix(".md").write_text(markdown(rows))

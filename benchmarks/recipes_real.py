@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models.closedloop import evaluate_closed_loop  # noqa: E402
+from models.closedloop import LoopConfig, evaluate_closed_loop  # noqa: E402
 from models.evaluate import evaluate  # noqa: E402
 from models.feedback import feedback_gains  # noqa: E402
 
@@ -58,14 +58,14 @@ RECIPES: dict[str, list[str]] = {
 }
 
 
-def score_checkpoint(ckpt, recordings, baselines=()) -> list[dict]:
+def score_checkpoint(ckpt, recordings, baselines=(), config: LoopConfig = LoopConfig()) -> list[dict]:
     """Offline metrics (models.evaluate), the real-frame closed loop and the feedback gains
     (models.feedback) for one checkpoint on each recording: one dict per recording (baselines,
     if asked, as extra entries, without offline numbers or gains)."""
     offline = {Path(r["recording"]).name: r for r in evaluate([ckpt], recordings)["results"]}
     gains = {r["recording"]: r for r in feedback_gains([ckpt], recordings, threads=1)}
     rows = []
-    for r in evaluate_closed_loop([ckpt], recordings, baselines=baselines, threads=1):
+    for r in evaluate_closed_loop([ckpt], recordings, baselines=baselines, threads=1, config=config):
         mine = r["checkpoint"] == str(ckpt)
         o = offline.get(r["recording"]) if mine else None
         g = gains.get(r["recording"]) if mine else None
