@@ -4,8 +4,9 @@
     GET /dashboard.json        the numbers: steering, speed, throttle and the controller's terms,
                                latency (recent p50/p99 and the last LATENCY_POINTS values), frames/s,
                                errors and the last error text, run time, connections, checkpoint
-        ?pictures=SEQ|none     ... and, when the latest frame is not SEQ, its two pictures as data
-                               URLs (what the page asks: one request per update)
+        ?pictures=SEQ|none     ... and, when the latest pictures are of a newer frame than SEQ,
+                               those two pictures as data URLs (what the page asks at most once
+                               per PICTURE_MS; new pictures are made at most once per PICTURE_MS)
     GET /dashboard/camera.jpg?seq=N   frame N's image exactly as the simulator sent it
     GET /dashboard/input.bmp?seq=N    frame N as the network sees it: models.preprocess
                                       decode_jpeg + crop_resize (the pilot's own preprocessing)
@@ -15,10 +16,12 @@ observe() **after** the reply has been sent; it keeps references (the telemetry 
 FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
 when a page asks: a JSON poll reads the run statistics; the camera picture is the frame's own
 base64 text from the telemetry (or its bytes, base64-decoded), never re-encoded; the model input
-is decoded, preprocessed and written as a BMP (lossless, no compression: 0.08 ms against 1.3 ms
-for PNG here) in a native thread (eventlet.tpool: OpenCV releases the GIL), so the hub that
-answers the simulator never waits for it; each picture is made once per frame however many pages
-watch. The page polls (why polling and not SSE or a Socket.IO namespace: docs/server.md).
+is decoded, preprocessed and written as a BMP (lossless, no compression: 0.1 ms against 1.2 ms
+for PNG here) in a native thread (eventlet.tpool: OpenCV releases the GIL) at nice 19, so the hub
+that answers the simulator never waits for it; a picture is made at most once per frame and at
+most once per PICTURE_MS however many pages watch, and the numbers' JSON at most once per
+STATE_CACHE_S. The page polls, and not at all while hidden (why polling and not SSE or a
+Socket.IO namespace: docs/server.md, "Dashboard").
 
 Safety: everything sits behind the same drive_server.httpguard.OriginGuard as the Socket.IO
 path (loopback Host, same-machine Origin); the page is static, fills in every value with
