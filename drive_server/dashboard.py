@@ -375,7 +375,9 @@ class Dashboard:
             return img, base64.b64encode(img).decode("ascii")
 
     def _lower_priority(self) -> None:
-        """Nice 19 for the calling native thread (Linux: a thread's own priority), once per thread."""
+        """Nice 19 for the calling native thread (Linux: a thread's own priority), once per thread.
+        The server's only eventlet.tpool user is this dashboard, so only picture work runs niced;
+        frame-path work offloaded to tpool later would need a pool of its own."""
         tid = threading.get_native_id()
         if tid in self._niced_threads:
             return
