@@ -56,6 +56,7 @@ MIN_LINE_SPAN_M = 2.5             # ...spread over at least this much road lengt
 ROAD_WIDTH_RANGE_M = (5.0, 13.0)  # plausible road widths between the two edge lines
 DEFAULT_WIDTH_M = 8.0             # one-edge frames without a recording median
 MAX_COAST_S = 0.4                 # the filter predicts over gaps up to this long
+MAX_WHITE_LINES = 5               # more strong white "lines" within 6 m than this: a texture
 MAX_HEADING_RAD = 0.35            # a larger heading reading is taken as a misread (or a sharp curve)
 
 
@@ -287,12 +288,19 @@ def _refine(lines: list[Line], members: list[np.ndarray], x: np.ndarray, z: np.n
 
 # --- step 4 and 5: the road from its lines --------------------------------------------------------
 
+def _colour(ln: Line) -> str:
+    return "yellow" if ln.yellow >= 0.5 else "red" if ln.red >= 0.3 else "white"
+
+
 def _side(edges: list[Line], sign: int) -> list[Line]:
+    """The edge candidates on one side of the camera, nearest first, without fragments: a line
+    with less than 40 % of the pixels of the strongest line of its own colour on that side (a
+    lake curb's red stripes outnumber the yellow line inside it, which is the edge)."""
     side = [ln for ln in edges if ln.a_m * sign > 0]
-    if not side:
-        return []
-    top = max(ln.pixels for ln in side)
-    return sorted((ln for ln in side if ln.pixels >= 0.4 * top), key=lambda ln: abs(ln.a_m))
+    top: dict[str, int] = {}
+    for ln in side:
+        top[_colour(ln)] = max(top.get(_colour(ln), 0), ln.pixels)
+    return sorted((ln for ln in side if ln.pixels >= 0.4 * top[_colour(ln)]), key=lambda ln: abs(ln.a_m))
 
 
 def pose_from_lines(fl: FrameLines | None, width_prior_m: float | None = None) -> RoadPose:
@@ -312,6 +320,8 @@ def pose_from_lines(fl: FrameLines | None, width_prior_m: float | None = None) -
         return UNKNOWN
     cos_h = math.cos(heading)
     strong = [ln for ln in fl.lines if ln.pixels >= 25 and ln.span_m >= 3.0 and ln.fill >= 0.5]
+    if sum(_colour(ln) == "white" and abs(ln.a_m) < 6.0 for ln in strong) > MAX_WHITE_LINES:
+        return UNKNOWN      # a texture, not lines: the lake bridge's cobbles
     yellow = [ln for ln in strong if ln.yellow >= 0.5 or ln.red >= 0.3]
     if any(ln.a_m < 0 for ln in yellow) and any(ln.a_m > 0 for ln in yellow):
         strong = yellow
@@ -505,15 +515,16 @@ def _num(x: float | None, nd: int) -> float | None:
     return None if x is None else round(float(x), nd)
 
 
-def write_json(poses: list[RoadPose], rows, out_path) -> None:
-    """One object per CSV row, in order: image (file name), offset_m (null when unknown),
-    heading_rad, road_width_m, confidence."""
-    if len(poses) != len(rows):
-        raise ValueError(f"{len(poses)} poses for {len(rows)} rows")
-    Path(out_path).write_text(json.dumps(to_records(poses, rows), indent=0) + "\n")
+def write_json(poses: list[RoadPose], rows, out_path, camera: str = "center") -> None:
+    """One object per CSV row, in order: image (file name of that camera's frame), offset_m
+    (null when unknown), heading_rad, road_width_m, confidence."""
+    Path(out_path).write_text(json.dumps(to_records(poses, rows, camera), indent=0) + "\n")
 
 
 def to_records(poses: list[RoadPose], rows, camera: str = "center") -> list[dict]:
+    """The --json objects of poses for rows (same length, same order)."""
+    if len(poses) != len(rows):
+        raise ValueError(f"{len(poses)} poses for {len(rows)} rows")
     out = []
     for p, r in zip(poses, rows):
         img = r.camera(camera) or r.center
