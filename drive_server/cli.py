@@ -19,6 +19,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from models.vehicle import MAX_SPEED_MPH
+
 log = logging.getLogger("drive_server")
 
 EXIT_STARTUP_ERROR = 2
@@ -96,8 +98,9 @@ def _build(args):
     from models.checkpoint import CheckpointError
     from models.pilot import Pilot, PilotError
 
-    if args.speed <= 0 or args.speed > 30:
-        raise StartupError(f"--speed {args.speed}: must be in (0, 30] mph (the car's top speed is 30)")
+    if args.speed <= 0 or args.speed > MAX_SPEED_MPH:
+        raise StartupError(f"--speed {args.speed}: must be in (0, {MAX_SPEED_MPH:g}] mph "
+                           f"(the car's top speed is {MAX_SPEED_MPH:g})")
     if not 0 <= args.port <= 65535:
         raise StartupError(f"--port {args.port}: must be 0..65535")
     log_dir = Path(args.log_dir)

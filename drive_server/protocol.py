@@ -15,12 +15,9 @@ import math
 import re
 from dataclasses import dataclass
 
-from models.vehicle import MAX_STEER_ANGLE_DEG, clamp_steering  # noqa: F401  (MAX_STEER_ANGLE_DEG: re-exported)
-
-# -1..1 steering maps to -25..25 degrees of wheel angle in the simulator (m_MaximumSteerAngle):
-# MAX_STEER_ANGLE_DEG and clamp_steering have their one home in models.vehicle.
-#: Top speed of the simulator's car.
-MAX_SPEED_MPH = 30.0
+# -1..1 steering maps to -25..25 degrees of wheel angle in the simulator (m_MaximumSteerAngle);
+# the car's facts have their one home in models.vehicle (re-exported here).
+from models.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, clamp_steering  # noqa: F401
 
 TELEMETRY_FIELDS = ("steering_angle", "throttle", "speed", "image")
 

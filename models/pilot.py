@@ -22,7 +22,7 @@ import torch
 from models.checkpoint import CheckpointError, load_checkpoint
 from models.preprocess import (FrameToModelImage, PreprocessSpec, check_jpeg_header, crop_resize, decode_jpeg,
                                to_input_tensor)
-from models.vehicle import clamp_steering
+from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH, clamp_steering
 
 log = logging.getLogger(__name__)
 
@@ -201,13 +201,13 @@ def check_frame_like_the_simulator() -> np.ndarray:
     """A deterministic 160x320 RGB frame that looks like a simulator's: sky, a grey road
     between grass verges, texture (the start-up check feeds it to the model)."""
     rng = np.random.default_rng(0)
-    frame = np.empty((160, 320, 3), np.float32)
+    frame = np.empty((FRAME_HEIGHT, FRAME_WIDTH, 3), np.float32)
     frame[:70] = (150, 180, 220)                              # sky
     frame[70:] = (90, 120, 60)                                # grass
-    rows = np.arange(70, 160)[:, None]
+    rows = np.arange(70, FRAME_HEIGHT)[:, None]
     half = 20 + (rows - 70) * 1.6                             # the road widens towards the car
-    cols = np.arange(320)[None, :]
-    road = np.abs(cols - 160) < half
+    cols = np.arange(FRAME_WIDTH)[None, :]
+    road = np.abs(cols - FRAME_WIDTH // 2) < half
     frame[70:][road] = (110, 110, 112)
     frame += rng.normal(0, 6, frame.shape)
     return np.clip(frame, 0, 255).astype(np.uint8)

@@ -14,8 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-FRAME_HEIGHT = 160
-FRAME_WIDTH = 320
+from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH  # noqa: F401  (re-exported: the frame size lives in models.vehicle)
 #: The road in a 160x320 simulator frame: rows [65, 135), below the horizon and above the hood
 #: (LaksNet, NVIDIA and the backbones all crop these rows).
 ROAD_CROP_ROWS = (65, 135)

@@ -1,5 +1,8 @@
-"""The Unity car's units and its steering response, shared by the built-in simulator's car
-(drive_server.sim.car) and the real-frame closed loop (models.closedloop).
+"""The car and camera facts of the Unity simulator, and the car's steering response: the one home
+of the 25 degree wheel, the 30 mph top speed, the 320x160 frame, the steering clamp and the
+steering actuator (torch-free: the drive server's wire path imports it). Shared by the wire
+format (drive_server.protocol), the built-in simulator (drive_server.sim), the reports, the
+preprocessing (models.preprocess re-exports the frame size) and the real-frame closed loop.
 
 Steering on the wire and in recordings is normalized: +-1 = +-25 degrees of wheel angle,
 + = right. The wheel follows the command with a first-order lag and a rate limit, integrated
@@ -10,6 +13,9 @@ from __future__ import annotations
 import math
 
 MAX_STEER_ANGLE_DEG = 25.0     # steering +-1 = +-25 degrees (the Unity car's max steer angle)
+MAX_SPEED_MPH = 30.0           # the Unity car's top speed
+FRAME_WIDTH = 320              # the center camera's frame, pixels (JPEG on the wire, IMG/ in recordings)
+FRAME_HEIGHT = 160
 MPS_PER_MPH = 0.44704
 STEER_TAU_S = 0.08             # wheel angle lag
 STEER_RATE_DEG_S = 250.0       # steering rack limit

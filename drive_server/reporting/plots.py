@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drive_server.reporting.rundata import MAX_STEERING_DEG, STAGES, RunData, error_kind
+from drive_server.reporting.rundata import STAGES, RunData, error_kind
+from models.vehicle import MAX_STEER_ANGLE_DEG
 
 #: lines longer than this are thinned for drawing (every k-th point); the numbers are not
 MAX_POINTS = 20000
@@ -115,12 +116,12 @@ def steering(runs: list[RunData]) -> Plot:
         if single:
             drawn |= _series(ax, r, "predicted_steering", notes, lw=1.0, color="#1f77b4", label="predicted")
             drawn |= _series(ax, r, "sent_steering", notes, lw=1.0, color="#d62728", ls="--", label="sent")
-            drawn |= _series(ax, r, "telemetry_steering_deg", notes, scale=1.0 / MAX_STEERING_DEG, lw=1.0,
+            drawn |= _series(ax, r, "telemetry_steering_deg", notes, scale=1.0 / MAX_STEER_ANGLE_DEG, lw=1.0,
                              color="#2ca02c", alpha=0.8, label="reported wheel angle / 25 deg")
         else:
             drawn |= _series(ax, r, "sent_steering", notes, lw=1.0, color=_color(i),
                              label=mpl_text(r.label()) + " sent")
-            drawn |= _series(ax, r, "telemetry_steering_deg", notes, scale=1.0 / MAX_STEERING_DEG, lw=0.8,
+            drawn |= _series(ax, r, "telemetry_steering_deg", notes, scale=1.0 / MAX_STEER_ANGLE_DEG, lw=0.8,
                              ls=":", color=_color(i), label=mpl_text(r.label()) + " reported")
     if not drawn:
         plt.close(fig)

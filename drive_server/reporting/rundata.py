@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drive_server.stats import STAGES
+
 #: telemetry.csv columns as the current server writes them (drive_server.runlog.CSV_COLUMNS).
 #: Kept here too so that a report can say what an older run folder lacks, even if runlog changes.
 KNOWN_COLUMNS = (
@@ -25,9 +27,6 @@ KNOWN_COLUMNS = (
 )
 TEXT_COLUMNS = ("event", "frame_file", "error")
 NUMERIC_COLUMNS = tuple(c for c in KNOWN_COLUMNS if c not in TEXT_COLUMNS)
-#: the Unity wheel angle: steering +-1 is +-25 degrees
-MAX_STEERING_DEG = 25.0
-STAGES = ("decode", "preprocess", "inference")
 
 
 class RunError(Exception):

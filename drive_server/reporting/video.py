@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from drive_server.reporting.rundata import MAX_STEERING_DEG, RunData, error_kind
+from drive_server.reporting.rundata import RunData, error_kind
+from models.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W, MAX_STEER_ANGLE_DEG, clamp_steering
 
 FOURCC = "mp4v"
 #: MPEG-4 part 2 allows at most 65535 ticks a second; OpenCV uses 1000 ticks a frame, so <= 65 fps
 MIN_FPS, MAX_FPS = 1.0, 60.0
-FRAME_W, FRAME_H = 320, 160           # the simulator's camera
 
 
 class VideoError(Exception):
@@ -99,7 +99,7 @@ def draw_overlay(img: np.ndarray, *, frame: int, t_s: float, steering: float, wh
         xs = int(round(cx + max(-1.0, min(1.0, steering)) * (x1 - cx)))
         cv2.rectangle(img, (min(cx, xs), bar_y0), (max(cx, xs), bar_y1), (0, 200, 255), -1)
     if math.isfinite(wheel):
-        xw = int(round(cx + max(-1.0, min(1.0, wheel / MAX_STEERING_DEG)) * (x1 - cx)))
+        xw = int(round(cx + clamp_steering(wheel / MAX_STEER_ANGLE_DEG) * (x1 - cx)))
         cv2.line(img, (xw, bar_y0 - int(3 * s)), (xw, bar_y1 + int(3 * s)), (80, 255, 80), max(1, int(2 * s)))
     cv2.line(img, (cx, bar_y0 - int(2 * s)), (cx, bar_y1 + int(2 * s)), (255, 255, 255), 1)
     st = "--" if not math.isfinite(steering) else f"{steering:+.3f}"
