@@ -37,10 +37,13 @@ import json
 import logging
 import math
 import os
+import pickle
 import random
 import signal
+import struct
 import sys
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,8 +181,7 @@ def _batch_to_input(images_u8: torch.Tensor, spec, device: torch.device, channel
 
 def _run_epoch(model, loader, spec, device, optimizer=None, loss_fn=None, desc="", show=False,
                grad_clip_norm: float | None = None, channels_last: bool = False) -> tuple[float, int, float, float]:
-    """One validation pass (or a whole training pass without resume points, as the benchmark's old
-    path); returns (sum of squared errors, sample count, sum of predictions, sum of squared
+    """One validation pass (with an optimizer: one training pass, without resume points); returns (sum of squared errors, sample count, sum of predictions, sum of squared
     predictions) of this process: the last two give the spread of what the model predicts, on
     validation passes only (0 while training: no extra device sync per training batch)."""
     training = optimizer is not None
@@ -470,7 +472,8 @@ def read_state_file(path: str | Path) -> dict:
         raise ValueError(f"--resume {path}: no such state file")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch.load raises many kinds; all mean "not readable"
+    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError,
+            struct.error) as exc:
         raise ValueError(f"--resume {path}: not a readable training state ({str(exc).splitlines()[0]})") from None
     if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
         raise ValueError(f"--resume {path}: not a {STATE_FORMAT} file")
@@ -748,7 +751,8 @@ class Trainer:
 
 @dataclass
 class TrainResult:
-    checkpoint: Path                  # written once an epoch finished (the best so far)
+    checkpoint: Path                  # written once an epoch finished (the best so far); may not exist yet
+                                      # when a run stopped inside its first epoch
     state: Path
     finished: bool
     stopped: str | None = None        # why a run stopped before its end (resume it), else None
