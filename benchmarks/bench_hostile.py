@@ -17,8 +17,8 @@ loopback only):
   headerwalk valid JPEGs whose frame header hides behind 600 KB of 0xFF fill bytes or 150,000
              empty comment segments (issue 18: 71 ms each in the old header walk)
   bodydrip   POST /status with Content-Length: 100000, then one body byte per second
-  slowreader a WebSocket that streams {} telemetries and never reads a reply (a small receive
-             window), reconnecting when the server closes it
+  slowreader a WebSocket that streams {} telemetries (~100/s) and never reads a reply (a small
+             receive window), reconnecting when the server closes it
 Prints p50/p90/p99/max of both phases and what the server refused (its log). --kinds picks some
 (e.g. --kinds headerwalk: the simulator's p99 beside that kind alone).
 """
@@ -108,7 +108,7 @@ def _hostile(kind: str, port: int, stop_at: float, period_s: float, jpeg: bytes)
     if kind == "headerwalk":     # valid JPEGs, slow headers; made once (the client's CPU is the server's too)
         for slow in (jpeg[:2] + b"\xff" * 600_000 + jpeg[2:], jpeg[:2] + b"\xff\xfe\x00\x02" * 150_000 + jpeg[2:]):
             walks.append(protocol.encode_event("telemetry", protocol.format_telemetry(0.0, 0.0, 5.0, slow)))
-    unread = _masked_text(protocol.encode_event("telemetry", {}).encode()) * 50
+    unread = _masked_text(protocol.encode_event("telemetry", {}).encode()) * 5     # 5 per period: ~100/s
     left = b""
     conn = None
     while time.monotonic() < stop_at:
@@ -198,7 +198,7 @@ def _hostile(kind: str, port: int, stop_at: float, period_s: float, jpeg: bytes)
                     done["reconnects"] += 1
                 try:
                     conn.sendall(unread)
-                    done["actions"] += 50
+                    done["actions"] += 5
                 except socket.timeout:
                     pass                         # the server stopped reading us: it is waiting to write
                 time.sleep(period_s)
@@ -250,6 +250,27 @@ def _hostile_process(port: int, n: int, duration_s: float, period_s: float, jpeg
     for t in threads:
         t.join(duration_s + 30)
     out.put([r for r in results if r])
+
+
+def header_walk_ms(jpeg: bytes, repeats: int = 30) -> dict:
+    """Median time of models.preprocess.check_jpeg_header (in this process) on the headerwalk
+    client's two JPEGs: the server-side cost of one such frame before any decoding."""
+    import statistics
+
+    from models.preprocess import ImageDecodeError, check_jpeg_header
+    out = {}
+    for name, data in (("fill_600kb", jpeg[:2] + b"\xff" * 600_000 + jpeg[2:]),
+                       ("comments_150000", jpeg[:2] + b"\xff\xfe\x00\x02" * 150_000 + jpeg[2:])):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            try:
+                check_jpeg_header(data)
+            except ImageDecodeError:
+                pass
+            times.append((time.perf_counter() - t0) * 1e3)
+        out[name] = round(statistics.median(times), 4)
+    return out
 
 
 def _measure(port: int, frames: list[bytes], n: int, warmup: int = 30) -> list[float]:
@@ -326,7 +347,7 @@ def main(argv=None) -> int:
             if summary.get("steer_frames", 0) >= args.frames:     # the simulator's runs (not a slow reader's {})
                 server_side.append(summary["latency_ms"])
     res = {"frames": args.frames, "hostile": args.hostile, "alone": _pct(alone), "with_hostile": _pct(beside),
-           "server_handler_ms": server_side, "server_alive": alive, "traceback_in_log": "Traceback" in log,
+           "server_handler_ms": server_side, "header_walk_ms_median": header_walk_ms(frames[0]), "server_alive": alive, "traceback_in_log": "Traceback" in log,
            "hostile_actions": {k: sum(h["actions"] for h in hostile if h["kind"] == k) for k in KINDS},
            "hostile_reconnects": {k: sum(h["reconnects"] for h in hostile if h["kind"] == k) for k in KINDS}}
     if res["traceback_in_log"]:
