@@ -67,17 +67,17 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
+from models.autonomy import INTERVENTION_OFFSET_M, INTERVENTION_PENALTY_S, autonomy_pct
 from models.camera import CALIBRATION_FILE, CameraModel, ViewSynthesizer
 from models.cli import report_command
 from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, read_image
 from models.recordings import RecordingRow, frame_timestamp_s, read_recording
-from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, SteeringActuator, clamp_steering, corrective_steering
+from models.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, MPS_PER_MPH, SteeringActuator, clamp_steering, corrective_steering
 
 log = logging.getLogger(__name__)
 
-OFFSET_LIMIT_M = 1.0            # NVIDIA's intervention rule
+OFFSET_LIMIT_M = INTERVENTION_OFFSET_M   # NVIDIA's intervention rule (models.autonomy)
 HEADING_LIMIT_RAD = 0.2         # beyond it 9 % of the synthesized view is invented (see above)
-INTERVENTION_PENALTY_S = 6.0    # DAVE-2: an intervention costs 6 s of human driving
 GAP_S = 1.0                     # a longer gap between frames starts a new segment
 DEFAULT_BIAS = 0.1              # the constant-bias baseline: 2.5 degrees of wrong trim
 VIEW_LIMIT_M = 2.0              # camera farther than this from the driver's path: the view is too invented
@@ -300,8 +300,8 @@ class ClosedLoop:
         car = data.get("car", {})
         if config.car not in CARS:
             raise ValueError(f"unknown car {config.car!r} ({', '.join(CARS)})")
-        if config.speed_mph is not None and not 0 < config.speed_mph <= 30:
-            raise ValueError(f"speed {config.speed_mph} mph: must be in (0, 30] (the Unity car's top speed)")
+        if config.speed_mph is not None and not 0 < config.speed_mph <= MAX_SPEED_MPH:
+            raise ValueError(f"speed {config.speed_mph} mph: must be in (0, {MAX_SPEED_MPH:g}] (the Unity car's top speed)")
         if config.speed_mph is not None and config.car == "builtin":
             raise ValueError("the builtin car drives the recorded speed only (it reproduces the earlier results)")
         if config.control_period_s is not None and not 0 < config.control_period_s <= 1:
@@ -545,7 +545,7 @@ class ClosedLoop:
                 held_steps += 1
         seconds = time.perf_counter() - started
         n = len(times)
-        autonomy = max(0.0, (1.0 - n * cfg.penalty_s / elapsed) * 100.0) if elapsed > 0 else 0.0
+        autonomy = autonomy_pct(n, elapsed, cfg.penalty_s)
         return LoopResult(
             checkpoint=name, recording=ref.name, frames=len(ref.rows), elapsed_s=elapsed, interventions=n,
             autonomy_pct=autonomy, first_intervention_s=times[0] if times else None,

@@ -17,9 +17,8 @@ from dataclasses import dataclass
 
 from drive_server.sim import PHYSICS_DT_S
 # the Unity car's units (steering ±1 = ±25°) and steering response, shared with models.closedloop
-from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S, STEER_TAU_S, clamp_steering  # noqa: F401
-
-MAX_SPEED_MPH = 30.0
+from models.vehicle import (MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S,  # noqa: F401
+                            STEER_TAU_S, clamp_steering)
 WHEELBASE_M = 2.6
 DRIVE_TAU_S = 0.25            # engine response lag
 MAX_ACCEL_MPS2 = 5.0          # full throttle at standstill

@@ -20,6 +20,7 @@ import numpy as np
 from drive_server.sim import LOCKSTEP_DT_S
 from drive_server.sim.conditions import Conditions
 from drive_server.sim.world import World
+from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH
 
 try:  # optional
     import gymnasium as _gym
@@ -48,7 +49,7 @@ class SimEnv(_Base):
         self._rng = np.random.default_rng(seed)
         if _spaces is not None:
             self.action_space = _spaces.Box(low=-1.0, high=1.0, shape=(2,), dtype=np.float32)
-            self.observation_space = _spaces.Box(low=0, high=255, shape=(160, 320, 3), dtype=np.uint8)
+            self.observation_space = _spaces.Box(low=0, high=255, shape=(FRAME_HEIGHT, FRAME_WIDTH, 3), dtype=np.uint8)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:

@@ -12,16 +12,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-INTERVENTION_CTE_M = 1.0
-INTERVENTION_PENALTY_S = 6.0
+# The score and the 1 m rule have their one home in models.autonomy (re-exported here).
+from models.autonomy import INTERVENTION_OFFSET_M as INTERVENTION_CTE_M, INTERVENTION_PENALTY_S, autonomy_pct  # noqa: F401
+
 MODES = ("time-on-track", "autonomy")
-
-
-def autonomy_pct(interventions: int, elapsed_s: float) -> float:
-    """NVIDIA's autonomy score, clipped at 0."""
-    if elapsed_s <= 0:
-        return 0.0
-    return max(0.0, (1.0 - interventions * INTERVENTION_PENALTY_S / elapsed_s) * 100.0)
 
 
 @dataclass

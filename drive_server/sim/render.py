@@ -29,11 +29,10 @@ import numpy as np
 
 from drive_server.sim.looks import Look, get_look
 from drive_server.sim.track import CURB_RADIUS_M, Track
+from models.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W  # the frame size's one home
 
 log = logging.getLogger(__name__)
 
-FRAME_W = 320
-FRAME_H = 160
 FOV_V_DEG = 60.0
 CAMERA_HEIGHT_M = 1.6
 CAMERA_PITCH_DEG = 9.0

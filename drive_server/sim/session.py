@@ -28,6 +28,7 @@ from drive_server.sim.conditions import Conditions
 from drive_server.sim.metrics import MODES
 from drive_server.sim.render import encode_jpeg
 from drive_server.sim.world import World
+from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +202,7 @@ def _open_video(out_dir: str | Path, world: World):
     out.mkdir(parents=True, exist_ok=True)
     fps = 1.0 / LOCKSTEP_DT_S
     writer = cv2.VideoWriter(str(out / "sim_center.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                             (320, 160))
+                             (FRAME_WIDTH, FRAME_HEIGHT))
     if not writer.isOpened():
         log.warning("cannot open an MP4 writer; no video")
         return None
