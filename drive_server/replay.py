@@ -13,7 +13,6 @@ from the recorded steering (the human's for a recording, the server's own for a 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
 import math
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from drive_server import protocol
+from drive_server.reporting.rundata import read_rows
 from drive_server.stats import percentiles
 from drive_server.simclient import SimulatorClient
 
@@ -96,21 +96,20 @@ def _num(text: str | None) -> float | None:
 
 def _read_run_folder(path: Path) -> list[ReplayFrame]:
     frames = []
-    with open(path / "telemetry.csv", newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            name = row.get("frame_file") or ""
-            if not name:
-                continue
-            file = path / name
-            if not file.is_file():
-                log.warning("%s: frame file missing, skipped", file)
-                continue
-            recorded = _num(row.get("predicted_steering"))
-            if recorded is None and _num(row.get("telemetry_steering_deg")) is not None:
-                recorded = _num(row.get("telemetry_steering_deg")) / protocol.MAX_STEER_ANGLE_DEG
-            frames.append(ReplayFrame(jpeg=file.read_bytes(), recorded_steering=recorded,
-                                      speed_mph=_num(row.get("speed_mph")) or 0.0,
-                                      throttle=_num(row.get("telemetry_throttle")) or 0.0, source=str(file)))
+    for row in read_rows(path):
+        name = row.get("frame_file") or ""
+        if not name:
+            continue
+        file = path / name
+        if not file.is_file():
+            log.warning("%s: frame file missing, skipped", file)
+            continue
+        recorded = _num(row.get("predicted_steering"))
+        if recorded is None and _num(row.get("telemetry_steering_deg")) is not None:
+            recorded = _num(row.get("telemetry_steering_deg")) / protocol.MAX_STEER_ANGLE_DEG
+        frames.append(ReplayFrame(jpeg=file.read_bytes(), recorded_steering=recorded,
+                                  speed_mph=_num(row.get("speed_mph")) or 0.0,
+                                  throttle=_num(row.get("telemetry_throttle")) or 0.0, source=str(file)))
     return frames
 
 

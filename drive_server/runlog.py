@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+from drive_server.reporting.rundata import read_rows  # noqa: F401  (re-exported: the one reader of telemetry.csv)
 from drive_server.stats import RunStats
 
 log = logging.getLogger(__name__)
@@ -325,9 +326,3 @@ def merge_simulator_metrics(run_dir: str | Path, metrics: dict) -> dict:
             log.debug("simulator metric %r not merged into the summary", key)
     write_summary(run_dir, summary)
     return summary
-
-
-def read_rows(run_dir: str | Path) -> list[dict]:
-    """telemetry.csv rows as dicts of strings (for replay and tests)."""
-    with open(Path(run_dir) / "telemetry.csv", newline="", encoding="utf-8") as f:
-        return list(csv.DictReader(f))

@@ -1,4 +1,6 @@
-"""Read a run folder (telemetry.csv + summary.json) tolerantly, for reports after the fact.
+"""Read a run folder (telemetry.csv + summary.json) tolerantly: the one reader of telemetry.csv
+(reports, replay of a run folder and the tests all read it through read_table / read_rows /
+load_run).
 
 Tolerates what real run folders look like: runs from older versions (columns missing: they are
 listed in RunData.notes and their plots say so), runs cut short by Ctrl-C or a kill (no
@@ -16,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drive_server.stats import STAGES
+from drive_server.stats import STAGES, percentiles
 
 #: telemetry.csv columns as the current server writes them (drive_server.runlog.CSV_COLUMNS).
 #: Kept here too so that a report can say what an older run folder lacks, even if runlog changes.
@@ -116,15 +118,6 @@ def _median(values: np.ndarray) -> float | None:
     return float(np.median(v)) if v.size else None
 
 
-def percentiles(values: np.ndarray) -> dict:
-    """Same definition as the run log's summary (numpy's linear percentiles)."""
-    if values.size == 0:
-        return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
-    p50, p90, p99 = np.percentile(values, [50, 90, 99])
-    return {"p50": float(p50), "p90": float(p90), "p99": float(p99),
-            "max": float(values.max()), "mean": float(values.mean())}
-
-
 def _to_float(cell: str) -> float:
     try:
         value = float(cell)
@@ -133,22 +126,24 @@ def _to_float(cell: str) -> float:
     return value if math.isfinite(value) else math.nan
 
 
-def load_run(path: str | Path) -> RunData:
-    """Read one run folder; RunError (one line) when it is not one."""
-    run_dir = Path(path)
-    if not run_dir.exists():
-        raise RunError(f"{path}: no such run folder")
-    if not run_dir.is_dir():
-        raise RunError(f"{path}: not a folder (give a run folder such as runs/20261212-203144-1)")
-    csv_path = run_dir / "telemetry.csv"
-    if not csv_path.is_file():
-        raise RunError(f"{path}: no telemetry.csv here: not a run folder of the drive server")
-    try:
-        raw = csv_path.read_bytes()
-    except OSError as exc:
-        raise RunError(f"{csv_path}: cannot read: {exc.strerror or exc}") from None
+@dataclass
+class Table:
+    """telemetry.csv as read: the header, the rows of the header's width, and what was odd."""
+    header: list[str]
+    body: list[list[str]]
+    truncated_last_line: bool
+    notes: list[str]
+
+    def dicts(self) -> list[dict]:
+        return [dict(zip(self.header, r)) for r in self.body]
+
+
+def read_table(csv_path: str | Path) -> Table:
+    """Read a telemetry.csv tolerantly: a last line cut off mid-write (a run interrupted, or the
+    server still writing) and rows of the wrong width are left out and noted, undecodable bytes
+    are replaced. Raises OSError when the file cannot be read."""
+    text = Path(csv_path).read_bytes().decode("utf-8", errors="replace")
     notes: list[str] = []
-    text = raw.decode("utf-8", errors="replace")
     truncated = False
     if text and not text.endswith("\n"):
         # the run log writes whole lines; a missing newline means the run was cut while writing
@@ -168,6 +163,30 @@ def load_run(path: str | Path) -> RunData:
         notes.append(f"{len(bad)} row(s) of telemetry.csv have the wrong number of fields: ignored "
                      f"(first at data row {bad[0] + 1})")
         body = [r for r in body if len(r) == width]
+    return Table(header=header, body=body, truncated_last_line=truncated, notes=notes)
+
+
+def read_rows(run_dir: str | Path) -> list[dict]:
+    """The readable rows of run_dir/telemetry.csv as dicts of strings (replay of a run folder,
+    tests). Raises OSError when there is no readable telemetry.csv."""
+    return read_table(Path(run_dir) / "telemetry.csv").dicts()
+
+
+def load_run(path: str | Path) -> RunData:
+    """Read one run folder; RunError (one line) when it is not one."""
+    run_dir = Path(path)
+    if not run_dir.exists():
+        raise RunError(f"{path}: no such run folder")
+    if not run_dir.is_dir():
+        raise RunError(f"{path}: not a folder (give a run folder such as runs/20261212-203144-1)")
+    csv_path = run_dir / "telemetry.csv"
+    if not csv_path.is_file():
+        raise RunError(f"{path}: no telemetry.csv here: not a run folder of the drive server")
+    try:
+        table = read_table(csv_path)
+    except OSError as exc:
+        raise RunError(f"{csv_path}: cannot read: {exc.strerror or exc}") from None
+    header, body, truncated, notes = table.header, table.body, table.truncated_last_line, list(table.notes)
     index = {name: i for i, name in enumerate(header)}
     missing = [c for c in KNOWN_COLUMNS if c not in index] if header else list(KNOWN_COLUMNS)
     extra = [c for c in header if c not in KNOWN_COLUMNS]
