@@ -14,11 +14,12 @@
 Cost to the control loop (docs/server.md, "Dashboard"): on every frame the server calls
 observe() **after** the reply has been sent; it keeps references (the telemetry dict and the
 FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
-when a page asks: a JSON poll reads the run statistics; the camera picture is the frame's own
-base64 text from the telemetry (or its bytes, base64-decoded), never re-encoded; the model input
-is decoded, preprocessed and written as a BMP (lossless, no compression: 0.1 ms against 1.2 ms
-for PNG here) in a native thread (eventlet.tpool: OpenCV releases the GIL) at nice 19, so the hub
-that answers the simulator never waits for it; a picture is made at most once per frame and at
+when a page asks: a JSON poll reads one read-only server snapshot (drive_server.snapshot: the
+dashboard holds no server); the camera picture is the frame's own base64 text from the
+telemetry (or its bytes, base64-decoded), never re-encoded; the model input is decoded,
+preprocessed and written as a BMP (lossless, no compression: 0.1 ms against 1.2 ms for PNG here)
+in a native thread (eventlet.tpool: OpenCV releases the GIL) at nice 19, so the hub that answers
+the simulator never waits for it; a picture is made at most once per frame and at
 most once per PICTURE_MS however many pages watch, and the numbers' JSON at most once per
 STATE_CACHE_S. The page polls, and not at all while hidden (why polling and not SSE or a
 Socket.IO namespace: docs/server.md, "Dashboard").
@@ -38,17 +39,16 @@ import os
 import socket
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import Callable
 
 import cv2
 
 from drive_server import protocol
 from drive_server.dashboard_page import PAGE_CSS, PAGE_HTML, PAGE_JS
+from drive_server.snapshot import ServerSnapshot
+from drive_server.stats import STAGES
 from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, crop_resize, decode_jpeg
 from models.vehicle import MAX_STEER_ANGLE_DEG
-
-if TYPE_CHECKING:
-    from drive_server.server import DriveServer
 
 log = logging.getLogger("drive_server")
 
@@ -114,10 +114,13 @@ def _image_type(data: bytes) -> str:
 
 
 class Dashboard:
-    """The page's view of one DriveServer (its pilot, totals and connections)."""
+    """The page's view of one drive server: what snapshot() (DriveServer.snapshot, a read-only
+    drive_server.snapshot.ServerSnapshot) says, the frames observe() is handed, and the model
+    inputs made with `spec` (the checkpoint's PreprocessSpec). It holds no server."""
 
-    def __init__(self, server: "DriveServer", *, offload=None):
-        self.server = server
+    def __init__(self, snapshot: "Callable[[int], ServerSnapshot] | None", spec, *, offload=None):
+        self._snapshot = snapshot
+        self.spec = spec
         self.seq = 0                    # frames observed
         self._latest = None             # (seq, sid, FrameRecord) of the last answered frame
         self._image = None              # (seq, sid, telemetry dict) of the last frame that was steered on
@@ -183,39 +186,39 @@ class Dashboard:
         return numbers, body
 
     def _compute_numbers(self, now: float) -> dict:
-        srv = self.server
-        totals = srv.totals.snapshot()
+        snap = self._snapshot(LATENCY_POINTS)
+        totals = snap.totals
         fps = self._frames_per_s(now, totals["telemetry_total"])
         latest, image = self._latest, self._image
         if image is not None:
             self._pin(image)          # a script told image_seq can fetch that frame's pictures
         rec = latest[2] if latest else None
-        conn = srv.connections.get(latest[1]) if latest else None
-        pilot = srv.pilot
-        spec = pilot.spec
+        conn = snap.connection(latest[1]) if latest else None
+        model = snap.model
+        spec = model.spec
         h, w = spec.input_hw
         reported = rec.telemetry_steering_deg if rec is not None else None
         out = {
-            "server": {"listening": f"{srv.bound_host}:{srv.bound_port}", "uptime_s": totals["uptime_s"],
-                       "target_speed_mph": srv.target_speed_mph, "poll_ms": POLL_MS},
-            "model": {"checkpoint": str(pilot.checkpoint.path), "arch": pilot.arch, "runtime": pilot.runtime,
-                      "device": pilot.device, "threads": getattr(pilot, "threads", None),
+            "server": {"listening": snap.listening, "uptime_s": totals["uptime_s"],
+                       "target_speed_mph": snap.target_speed_mph, "poll_ms": POLL_MS},
+            "model": {"checkpoint": model.checkpoint, "arch": model.arch, "runtime": model.runtime,
+                      "device": model.device, "threads": model.threads,
                       "input": [w, h], "color_space": spec.color_space,
                       "crop": {"top": spec.crop_top, "bottom": spec.crop_bottom, "left": spec.crop_left,
                                "right": spec.crop_right}, "frame": [FRAME_WIDTH, FRAME_HEIGHT]},
             "totals": {k: totals[k] for k in ("telemetry_total", "steer_replies", "manual_replies", "errors_total")},
-            "connections_total": srv.connections_total,
+            "connections_total": snap.connections_total,
             "frames_per_s": _r(fps, 1),
             "errors": totals["errors_total"],
             "last_error": totals["last_error"],
-            "last_error_from": self._error_origin(now),
-            "log_faults": getattr(srv, "log_faults_total", 0),          # writes the disk refused (run logs)
-            "last_log_fault": getattr(srv, "last_log_fault", ""),
+            "last_error_from": self._error_origin(now, snap),
+            "log_faults": snap.log_faults_total,          # writes the disk refused (run logs)
+            "last_log_fault": snap.last_log_fault,
             "latency_ms": {"p50": totals["latency_ms_p50_recent"], "p99": totals["latency_ms_p99_recent"],
-                           "recent": [round(v, 3) for v in srv.totals.recent_latencies_ms(LATENCY_POINTS)]},
+                           "recent": [round(v, 3) for v in snap.recent_latencies_ms]},
             "frame": None,
             "image_seq": image[0] if image else None,
-            "connections": [self._connection(c) for c in list(srv.connections.values())],
+            "connections": [self._connection(c) for c in snap.connections],
             "dashboard": {"renders": self.renders, "camera_served": self.camera_served, "polls": self.polls,
                           "picture_ms": PICTURE_MS},
         }
@@ -223,7 +226,7 @@ class Dashboard:
             out["frame"] = {
                 # seq: the server's count (every connection); number: this connection's frame, as in
                 # its row of the table, its run log's `frame` column and its frames/ file names
-                "seq": latest[0], "number": conn.stats.frames if conn is not None else None,
+                "seq": latest[0], "number": conn.frames if conn is not None else None,
                 "sid": latest[1], "event": rec.event, "time_s": _r(rec.time_s, 3),
                 "error": rec.error,
                 "steering": {"predicted": _r(rec.predicted_steering), "sent": _r(rec.sent_steering),
@@ -233,19 +236,18 @@ class Dashboard:
                 "throttle": {"sent": _r(rec.sent_throttle), "p_term": _r(rec.p_term), "i_term": _r(rec.i_term),
                              "reported": _r(rec.telemetry_throttle)},
                 "latency_ms": _r(rec.latency_ms, 3),
-                "stages_ms": {"decode": _r(rec.decode_ms, 3), "preprocess": _r(rec.preprocess_ms, 3),
-                              "inference": _r(rec.inference_ms, 3)},
-                "run_time_s": self._run_time(conn) if conn is not None else None,
+                "stages_ms": {s: _r(getattr(rec, f"{s}_ms"), 3) for s in STAGES},
+                "run_time_s": conn.run_time_s if conn is not None else None,
             }
         return out
 
-    def _error_origin(self, now: float) -> dict | None:
+    def _error_origin(self, now: float, snap: ServerSnapshot) -> dict | None:
         """Which connection the last error came from, how long ago, and whether it is still connected."""
         last = self._last_error
         if last is None:
             return None
         sid, at, _ = last
-        return {"sid": sid, "age_s": round(now - at, 1), "connected": sid in self.server.connections}
+        return {"sid": sid, "age_s": round(now - at, 1), "connected": snap.connection(sid) is not None}
 
     def pictures_for(self, pictures_shown: str | None) -> dict | None:
         """The pictures for a page that shows those of frame `pictures_shown` ('none': none yet):
@@ -283,19 +285,10 @@ class Dashboard:
                           "input": f"data:image/bmp;base64,{rendered[2]}"}
         return self._pictures
 
-    def _connection(self, conn) -> dict:
-        st = conn.stats
-        return {"sid": conn.sid, "client": conn.remote_addr, "frames": st.frames, "errors": st.errors,
-                "run_time_s": self._run_time(conn), "stuck": st.stuck.stuck_at_s is not None,
-                "run_dir": str(conn.runlog.dir) if conn.runlog is not None else ""}
-
     @staticmethod
-    def _run_time(conn) -> float:
-        """How long this connection's car has driven: to the stall when it got stuck (RunStats)."""
-        st = conn.stats
-        if st.stuck.stuck_at_s is not None and st.first_time_s is not None:
-            return round(st.stuck.stuck_at_s - st.first_time_s, 3)
-        return round(st.duration_s, 3)
+    def _connection(conn) -> dict:
+        return {"sid": conn.sid, "client": conn.client, "frames": conn.frames, "errors": conn.errors,
+                "run_time_s": conn.run_time_s, "stuck": conn.stuck, "run_dir": conn.run_dir}
 
     def _frames_per_s(self, now: float, frames: int) -> float | None:
         samples = self._fps_samples
@@ -367,7 +360,7 @@ class Dashboard:
             if cached is not None and cached[0] == seq:
                 return cached[1], cached[2]
             try:
-                img = model_input_bmp(jpeg, self.server.pilot.spec)
+                img = model_input_bmp(jpeg, self.spec)
             except Exception:  # noqa: BLE001 - a page must never take the server down
                 log.warning("dashboard: could not render frame %d", seq, exc_info=True)
                 return None

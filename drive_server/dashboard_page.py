@@ -7,7 +7,9 @@ page is hidden (another tab, a minimised window: the Page Visibility API) it sen
 it polls again at once when it is shown.
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
+The car's 25 degrees and 30 mph come from models.vehicle (filled in below, not repeated here).
 """
+from models.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG
 
 PAGE_HTML = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
@@ -45,7 +47,7 @@ PAGE_HTML = """<!doctype html>
       <line class="tick" x1="100" y1="100" x2="100" y2="8"></line>
       <line class="tick" x1="100" y1="100" x2="12" y2="100"></line>
       <line class="tick" x1="100" y1="100" x2="188" y2="100"></line>
-      <text x="4" y="114">-25°</text><text x="92" y="114">0</text><text x="172" y="114">+25°</text>
+      <text x="4" y="114">-@STEER@°</text><text x="92" y="114">0</text><text x="172" y="114">+@STEER@°</text>
       <line id="needle-reported" class="needle reported" x1="100" y1="100" x2="100" y2="16"></line>
       <line id="needle-sent" class="needle sent" x1="100" y1="100" x2="100" y2="22"></line>
       <line id="needle-predicted" class="needle predicted" x1="100" y1="100" x2="100" y2="30"></line>
@@ -61,7 +63,7 @@ PAGE_HTML = """<!doctype html>
     <h2>Speed</h2>
     <p class="big"><span id="speed">–</span> <small>mph, target <span id="target">–</span></small></p>
     <div class="track"><div id="speed-bar" class="fill speed"></div><div id="target-mark" class="mark"></div></div>
-    <div class="scale"><span>0</span><span>15</span><span>30 mph</span></div>
+    <div class="scale"><span>0</span><span>@HALF_SPEED@</span><span>@SPEED@ mph</span></div>
     <h2>Throttle</h2>
     <p class="big"><span id="throttle">–</span> <small>sent (simulator had <span id="throttle-reported">–</span>)</small></p>
     <div class="track centered"><div id="throttle-bar" class="fill throttle"></div></div>
@@ -179,6 +181,7 @@ PAGE_JS = r"""
 (function () {
   const $ = (id) => document.getElementById(id);
   let pollMs = 100, pictureMs = 250;
+  const MAX_STEER_DEG = @STEER@, MAX_SPEED_MPH = @SPEED@;
   let shownSeq = null;        // frame whose pictures are on the page
   let lastPictureAsk = -1e9;  // performance.now() when pictures were last asked for
   let timer = null, polling = false;
@@ -213,7 +216,7 @@ PAGE_JS = r"""
   }
   function steer(v, deg) {
     if (v === null || v === undefined) return "–";
-    return num(v, 3) + "  (" + num(deg !== undefined ? deg : v * 25, 1) + "°)";
+    return num(v, 3) + "  (" + num(deg !== undefined ? deg : v * MAX_STEER_DEG, 1) + "°)";
   }
 
   function setStatus(kind, text) {
@@ -265,7 +268,7 @@ PAGE_JS = r"""
       setText("steer-sent", steer(f.steering.sent));
       setText("steer-reported", steer(f.steering.reported, f.steering.reported_deg));
       setText("speed", num(f.speed_mph, 1));
-      $("speed-bar").style.width = clamp(100 * (f.speed_mph || 0) / 30, 0, 100) + "%";
+      $("speed-bar").style.width = clamp(100 * (f.speed_mph || 0) / MAX_SPEED_MPH, 0, 100) + "%";
       setText("throttle", num(f.throttle.sent, 3));
       setText("throttle-reported", num(f.throttle.reported, 3));
       centeredBar("throttle-bar", f.throttle.sent);
@@ -282,7 +285,7 @@ PAGE_JS = r"""
       if (f.seq !== lastFrameSeq) { lastFrameSeq = f.seq; lastFrameChange = performance.now(); }
     }
     setText("target", num(s.server.target_speed_mph, 1));
-    $("target-mark").style.left = clamp(100 * s.server.target_speed_mph / 30, 0, 100) + "%";
+    $("target-mark").style.left = clamp(100 * s.server.target_speed_mph / MAX_SPEED_MPH, 0, 100) + "%";
     setText("lat-p50", num(s.latency_ms.p50, 2));
     setText("lat-p99", num(s.latency_ms.p99, 2));
     const pts = s.latency_ms.recent;
@@ -375,3 +378,7 @@ PAGE_JS = r"""
   poll();
 })();
 """
+
+_CAR = {"@STEER@": f"{MAX_STEER_ANGLE_DEG:g}", "@SPEED@": f"{MAX_SPEED_MPH:g}", "@HALF_SPEED@": f"{MAX_SPEED_MPH / 2:g}"}
+for _key, _value in _CAR.items():
+    PAGE_HTML, PAGE_JS = PAGE_HTML.replace(_key, _value), PAGE_JS.replace(_key, _value)

@@ -27,6 +27,7 @@ from drive_server.dashboard import Dashboard
 from drive_server.httpguard import OriginGuard
 from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
+from drive_server.snapshot import ModelFacts, ServerSnapshot
 from drive_server.stats import RunStats
 from drive_server.status import status_app
 from drive_server.transport import (DEFAULT_MAX_MESSAGE_BYTES, SimulatorSocketServer, TransportSettings,
@@ -67,6 +68,7 @@ class DriveServer:
                  max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, fast_unmask: bool = True,
                  allowed_origins: tuple[str, ...] = (), write_logs: bool = True):
         self.pilot = pilot
+        self.model_facts = ModelFacts.of(pilot)
         self.target_speed_mph = float(target_speed_mph)
         self.log_dir = Path(log_dir)
         self.record_frames = record_frames
@@ -92,23 +94,26 @@ class DriveServer:
         self.sio.on("connect", self.on_connect)
         self.sio.on("disconnect", self.on_disconnect)
         self.sio.on("telemetry", self.on_telemetry)
-        self.dashboard = Dashboard(self)      # GET /: keeps references on the frame path, works on request
+        # GET /: keeps references on the frame path, works on request; reads the server through snapshot()
+        self.dashboard = Dashboard(self.snapshot, pilot.spec)
         self.http_guard = OriginGuard(socketio.WSGIApp(self.sio, status_app(self.status_snapshot, self.dashboard)),
                                       allowed_origins=tuple(allowed_origins))
         self.wsgi_app = self.http_guard
 
+    def snapshot(self, latency_points: int = 0) -> ServerSnapshot:
+        """The server's facts, one read-only copy (drive_server.snapshot): /status, the run logs'
+        metadata and the dashboard all read this; latency_points: how many recent latencies."""
+        return ServerSnapshot.build(
+            model=self.model_facts, target_speed_mph=self.target_speed_mph,
+            listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
+            connections=list(self.connections.values()), connections_total=self.connections_total,
+            totals=self.totals.snapshot(),
+            recent_latencies_ms=self.totals.recent_latencies_ms(latency_points) if latency_points else (),
+            log_faults_total=self.log_faults_total, last_log_fault=self.last_log_fault)
+
     def status_snapshot(self) -> dict:
         """What the status page shows: the server's totals, its connections, the static facts."""
-        connections = list(self.connections.values())
-        snap = {"status": "up", "connections_total": self.connections_total,
-                "connected_clients": len(connections)}
-        snap.update(self.totals.snapshot())
-        snap.update(model=str(self.pilot.checkpoint.path), arch=self.pilot.arch, runtime=self.pilot.runtime,
-                    device=self.pilot.device, target_speed_mph=self.target_speed_mph,
-                    listening=f"{self.bound_host}:{self.bound_port}", log_dir=str(self.log_dir),
-                    active_runs=[str(c.runlog.dir) for c in connections if c.runlog is not None],
-                    log_faults_total=self.log_faults_total, last_log_fault=self.last_log_fault)
-        return snap
+        return self.snapshot().status()
 
     def _log_fault(self, message: str) -> None:
         self.log_faults_total += 1
@@ -144,10 +149,7 @@ class DriveServer:
         LOG_RETRY_S later (the frames meanwhile are counted in conn.stats, hence in its summary)."""
         try:
             conn.runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=conn.stats,
-                                 on_fault=self._log_fault, meta={
-                "model": str(self.pilot.checkpoint.path), "arch": self.pilot.arch,
-                "runtime": self.pilot.runtime, "device": self.pilot.device,
-                "target_speed_mph": self.target_speed_mph, "client": conn.remote_addr})
+                                 on_fault=self._log_fault, meta=self.snapshot().run_meta(conn.remote_addr))
         except OSError as exc:
             if conn.log_retry_s == 0.0:
                 log.error("cannot create a run log under %s: %s (frames are counted; retried every %g s)",

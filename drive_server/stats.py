@@ -1,4 +1,7 @@
-"""Run statistics: the one home of every number the run log, the status page and summary.json give.
+"""Run statistics: the counts, timings and distances of answered frames that summary.json,
+/status and the dashboard report come from here (the run's facts, such
+as the model and the client, come from drive_server.snapshot; the built-in simulator's metrics
+are merged into summary.json by drive_server.runlog.merge_simulator_metrics).
 
 RunStats.add(record) takes each answered frame (a drive_server.runlog.FrameRecord). Readers take
 a copy: snapshot() (live counters, for the status page or a dashboard) and summary() (the
@@ -58,6 +61,10 @@ def percentiles(values_ms) -> dict:
     p50, p90, p99 = np.percentile(arr, [50, 90, 99])
     return {"p50": round(float(p50), 4), "p90": round(float(p90), 4), "p99": round(float(p99), 4),
             "max": round(float(arr.max()), 4), "mean": round(float(arr.mean()), 4)}
+
+
+def _run_time_s(duration_s: float, stuck_at_s: float | None, first_time_s: float | None) -> float:
+    return stuck_at_s - (first_time_s or 0.0) if stuck_at_s is not None else duration_s
 
 
 class RunStats:
@@ -139,6 +146,11 @@ class RunStats:
             recent = list(self.recent_latency_ms)
         return recent[-n:] if n > 0 else []
 
+    def run_time_s(self) -> float:
+        """How long the car drove: to the stall when it got stuck (summary.json's run_time_s)."""
+        with self._lock:
+            return _run_time_s(self.duration_s, self.stuck.stuck_at_s, self.first_time_s)
+
     def snapshot(self) -> dict:
         """Live counters (the status page's keys), a consistent copy."""
         with self._lock:
@@ -176,13 +188,10 @@ class RunStats:
                 "mean_speed_mph": round(self.distance_m / MPS_PER_MPH / duration_s, 4) if duration_s > 0 else 0.0,
                 "max_speed_mph": round(self.max_speed_mph, 4),
             }
-            first_time_s = self.first_time_s or 0.0
+            run_time_s = _run_time_s(duration_s, stuck_at_s, self.first_time_s)
         if stuck_at_s is not None:
-            run_time_s = stuck_at_s - first_time_s
             end_reason = (f"stuck: speed below {STUCK_SPEED_MPH} mph for {STUCK_AFTER_S:.0f} s "
                           "with throttle applied")
-        else:
-            run_time_s = duration_s
         out.update({
             "latency_ms": percentiles(latencies),
             "stage_ms_p50": {k: round(float(np.median(v)), 4) if v else None for k, v in stages.items()},

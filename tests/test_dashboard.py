@@ -287,7 +287,7 @@ def test_observe_keeps_references_only():
 
         get = __getitem__
 
-    dash = Dashboard(server=None, offload=lambda fn, *a: fn(*a))
+    dash = Dashboard(snapshot=None, spec=None, offload=lambda fn, *a: fn(*a))
     data = Untouchable()
     rec = FrameRecord(time_s=0.0, event="steer", sent_steering=0.1)
     dash.observe("sid", (data,), rec)

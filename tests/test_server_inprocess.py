@@ -12,6 +12,7 @@ from drive_server import protocol
 from drive_server.runlog import read_rows
 from drive_server.server import DriveServer
 from models.pilot import Prediction
+from models.preprocess import PreprocessSpec
 
 JPEG = b"\xff\xd8 stand-in \xff\xd9"
 
@@ -19,6 +20,7 @@ JPEG = b"\xff\xd8 stand-in \xff\xd9"
 class StandInPilot:
     checkpoint = SimpleNamespace(path="stand-in.pt")
     arch, runtime, device = "laksnet", "onnx", "cpu"
+    spec = PreprocessSpec()          # what the dashboard renders model inputs with
 
     def predict_jpeg(self, jpeg: bytes) -> Prediction:
         return Prediction(steering=-0.5, raw_steering=-0.5, decode_ms=0.1, preprocess_ms=0.1, inference_ms=0.1)
