@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from drive_server.launch import start_process  # noqa: E402
 from drive_server.replay import load_frames, replay  # noqa: E402
+from drive_server.stats import STAGES  # noqa: E402
 
 FIXTURES = REPO / "tests" / "fixtures"
 OURS = "ours (fast unmask + ONNX Runtime)"
@@ -56,7 +57,7 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
     b64 = [base64.b64encode(j).decode() for j in jpegs]
     pilot = Pilot(model_path, device="cpu", runtime="onnx", threads=threads_ours)
     out: dict[str, dict[str, float]] = {"ours_onnx": {}, "baseline": {}}
-    t = {k: [] for k in ("base64", "decode", "preprocess", "inference")}
+    t = {k: [] for k in ("base64", *STAGES)}
     for _ in range(repeats):
         for s in b64:          # the server's own path: Pilot.predict_jpeg times its stages
             t0 = time.perf_counter(); data = base64.b64decode(s, validate=True)
@@ -74,7 +75,7 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
     ckpt = load_checkpoint(model_path)
     base.model, base.spec = ckpt.model, ckpt.preprocess
     torch.set_num_threads(os.cpu_count() or 1)
-    t = {k: [] for k in ("base64", "decode", "preprocess", "inference")}
+    t = {k: [] for k in ("base64", *STAGES)}
     for _ in range(repeats):
         for s in b64:
             t0 = time.perf_counter(); data = base64.b64decode(s)
@@ -384,7 +385,7 @@ def main() -> int:
             sums = [json.loads(p.read_text()) for p in runs]
             handler[key] = {"handler_p50_ms": statistics.median(s["latency_ms"]["p50"] for s in sums),
                             **{f"{k}_p50_ms": statistics.median(s["stage_ms_p50"][k] for s in sums)
-                               for k in ("decode", "preprocess", "inference")}}
+                               for k in STAGES}}
 
     med = {name: {k: statistics.median(r[k] for r in rs) for k in ("p50", "p90", "p99", "fps")}
            for name, rs in results.items() if rs}

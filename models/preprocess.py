@@ -91,8 +91,12 @@ class PreprocessSpec:
 def decode_jpeg(data: bytes) -> np.ndarray:
     """Decode image bytes (a simulator JPEG) to a HxWx3 uint8 RGB array.
 
-    The only image decoder of the project: recordings read from disk and frames received over
-    the socket both go through here, so they give identical arrays.
+    The decoder of every frame a model sees: recordings read from disk (training, the cache,
+    evaluation) and frames received over the socket both go through here (or through
+    FrameToModelImage, tested to give the same pixels), so they give identical arrays. Two other
+    places call cv2.imdecode themselves: the reports' frame views (drive_server.reporting,
+    pictures for people) and the JPEG-artefact augmentation (models.augment), which decodes the
+    training image it has just re-encoded.
     """
     if not data:
         raise ImageDecodeError("empty image")
