@@ -60,6 +60,8 @@ from models.dataset import LABEL_ANCHORS, SteeringDataset, make_samples, road_tr
 from models.distributed import (DistContext, all_gather_objects, all_reduce_sum, barrier, cleanup,
                                 init_distributed)
 from models.learning_curve import curve_path, plot_curve, write_curve
+from models.pilot import PilotError
+from models.pilot import resolve_device as resolve_device_name
 from models.preprocess import to_input_tensor
 from models.recordings import read_recordings
 from models.registry import create_model, get_preprocess
@@ -132,13 +134,13 @@ _CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
 
 
 def resolve_device(name: str, ctx_local_rank: int = 0) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError("--device cuda asked for, but CUDA is not available")
-        return torch.device("cuda", ctx_local_rank)
-    return torch.device(name)
+    """The training device: the drive server's rule (models.pilot.resolve_device: auto | cpu |
+    cuda | cuda:N, auto = CUDA when present), plain 'cuda' being this process's local GPU."""
+    try:
+        name = resolve_device_name(name)
+    except PilotError as exc:
+        raise ValueError(str(exc)) from None
+    return torch.device("cuda", ctx_local_rank) if name == "cuda" else torch.device(name)
 
 
 def state_path_for(config: TrainConfig) -> Path:
@@ -771,8 +773,7 @@ def run_training(config: TrainConfig) -> TrainResult:
     # Denormal floats slow CPU math many times over (the suspected cause of an NVIDIA-model epoch
     # that ran 5x slower after a loss spike); flushing them to zero changes no result that matters.
     torch.set_flush_denormal(True)
-    requested = config.device if config.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    ctx: DistContext = init_distributed(torch.device(requested).type)
+    ctx: DistContext = init_distributed(resolve_device(config.device).type)
     try:
         return _train(config, ctx, t_start)
     finally:
