@@ -276,8 +276,10 @@ HANDSHAKE_WITHOUT_KEY = (b"GET " + WS_PATH.encode() + b" HTTP/1.1\r\nHost: 127.0
 
 
 def test_no_run_log_before_a_websocket_is_really_up(server):
+    # the earlier tests' clients may still be leaving on a loaded machine: start from none
+    clients_before = wait_for(lambda: status(server)["connected_clients"] == 0 and [0],
+                              what="earlier clients gone")[0]
     before = set(server.run_dirs())
-    clients_before = status(server)["connected_clients"]
     for _ in range(5):                         # an engine handshake whose WebSocket never comes up
         s = socket.create_connection((server.host, server.port), timeout=20)
         s.sendall(HANDSHAKE_WITHOUT_KEY)
