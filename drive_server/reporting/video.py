@@ -96,7 +96,7 @@ def draw_overlay(img: np.ndarray, *, frame: int, t_s: float, steering: float, wh
     sub = img[bar_y0 - int(2 * s):bar_y1 + int(2 * s), x0 - int(2 * s):x1 + int(2 * s)]
     sub[:] = (sub * 0.35).astype(np.uint8)
     if math.isfinite(steering):
-        xs = int(round(cx + max(-1.0, min(1.0, steering)) * (x1 - cx)))
+        xs = int(round(cx + clamp_steering(steering) * (x1 - cx)))
         cv2.rectangle(img, (min(cx, xs), bar_y0), (max(cx, xs), bar_y1), (0, 200, 255), -1)
     if math.isfinite(wheel):
         xw = int(round(cx + clamp_steering(wheel / MAX_STEER_ANGLE_DEG) * (x1 - cx)))
