@@ -44,7 +44,7 @@ import numpy as np
 from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, CameraModel, ground_points
 from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, read_image
 from models.recordings import CAMERAS, frame_timestamp_s, read_recording
-from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH
+from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering
 
 log = logging.getLogger(__name__)
 
@@ -436,7 +436,7 @@ def _motion(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Speed (m/s), front wheel angle (rad) and time step (s, from the image names; 0.1 s where
     they do not say) of every row."""
     speeds = np.array([max(0.0, r.speed_mph) * MPS_PER_MPH for r in rows])
-    steer = np.array([max(-1.0, min(1.0, r.steering)) * math.radians(MAX_STEER_ANGLE_DEG) for r in rows])
+    steer = np.array([clamp_steering(r.steering) * math.radians(MAX_STEER_ANGLE_DEG) for r in rows])
     ts = [frame_timestamp_s(r.center) for r in rows]
     dts = np.zeros(len(rows))
     for i in range(1, len(rows)):
