@@ -1,8 +1,9 @@
 """The status pages of a running drive server: GET / (the live dashboard, drive_server.dashboard;
 or JSON when asked for), GET /status (JSON) and GET /counters (the plain HTML table of counters).
 
-What it shows comes from the server's snapshot function (DriveServer.status_snapshot): the
-server-wide drive_server.stats.RunStats, the connections, and the static facts (model, runtime).
+What it shows comes from the server's snapshot function (DriveServer.status_snapshot, which is
+drive_server.snapshot.ServerSnapshot.status()): the server-wide drive_server.stats.RunStats, the
+connections, and the static facts (model, runtime).
 """
 from __future__ import annotations
 
