@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drive_server import protocol
+
 #: the telemetry's N4 strings: 4 decimals (half a unit of the last one, plus float slack)
 _N4_TOL = 6e-5
-#: the server's replies are printed with 6 decimals (drive_server.protocol.format_float)
-_REPLY_DECIMALS = 6
 
 
 @dataclass
@@ -32,11 +32,6 @@ class CteTrace:
     mean_abs_cte_m: float | None = None
     max_abs_cte_m: float | None = None
     notes: list[str] = field(default_factory=list)
-
-
-def _reply_value(x: float) -> float:
-    x = min(1.0, max(-1.0, float(x)))
-    return float(f"{x:.{_REPLY_DECIMALS}f}")
 
 
 def rebuild_cte(run) -> CteTrace | None:
@@ -100,7 +95,9 @@ def rebuild_cte(run) -> CteTrace | None:
         if world.off_track or k >= used:
             continue          # the simulator had stopped: this reply was never acted on
         if events[k] == "steer" and math.isfinite(sent_s[k]) and math.isfinite(sent_t[k]):
-            steer, throttle = _reply_value(sent_s[k]), _reply_value(sent_t[k])
+            # what the simulator read: the reply as the server formats it (clamped, 6 decimals)
+            reply = protocol.format_steer(sent_s[k], sent_t[k])
+            steer, throttle = float(reply["steering_angle"]), float(reply["throttle"])
             if delayed:
                 frame_step = 0 if k < 2 else (k - 1) * steps_per_reply
                 world.command_for_frame(frame_step, steer, throttle)
