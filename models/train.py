@@ -118,7 +118,7 @@ class TrainConfig:
                                              # faster on the CPU: benchmarks/bench_train_step.py); False: the old step
     progress: bool = True
     time_limit_min: float | None = None      # stop after the epoch that crosses this wall time
-    time_budget_min: float | None = None     # stop mid-epoch at this wall time, write the state, exit 0
+    time_budget_min: float | None = None     # stop mid-epoch at this wall time, write the state, exit 0 (0: none)
     state_every_min: float = 10.0            # write the run's state this often (and at every epoch's end)
     state_path: str | None = None            # default <out stem>.state.pt
     resume: str | None = None                # a state file to go on from
@@ -548,7 +548,7 @@ class StopControl:
 
     def budget_spent(self) -> bool:
         b = self.config.time_budget_min
-        return b is not None and time.monotonic() - self.t_start >= b * 60
+        return b is not None and b > 0 and time.monotonic() - self.t_start >= b * 60
 
     def check(self) -> tuple[bool, bool]:
         """(write the state now, stop now: then the caller writes it)."""
@@ -599,14 +599,17 @@ class Trainer:
 
     # -------------------------------------------------------- state
     def write_state(self, path: Path) -> None:
-        """Every process takes part (the RNG states of all of them are kept); rank 0 writes."""
+        """Every process takes part (each one's torch RNG state and running epoch sums are kept);
+        rank 0 writes."""
         rng = _rng_state()
-        per_rank = all_gather_objects(rng["torch"].numpy().tobytes(), self.ctx) if self.ctx.enabled else None
+        per_rank = (all_gather_objects((rng["torch"].numpy().tobytes(), self.run.sse, self.run.n), self.ctx)
+                    if self.ctx.enabled else None)
         if not self.ctx.is_main:
             return
-        if per_rank is not None:
-            rng["torch_per_rank"] = [torch.frombuffer(bytearray(b), dtype=torch.uint8) for b in per_rank]
         run = dataclasses.asdict(self.run)
+        if per_rank is not None:
+            rng["torch_per_rank"] = [torch.frombuffer(bytearray(b), dtype=torch.uint8) for b, _, _ in per_rank]
+            run["sums_per_rank"] = [[sse, n] for _, sse, n in per_rank]
         run["history"] = json.loads(json.dumps(run["history"], default=str))
         payload = {
             "format": STATE_FORMAT, "version": STATE_VERSION,
@@ -630,6 +633,7 @@ class Trainer:
         rng = dict(state["rng"])
         if self.ctx.enabled and rng.get("torch_per_rank"):
             rng["torch"] = rng["torch_per_rank"][self.ctx.rank]
+            self.run.sse, self.run.n = state["run"]["sums_per_rank"][self.ctx.rank]
         _set_rng_state(rng)
 
     # -------------------------------------------------------- steps
@@ -1016,7 +1020,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the old training step (contiguous memory, ReLU before max-pool): same numbers, slower")
     p.add_argument("--time-limit-min", type=float, default=None, help="stop after the epoch that passes this")
     p.add_argument("--time-budget-min", type=float, default=None,
-                   help="stop mid-epoch when this many minutes have passed, write the state, exit 0 (resume later)")
+                   help="stop mid-epoch when this many minutes have passed, write the state, exit 0 (resume later); "
+                        "a resumed run keeps its budget per session unless given anew (0: none)")
     p.add_argument("--state-every-min", type=float, default=d.state_every_min,
                    help="write the run's state this often (also at every epoch's end, the budget and SIGTERM/SIGINT)")
     p.add_argument("--state", default=None, metavar="PATH", help="state file (default: <out stem>.state.pt)")

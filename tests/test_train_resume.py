@@ -222,3 +222,30 @@ def test_the_learning_curve_and_its_plot(tmp_path, uninterrupted, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (tmp_path / "bad.jsonl").write_text("{not json\n")
     assert curve_main([str(tmp_path / "bad.jsonl"), "--out", str(png)]) == 2
+
+
+def test_a_two_process_ddp_run_resumed_matches_the_uninterrupted_one(tmp_path):
+    """torchrun with 2 CPU processes: each rank's RNG state and running epoch sums go into the
+    state (a resume once restored rank 0's sums on both ranks: the weights matched, the epoch's
+    train loss did not)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    torchrun = [str(Path(sys.executable).with_name("torchrun")), "--standalone", "--nproc_per_node=2", "-m",
+                "models.train"]
+    args = ["--data", str(FIX / "lake_a_40"), "--epochs", "1", "--batch-size", "8", "--val-fraction", "0.25",
+            "--block-rows", "5", "--guard-rows", "1", "--threads", "1", "--no-progress", "--device", "cpu",
+            "--cache-dir", "memory", "--seed", "2"]
+
+    def run(*extra):
+        proc = subprocess.run(torchrun + list(extra), cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return proc
+
+    run(*args, "--out", str(tmp_path / "ref.pt"))
+    run(*args, "--out", str(tmp_path / "p.pt"), "--time-budget-min", "1e-9")
+    state = read_state_file(tmp_path / "p.state.pt")
+    assert (state["world_size"], state["run"]["batch"], len(state["run"]["sums_per_rank"])) == (2, 1, 2)
+    run("--resume", str(tmp_path / "p.state.pt"), "--time-budget-min", "0")      # 0: no budget this time
+    assert _same(_weights(tmp_path / "p.pt"), _weights(tmp_path / "ref.pt"))
+    ref = read_state_file(tmp_path / "ref.state.pt")["run"]["history"]
+    got = read_state_file(tmp_path / "p.state.pt")["run"]["history"]
+    assert [h["train_loss"] for h in got] == [h["train_loss"] for h in ref]
