@@ -226,6 +226,8 @@ def score(runs: dict, sets: dict, args, ckpt_dir: Path) -> None:
     heldout = sets["heldout"]
     taught = label_gains(10.0)
     for name, info in runs.items():
+        if "closed_loop" in info:          # scored in an earlier invocation (same checkpoint)
+            continue
         ckpt = ROOT / info["checkpoint"]
         line, anchor = RUNS[name]
         t0 = time.monotonic()
@@ -251,8 +253,8 @@ def _median(d: dict, key: str) -> float:
 def markdown(result: dict) -> str:
     runs = result["runs"]
     taught = next(iter(runs.values()))["taught_gains"]
-    lines = [f"Built-in simulator, LaksNet, {result['config']['epochs']} epochs on every "
-             f"{result['config']['rows_every']}. row of {result['config']['duration_s']:g} s per training track "
+    lines = [f"Built-in simulator, LaksNet, {result['config']['epochs']} epochs on one row in "
+             f"{result['config']['rows_every']} of {result['config']['duration_s']:g} s per training track "
              f"({', '.join(TRAIN_TRACKS)}); held out: {', '.join(HELDOUT_TRACKS)}. Labels teach "
              f"{taught['offset_gain_per_m']:.3f} /m and {taught['heading_gain_per_rad']:.2f} /rad.",
              "",
@@ -295,6 +297,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gain-poses", type=int, default=40, help="rendered gains: poses per held-out track")
     ap.add_argument("--data-dir", default=str(ROOT / "data" / "sim" / "anchor"))
     ap.add_argument("--train-timeout-s", type=float, default=3600.0)
+    ap.add_argument("--rescore", action="store_true", help="score every run again (default: reuse OUT.json's)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "anchor_experiment"))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -305,18 +308,27 @@ def main(argv=None) -> int:
     sets = record_sets(data_dir, args.duration_s)
     spread = {k: offset_spread(v) for k, v in sets.items()}
     log.info("driver offset spread: %s", spread)
+    out = Path(args.out)
+    earlier = {}
+    if out.with_suffix(".json").exists() and not args.rescore:
+        earlier = json.loads(out.with_suffix(".json").read_text()).get("runs", {})
     runs = {}
     for name in args.runs:
         line, anchor = RUNS[name]
         runs[name] = train_run(name, sets[line], anchor, ckpt_dir, args)
+        if name in earlier and earlier[name].get("checkpoint") == runs[name]["checkpoint"] \
+                and earlier[name].get("train_wall_s") is not None:
+            runs[name] = earlier[name]
+            log.info("reusing the scores of %s from %s", name, out.with_suffix(".json"))
         log.info("trained %s: %s", name, runs[name])
     score(runs, sets, args, ckpt_dir)
     result = {"config": {k: v for k, v in vars(args).items()}, "recipe": RECIPE, "expert_seed": EXPERT_SEED,
               "spread": spread, "runs": runs, "wall_s": round(time.monotonic() - t0, 1),
               "load_average": os.getloadavg(), "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    text = json.dumps(result, indent=2) + "\n"
+    repo = str(Path(args.data_dir).resolve().parents[2]) + "/"     # data/sim/anchor -> the checkout
+    out.with_suffix(".json").write_text(text.replace(repo, "").replace(str(ROOT) + "/", ""))
     md = markdown(result)
     out.with_suffix(".md").write_text(md)
     print(md)
