@@ -327,8 +327,10 @@ def main(argv=None) -> int:
               "load_average": os.getloadavg(), "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     out.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(result, indent=2) + "\n"
-    repo = str(Path(args.data_dir).resolve().parents[2]) + "/"     # data/sim/anchor -> the checkout
-    out.with_suffix(".json").write_text(text.replace(repo, "").replace(str(ROOT) + "/", ""))
+    data = Path(args.data_dir).resolve()
+    if len(data.parents) > 2 and data.parents[1].name == "data":   # CHECKOUT/data/sim/anchor
+        text = text.replace(str(data.parents[2]) + "/", "")
+    out.with_suffix(".json").write_text(text.replace(str(ROOT) + "/", ""))
     md = markdown(result)
     out.with_suffix(".md").write_text(md)
     print(md)
