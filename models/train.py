@@ -629,7 +629,11 @@ class Trainer:
         self.best_state = state["best_state"]
         known = {f.name for f in dataclasses.fields(RunState)}
         self.run = RunState(**{k: v for k, v in state["run"].items() if k in known})
+        if self.run.diverged:
+            raise ValueError(f"--resume {self.config.resume}: that run diverged at epoch {self.run.epoch - 1} "
+                             "(loss not finite); start it anew with a lower --lr or --grad-clip-norm")
         self.run.sessions += 1
+        self.run.finished = self.run.epoch > self.config.epochs     # more --epochs extend a finished run
         rng = dict(state["rng"])
         if self.ctx.enabled and rng.get("torch_per_rank"):
             rng["torch"] = rng["torch_per_rank"][self.ctx.rank]
@@ -819,7 +823,7 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> TrainResult
 
     stopped = None
     with StopControl(config, t_start, ctx, device) as stop:
-        while trainer.run.epoch <= config.epochs and not trainer.run.finished:
+        while trainer.run.epoch <= config.epochs:
             stopped = trainer.train_steps(stop, state_path)
             if stopped is not None:
                 break                                       # mid-epoch: the next session finishes it

@@ -249,3 +249,14 @@ def test_a_two_process_ddp_run_resumed_matches_the_uninterrupted_one(tmp_path):
     ref = read_state_file(tmp_path / "ref.state.pt")["run"]["history"]
     got = read_state_file(tmp_path / "p.state.pt")["run"]["history"]
     assert [h["train_loss"] for h in got] == [h["train_loss"] for h in ref]
+
+
+def test_a_finished_constant_lr_run_is_extended_by_more_epochs(tmp_path):
+    one = _config(tmp_path / "x.pt", epochs=1, lr_schedule="constant", augment=AugmentConfig.none())
+    first = run_training(one)
+    assert first.finished
+    more = run_training(_config(tmp_path / "x.pt", epochs=2, lr_schedule="constant", augment=AugmentConfig.none(),
+                                resume=str(first.state)))
+    ref = run_training(_config(tmp_path / "y.pt", epochs=2, lr_schedule="constant", augment=AugmentConfig.none()))
+    assert more.finished and read_state_file(more.state)["run"]["sessions"] == 2
+    assert _same(read_state_file(more.state)["model"], read_state_file(ref.state)["model"])
