@@ -3,6 +3,7 @@
   drive   --host H --port P [--track NAME | --seed N] [--duration S] [--realtime]
           [--autonomy] [--out DIR] [--video]       the simulator as a client of any drive server
           [--latency-ms MS] [--look NAME] [--grip MPS2] [--slide-grip F]   harder conditions
+          [--car-profile builtin|unity]   car and cameras (default: the track's)
   record  --out DIR [--track NAME | --seed N] [--duration S] [--expert-seed K] [--no-perturb]
           [--line weave|centre|wander] [--keyboard]
           write Unity-style training data (driving_log.csv + IMG/ + road.json) driven by the expert
