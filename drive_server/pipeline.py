@@ -9,7 +9,9 @@ FrameHandler does everything between the Socket.IO event and the reply: it reads
 (drive_server.protocol), asks the pilot for a steering angle, steps the speed controller **once**
 and keeps each connection's clock (run-log time and the controller's dt). It never raises: every
 telemetry gets exactly one reply, a safe one (straight wheel, coast, or brake when far too fast)
-for anything that cannot be used, with the reason in FrameRecord.error. It knows nothing of
+for anything that cannot be used: a check that fails raises a drive_server.faults.FrameFault,
+handle() answers it by its kind's safe action, with the kind in FrameRecord.fault and the
+message in FrameRecord.error. It knows nothing of
 sockets, eventlet or the run log; the server sends the reply, then fills FrameRecord.latency_ms
 and hands the record to the run statistics and the run log. See docs/server.md ("A frame's
 journey").
@@ -23,6 +25,7 @@ from typing import Callable, Protocol
 
 from drive_server import protocol
 from drive_server.controller import SpeedController
+from drive_server.faults import BAD_PACKET, IMAGE, INTERNAL, MODEL, PROTOCOL, FrameFault, SafeAction
 from drive_server.runlog import FrameRecord
 from models.preprocess import ImageDecodeError
 
@@ -91,33 +94,35 @@ class FrameHandler:
         time_s, dt_s = conn.advance_clock(now_s, self.fixed_dt_s)
         try:
             return self._handle(conn, args, time_s, dt_s)
+        except FrameFault as fault:
+            return self._safe(conn, time_s, fault, dt_s=dt_s)
         except Exception as exc:  # noqa: BLE001 - the simulator's chain must not stall
             log.exception("%s: unexpected error on a frame; sending a safe command", conn.name)
-            return self._safe(conn, time_s, None, f"internal: {type(exc).__name__}: {exc}", quiet=True)
+            return self._safe(conn, time_s, FrameFault(INTERNAL, f"{type(exc).__name__}: {exc}"), quiet=True)
 
-    def handle_unparseable(self, conn: ConnectionState, error: str, now_s: float) -> Reply:
-        """Answer a telemetry packet that Socket.IO itself could not parse."""
+    def handle_unparseable(self, conn: ConnectionState, why: str, now_s: float) -> Reply:
+        """Answer a telemetry packet that Socket.IO itself could not parse (why: its reason)."""
         time_s, _ = conn.advance_clock(now_s, self.fixed_dt_s)
-        return self._safe(conn, time_s, None, error)
+        return self._safe(conn, time_s, FrameFault(BAD_PACKET, why))
 
     # ------------------------------------------------------------------ the branches
     def _handle(self, conn: ConnectionState, args: tuple, time_s: float, dt_s: float) -> Reply:
         if len(args) != 1:
-            return self._safe(conn, time_s, None, f"protocol: telemetry with {len(args)} payloads, expected 1")
+            raise FrameFault(PROTOCOL, f"telemetry with {len(args)} payloads, expected 1")
         data = args[0]
         if protocol.is_empty_telemetry(data):
             return Reply("manual", protocol.format_manual(), FrameRecord(time_s=time_s, event="manual"))
         try:
             tel = protocol.parse_telemetry(data)
         except protocol.ProtocolError as exc:
-            return self._safe(conn, time_s, _readable_speed(data), f"protocol: {exc}", dt_s=dt_s)
+            raise FrameFault(PROTOCOL, str(exc), speed_mph=_readable_speed(data)) from None
         conn.decimal_comma = tel.decimal_comma
         try:
             pred = self.pilot.predict_jpeg(tel.jpeg)
         except ImageDecodeError as exc:
-            return self._safe(conn, time_s, tel.speed_mph, f"image: {exc}", tel=tel, dt_s=dt_s)
+            raise FrameFault(IMAGE, str(exc), speed_mph=tel.speed_mph, tel=tel) from None
         except FloatingPointError as exc:
-            return self._safe(conn, time_s, tel.speed_mph, f"model: {exc}", tel=tel, dt_s=dt_s)
+            raise FrameFault(MODEL, str(exc), speed_mph=tel.speed_mph, tel=tel) from None
         controller = conn.controller
         throttle = controller.update(tel.speed_mph, dt_s)
         payload = protocol.format_steer(pred.steering, throttle, tel.decimal_comma)
@@ -129,15 +134,19 @@ class FrameHandler:
                           inference_ms=pred.inference_ms, jpeg=tel.jpeg if self.record_frames else None)
         return Reply("steer", payload, rec)
 
-    def _safe(self, conn: ConnectionState, time_s: float, speed_mph: float | None, error: str,
-              tel: protocol.Telemetry | None = None, dt_s: float = 0.0, quiet: bool = False) -> Reply:
-        """Straight wheel; coast, or brake when far above the target speed.
+    def _safe(self, conn: ConnectionState, time_s: float, fault: FrameFault, dt_s: float = 0.0,
+              quiet: bool = False) -> Reply:
+        """The fault's safe action (SafeAction.STRAIGHT_COAST): straight wheel; coast, or brake
+        when far above the target speed.
 
         When the speed is known the controller takes this frame's one step with its integrator
         frozen (a frame we could not steer on must not wind it up), and only a braking output is
         sent: the car never accelerates blind.
         """
-        error = protocol.printable(error, 300)     # client text: one line in the log and the CSV
+        if fault.kind.action is not SafeAction.STRAIGHT_COAST:
+            raise ValueError(f"a {fault.kind.name!r} fault is not answered on the frame path")
+        error = protocol.printable(fault.message, 300)     # client text: one line in the log and the CSV
+        speed_mph, tel = fault.speed_mph, fault.tel
         if not quiet:
             log.warning("%s: unusable frame, safe command sent: %s", conn.name, error)
         throttle = 0.0
@@ -146,7 +155,7 @@ class FrameHandler:
         rec = FrameRecord(time_s=time_s, event="steer", speed_mph=speed_mph,
                           telemetry_steering_deg=tel.steering_deg if tel else None,
                           telemetry_throttle=tel.throttle if tel else None,
-                          sent_steering=0.0, sent_throttle=throttle, error=error)
+                          sent_steering=0.0, sent_throttle=throttle, error=error, fault=fault.kind)
         return Reply("steer", protocol.format_steer(0.0, throttle, conn.decimal_comma), rec)
 
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+from drive_server.faults import FaultKind
 from drive_server.reporting.rundata import read_rows  # noqa: F401  (re-exported: the one reader of telemetry.csv)
 from drive_server.stats import RunStats
 
@@ -31,7 +32,7 @@ log = logging.getLogger(__name__)
 CSV_COLUMNS = (
     "frame", "time_s", "event", "speed_mph", "telemetry_steering_deg", "telemetry_throttle",
     "predicted_steering", "sent_steering", "sent_throttle", "p_term", "i_term",
-    "latency_ms", "decode_ms", "preprocess_ms", "inference_ms", "frame_file", "error",
+    "latency_ms", "decode_ms", "preprocess_ms", "inference_ms", "frame_file", "error", "fault",
 )
 
 #: The built-in simulator's metrics that go into summary.json, and under which key (keys not
@@ -71,7 +72,8 @@ class FrameRecord:
     decode_ms: float | None = None
     preprocess_ms: float | None = None
     inference_ms: float | None = None
-    error: str = ""
+    error: str = ""                       # the message users see (FaultKind.template)
+    fault: FaultKind | None = None      # drive_server.faults: its kind (the `fault` column)
     jpeg: bytes | None = None             # kept as frames/NNNNNN.jpg with --record-frames
 
 
@@ -226,7 +228,7 @@ class RunLog:
         self.rows += 1
         frame_file = self._save_frame(rec.jpeg) if self.record_frames and rec.jpeg else ""
         self._pending.append(self._line([self.stats.frames, _fmt(rec.time_s), rec.event] + [
-            _fmt(getattr(rec, name)) for name in CSV_COLUMNS[3:-2]] + [frame_file, rec.error]))
+            _fmt(getattr(rec, name)) for name in CSV_COLUMNS[3:-3]] + [frame_file, rec.error, rec.fault.name if rec.fault else ""]))
         if len(self._pending) > MAX_PENDING_ROWS:
             self._pending.popleft()
             self.rows_lost += 1

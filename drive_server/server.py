@@ -24,6 +24,7 @@ import eventlet.wsgi
 import socketio
 
 from drive_server.dashboard import Dashboard
+from drive_server.faults import BAD_PACKET, SEND
 from drive_server.httpguard import OriginGuard
 from drive_server.pipeline import ConnectionState, FrameHandler, Reply
 from drive_server.runlog import FrameRecord, RunLog
@@ -193,20 +194,27 @@ class DriveServer:
         cpu0 = time.thread_time()
         reply = self.frame_handler.handle(conn.state, args, t0)
         cost_ms = (time.thread_time() - cpu0) * 1e3     # CPU time: a busy machine's preemption is not the frame's
+        fault = reply.record.fault          # the frame's own fault (a failed send may take its place)
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
         rec = reply.record          # the input's own cost: the model's inference is not the client's doing
-        if rec.error or cost_ms - (rec.inference_ms or 0.0) > SLOW_FRAME_MS:
+        if (fault is not None and fault.paces) or cost_ms - (rec.inference_ms or 0.0) > SLOW_FRAME_MS:
             self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad or slow frames is slowed down
 
-    def answer_broken_packet(self, sid: str, error: str) -> None:
+    def answer_broken_packet(self, sid: str, why: str) -> None:
+        """A telemetry packet Socket.IO could not parse (why: its reason): a faults.BAD_PACKET."""
         t0 = time.perf_counter()
         conn = self._connection(sid)
         if conn is None:
+            if BAD_PACKET.paces:        # not answered while stopping, still paced
+                self.sio.pace_bad_packet(sid)
             return
-        reply = self.frame_handler.handle_unparseable(conn.state, error, t0)
+        reply = self.frame_handler.handle_unparseable(conn.state, why, t0)
+        fault = reply.record.fault
         self._send(conn, reply, t0)
         self.dashboard.observe(sid, None, reply.record)
+        if fault is not None and fault.paces:
+            self.sio.pace_bad_packet(sid)
 
     def _connection(self, sid: str) -> "Connection | None":
         """The connection of sid; None when stopping (the run logs are closing: a frame now
@@ -226,7 +234,9 @@ class DriveServer:
         try:
             failed = self._reply(conn.sid, reply.event, reply.payload)
             if failed:        # the row says the reply did not reach the client whole
-                reply.record.error = f"send: {failed}" + (f"; {reply.record.error}" if reply.record.error else "")
+                rec = reply.record
+                rec.error = SEND.message(failed) + (f"; {rec.error}" if rec.error else "")
+                rec.fault = SEND
             reply.record.latency_ms = (time.perf_counter() - t0) * 1e3
             self._account(conn, reply.record)
         finally:

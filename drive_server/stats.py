@@ -104,7 +104,7 @@ class RunStats:
                 self.steer_frames += 1
             if rec.error:
                 self.errors += 1
-                kind = rec.error.split(":", 1)[0]
+                kind = rec.fault.name if rec.fault is not None else "error"     # drive_server.faults
                 self.error_kinds[kind] = self.error_kinds.get(kind, 0) + 1
                 self.last_error = rec.error
             self.last_speed_mph, self.last_steering, self.last_throttle = rec.speed_mph, rec.sent_steering, rec.sent_throttle

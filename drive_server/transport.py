@@ -451,7 +451,8 @@ class SimulatorSocketServer(socketio.Server):
 
     Handlers run synchronously (async_handlers=False: no greenlet per frame). A handler that
     raised would make engineio drop the connection, so handlers must not raise.
-    on_unparseable_telemetry(sid, error): a packet that may be a telemetry but cannot be used.
+    on_unparseable_telemetry(sid, why): a packet that may be a telemetry but cannot be used (the
+    callback answers and paces it: a faults.BAD_PACKET); other unparseable packets are paced here.
     on_websocket_open(sid, environ): a WebSocket is up for sid (admitted under max_websockets).
     """
 
@@ -582,9 +583,10 @@ class SimulatorSocketServer(socketio.Server):
             ws.pace_bad_packet()
 
     def _refuse(self, sid, data, why: str) -> None:
-        self.pace_bad_packet(sid)
         text = data if isinstance(data, str) else ""
         shown = printable(text, 80) if text else f"<{type(data).__name__}>"
         log.warning("%s: unparseable Socket.IO packet (%s): %s", sid, printable(why, 120), shown)
         if self.on_unparseable_telemetry is not None and text and names_telemetry(text):
-            self.on_unparseable_telemetry(sid, f"bad packet: {printable(why, 120)}")
+            self.on_unparseable_telemetry(sid, printable(why, 120))   # a frame fault: paced by its kind
+        else:
+            self.pace_bad_packet(sid)

@@ -35,7 +35,7 @@ def test_a_frame_answered_while_the_logs_close_is_in_its_run_log(tmp_path):
     assert len(read_rows(run)) == 1                    # the answered frame is in its run log
     assert json.loads((run / "summary.json").read_text())["frames"] == 1
     server.on_telemetry("a", telemetry())               # a frame after the logs closed ...
-    server.answer_broken_packet("a", "bad packet: x")
+    server.answer_broken_packet("a", "x")
     server.on_websocket_open("b", {})
     assert len(sent) == 1                               # ... is not answered (it could be logged nowhere)
     assert [d for d in tmp_path.iterdir() if d.is_dir()] == [run]   # and opens no second run folder

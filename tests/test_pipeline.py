@@ -153,7 +153,7 @@ def test_unexpected_error_still_gets_one_safe_reply():
 def test_unparseable_packet_gets_a_safe_reply_and_counts_as_a_frame():
     h, conn = handler_for(fixed_dt_s=0.05)
     h.handle(conn, (telemetry(),), now_s=100.0)
-    reply = h.handle_unparseable(conn, "bad packet: ValueError: broken", now_s=100.01)
+    reply = h.handle_unparseable(conn, "ValueError: broken", now_s=100.01)
     assert reply.payload == {"steering_angle": "0.000000", "throttle": "0.000000"}
     assert reply.record.error == "bad packet: ValueError: broken" and reply.record.time_s == 0.05
 

@@ -43,7 +43,7 @@ def test_one_reply_per_telemetry_to_the_asking_sid_and_one_run_folder(tmp_path):
     server.on_websocket_open("b", {})
     server.on_telemetry("a", telemetry())
     server.on_telemetry("b", {})
-    server.answer_broken_packet("a", "bad packet: ValueError: x")
+    server.answer_broken_packet("a", "ValueError: x")
     server.on_telemetry("a", "not an object")
     assert sent == [
         ("a", "steer", {"steering_angle": "-0.500000", "throttle": "0.510000"}),   # 0.5 + 0.04 * 5 * 0.05

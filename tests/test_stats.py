@@ -6,6 +6,7 @@ import threading
 
 import pytest
 
+from drive_server.faults import IMAGE
 from drive_server.runlog import CSV_COLUMNS, SIMULATOR_SUMMARY_KEYS, FrameRecord, RunLog, merge_simulator_metrics, read_rows
 from drive_server.stats import RunStats, StuckDetector
 
@@ -49,7 +50,7 @@ def test_summary_has_every_documented_key_and_one_row_per_frame(tmp_path):
                         latency_ms=2.0, decode_ms=0.3, preprocess_ms=0.2, inference_ms=0.5))
     log.add(FrameRecord(time_s=0.05, event="manual", latency_ms=1.0))
     log.add(FrameRecord(time_s=0.1, event="steer", speed_mph=5.0, sent_steering=0.0, sent_throttle=0.0,
-                        error="image: empty image", latency_ms=3.0))
+                        error=IMAGE.message("empty image"), fault=IMAGE, latency_ms=3.0))
     summary = log.close()
     assert DOCUMENTED_SUMMARY_KEYS <= set(summary)
     assert (summary["frames"], summary["steer_frames"], summary["manual_frames"]) == (3, 2, 1)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drive_server.reporting.rundata import STAGES, RunData, error_kind
+from drive_server.reporting.rundata import STAGES, RunData
 from models.vehicle import MAX_STEER_ANGLE_DEG
 
 #: lines longer than this are thinned for drawing (every k-th point); the numbers are not
@@ -295,7 +295,7 @@ def errors(runs: list[RunData]) -> Plot:
     counts: dict[str, int] = {}
     for _, r, js in rows:
         for j in js:
-            k = error_kind(r.text["error"][j])
+            k = r.fault_kind(j)
             counts[k] = counts.get(k, 0) + 1
     kinds = sorted(counts)
     if len(kinds) > MAX_ERROR_KINDS:          # the most frequent get a row each, the rest one row
@@ -303,8 +303,8 @@ def errors(runs: list[RunData]) -> Plot:
         kinds = sorted(top) + [OTHER_KINDS]
     kind_y = {k: n for n, k in enumerate(kinds)}
 
-    def row_of(text: str) -> int:
-        return kind_y.get(error_kind(text), kind_y.get(OTHER_KINDS, 0))
+    def row_of(run: RunData, j: int) -> int:
+        return kind_y.get(run.fault_kind(j), kind_y.get(OTHER_KINDS, 0))
     fig, ax = plt.subplots(figsize=(WIDTH_IN, max(1.8, 0.9 + 0.35 * len(kinds) * (1 if len(runs) == 1 else 1.3))))
     for i, r, js in rows:
         if not js:
@@ -312,7 +312,7 @@ def errors(runs: list[RunData]) -> Plot:
         t = r.t()
         off = 0.0 if len(runs) == 1 else (i - (len(runs) - 1) / 2) * 0.25
         xs = [t[j] for j in js]
-        ys = [row_of(r.text["error"][j]) + off for j in js]
+        ys = [row_of(r, j) + off for j in js]
         label = f"{len(js)} errors" if len(runs) == 1 else f"{mpl_text(r.label())}: {len(js)} errors"
         ax.scatter(xs, ys, marker="|", s=120, color=_color(i) if len(runs) > 1 else "#d62728", label=label)
     ax.set_yticks(range(len(kinds)), [mpl_text(k, 40) for k in kinds])

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drive_server.faults import kind_of_legacy_error
 from drive_server.stats import STAGES, percentiles
 
 #: telemetry.csv columns as the current server writes them (drive_server.runlog.CSV_COLUMNS).
@@ -25,9 +26,12 @@ from drive_server.stats import STAGES, percentiles
 KNOWN_COLUMNS = (
     "frame", "time_s", "event", "speed_mph", "telemetry_steering_deg", "telemetry_throttle",
     "predicted_steering", "sent_steering", "sent_throttle", "p_term", "i_term",
-    "latency_ms", "decode_ms", "preprocess_ms", "inference_ms", "frame_file", "error",
+    "latency_ms", "decode_ms", "preprocess_ms", "inference_ms", "frame_file", "error", "fault",
 )
-TEXT_COLUMNS = ("event", "frame_file", "error")
+TEXT_COLUMNS = ("event", "frame_file", "error", "fault")
+#: Columns an older run folder may lack without losing anything: `fault` (the kind of each error,
+#: drive_server.faults) is then read from its error text's prefix (RunData.fault_kind).
+DERIVED_COLUMNS = ("fault",)
 NUMERIC_COLUMNS = tuple(c for c in KNOWN_COLUMNS if c not in TEXT_COLUMNS)
 
 
@@ -79,12 +83,16 @@ class RunData:
     def error_rows(self) -> list[int]:
         return [i for i, e in enumerate(self.text["error"]) if e]
 
+    def fault_kind(self, row: int) -> str:
+        """The fault kind of an error row: its `fault` cell (drive_server.faults), or for a run
+        folder written before that column existed, the prefix of its error text."""
+        return self.text["fault"][row] or kind_of_legacy_error(self.text["error"][row])
+
     def error_kinds(self) -> dict[str, int]:
         kinds: dict[str, int] = {}
-        for e in self.text["error"]:
-            if e:
-                kind = error_kind(e)
-                kinds[kind] = kinds.get(kind, 0) + 1
+        for j in self.error_rows():
+            kind = self.fault_kind(j)
+            kinds[kind] = kinds.get(kind, 0) + 1
         return kinds
 
     def is_builtin(self) -> bool:
@@ -107,10 +115,6 @@ class RunData:
             "recorded_frames": sum(1 for f in self.text["frame_file"] if f),
         }
         return out
-
-
-def error_kind(error: str) -> str:
-    return error.split(":", 1)[0].strip() or "error"
 
 
 def _median(values: np.ndarray) -> float | None:
@@ -188,7 +192,8 @@ def load_run(path: str | Path) -> RunData:
         raise RunError(f"{csv_path}: cannot read: {exc.strerror or exc}") from None
     header, body, truncated, notes = table.header, table.body, table.truncated_last_line, list(table.notes)
     index = {name: i for i, name in enumerate(header)}
-    missing = [c for c in KNOWN_COLUMNS if c not in index] if header else list(KNOWN_COLUMNS)
+    missing = ([c for c in KNOWN_COLUMNS if c not in index and c not in DERIVED_COLUMNS] if header
+               else list(KNOWN_COLUMNS))
     extra = [c for c in header if c not in KNOWN_COLUMNS]
     if header and missing:
         notes.append("telemetry.csv has no column " + ", ".join(missing)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drive_server.reporting.rundata import RunData, error_kind
+from drive_server.reporting.rundata import RunData
 from models.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W, MAX_STEER_ANGLE_DEG, clamp_steering
 
 FOURCC = "mp4v"
@@ -76,8 +76,8 @@ def _ascii(text: str, limit: int) -> str:
 
 
 def draw_overlay(img: np.ndarray, *, frame: int, t_s: float, steering: float, wheel: float,
-                 speed: float, target: float | None, error: str) -> np.ndarray:
-    """Draw the numbers on a BGR frame (in place; returns it)."""
+                 speed: float, target: float | None, fault: str) -> np.ndarray:
+    """Draw the numbers on a BGR frame (in place; returns it); fault: the frame's fault kind ('' if none)."""
     import cv2
 
     h, w = img.shape[:2]
@@ -104,8 +104,8 @@ def draw_overlay(img: np.ndarray, *, frame: int, t_s: float, steering: float, wh
     cv2.line(img, (cx, bar_y0 - int(2 * s)), (cx, bar_y1 + int(2 * s)), (255, 255, 255), 1)
     st = "--" if not math.isfinite(steering) else f"{steering:+.3f}"
     _text(img, f"steer {st}", (x0, bar_y0 - int(5 * s)), 0.38 * s)
-    if error:
-        kind = _ascii(error_kind(error), 28)
+    if fault:
+        kind = _ascii(fault, 28)
         cv2.rectangle(img, (0, 0), (w - 1, h - 1), (0, 0, 255), max(2, int(3 * s)))
         _text(img, f"ERROR {kind}", (int(6 * s), int(34 * s)), 0.45 * s, color=(60, 60, 255))
     return img
@@ -152,7 +152,8 @@ def make_video(run: RunData, out: str | Path, scale: int = 2, fps: float | None 
             frame = num["frame"][k]
             draw_overlay(img, frame=int(frame) if math.isfinite(frame) else k + 1, t_s=float(t[k]),
                          steering=float(num["sent_steering"][k]), wheel=float(num["telemetry_steering_deg"][k]),
-                         speed=float(num["speed_mph"][k]), target=target, error=run.text["error"][k])
+                         speed=float(num["speed_mph"][k]), target=target,
+                         fault=run.fault_kind(k) if run.text["error"][k] else "")
             writer.write(img)
             written += 1
     finally:
