@@ -56,6 +56,7 @@ MIN_LINE_SPAN_M = 2.5             # ...spread over at least this much road lengt
 ROAD_WIDTH_RANGE_M = (5.0, 13.0)  # plausible road widths between the two edge lines
 DEFAULT_WIDTH_M = 8.0             # one-edge frames without a recording median
 MAX_COAST_S = 0.4                 # the filter predicts over gaps up to this long
+_OWN_CURVATURE_SPAN_M = math.inf  # lines keep the Hough curvature: own ones made the heading noisier
 MAX_WHITE_LINES = 5               # more strong white "lines" within 6 m than this: a texture
 MAX_HEADING_RAD = 0.35            # a larger heading reading is taken as a misread (or a sharp curve)
 
@@ -87,6 +88,7 @@ class Line:
     red: float          # share of red (curb) pixels
     road_left: float    # share of asphalt-grey pixels in the band 0.4-1.5 m left of it
     road_right: float   # ... and right of it
+    slope: float = 0.0  # dX/dZ at the camera (its own fit; the frame's shared one before that)
 
     @property
     def is_centre_line(self) -> bool:
@@ -252,21 +254,23 @@ def _refine(lines: list[Line], members: list[np.ndarray], x: np.ndarray, z: np.n
     its pixels are re-collected within 0.3 m of its own curve each time, so the fit converges
     to the whole line whatever the Hough grid's shared (b, c) was (the road's lines are not
     exactly parallel curves in the bird's-eye view, and a shared slope would make each line's
-    position at the camera depend on which part of it is in view). Lines shorter than 8 m keep
-    the shared curvature. The frame's slope and curvature are the pixel-weighted means."""
+    position at the camera depend on which part of it is in view). Lines spanning less than
+    _OWN_CURVATURE_SPAN_M keep the shared curvature (all of them: a line's own curvature made
+    the side cameras' headings disagree more, 0.065 against 0.055 rad median). The frame's
+    slope and curvature are the pixel-weighted means."""
     out = list(lines)
     bs, cs, ws = [], [], []
     for k, ln in enumerate(lines):
         m = members[k]
         if ln.pixels < 25:
-            out[k] = replace(ln, a_m=float(np.median(x[m] - b * z[m] - c * z[m] ** 2)))
+            out[k] = replace(ln, a_m=float(np.median(x[m] - b * z[m] - c * z[m] ** 2)), slope=b)
             continue
         coef = (float(np.median(x[m] - b * z[m] - c * z[m] ** 2)), b, c)
         for _ in range(3):
             zz, xx = z[m], x[m]
             if len(m) < 8:
                 break
-            if zz.max() - zz.min() >= 8.0:
+            if zz.max() - zz.min() >= _OWN_CURVATURE_SPAN_M:
                 A = np.stack([np.ones_like(zz), zz, zz * zz], axis=1)
                 coef = tuple(np.linalg.lstsq(A, xx, rcond=None)[0])
             else:
@@ -275,7 +279,7 @@ def _refine(lines: list[Line], members: list[np.ndarray], x: np.ndarray, z: np.n
                 coef = (a_k, b_k, coef[2])
             pred = coef[0] + coef[1] * z + coef[2] * z * z
             m = np.nonzero(np.abs(x - pred) <= 0.3)[0]
-        out[k] = replace(ln, a_m=float(coef[0]))
+        out[k] = replace(ln, a_m=float(coef[0]), slope=float(coef[1]))
         bs.append(coef[1])
         cs.append(coef[2])
         ws.append(ln.pixels)
