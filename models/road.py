@@ -9,18 +9,23 @@ How a frame is read (`estimate_frame`):
    jungle's edge lines and dashed centre line; top-hat filter along each image row) and the
    red stripes of the lake's curbs.
 2. Each such pixel below the horizon is put on the road plane through the calibrated camera
-   (`models.camera.ground_points`): a bird's-eye view of the road rows, 3-20 m ahead.
-3. The road's lines are parallel curves X = a + b Z + c Z^2 (X right, Z ahead of the camera,
-   metres). A search over the shared slope b and curvature c finds the (b, c) under which the
-   points pile up on the fewest lateral positions a (a Hough transform); each pile is a line.
-4. The two lines that bound the road are chosen (the nearest line left and right of the camera
-   whose distance is a plausible road width; a dashed line between them is the jungle's centre
-   line). offset = -(a_left + a_right) / 2 (the camera is that far right of the centre),
-   heading = -atan(b) (road lines that lean left mean the car is yawed right), width =
-   (a_right - a_left) cos(heading). One edge only: the recording's own median width (from its
-   two-edge frames) or the track's typical one, at a lower confidence.
+   (`models.camera.ground_points`): a bird's-eye view of the road rows, 3-12 m ahead.
+3. The road's lines are near-parallel curves X = a + b Z + c Z^2 (X right, Z ahead of the
+   camera, metres). A search over a shared slope b and curvature c finds the (b, c) under which
+   the points pile up on the fewest lateral positions a (a Hough transform); each pile is a
+   line, then refitted on its own pixels (its own a and b, `_refine`).
+4. The two lines that bound the road are chosen (the nearest strong line left and right of the
+   camera whose distance is a plausible road width; a white line with asphalt on both sides is
+   the jungle's centre line, and then the centre). offset = -(centre at Z = 0) cos(heading)
+   (the camera is that far right of the centre), heading = -atan(b) (road lines that lean left
+   mean the car is yawed right), width = (a_right - a_left) cos(heading). One edge only: the
+   recording's own median two-edge width, at a lower confidence.
 5. Frames without two consistent lines (the lake's bridge, dirt shoulders, sharp curves with a
    single edge in view, no road) are unknown: offset None, confidence 0.
+
+Accuracy (benchmarks/road_validation.py, docs/closedloop.md): on held-out recordings the side
+cameras read their known offsets with a median error of about 0.2 m and a 90th percentile of
+1.2-1.5 m; the heading is noisier than the offset.
 
 `estimate_recording` reads every row and filters the per-frame readings over time with the
 car's own motion (`RoadFilter`): between frames the offset changes by v dt sin(heading) and
