@@ -114,8 +114,8 @@ class TrainConfig:
     threads: int | None = None
     cache: bool = True
     cache_dir: str | None = None             # disk-backed frame cache (models.cache); None: in RAM
-    fast_step: bool = True                   # channels-last memory and max-pool before ReLU (same numbers,
-                                             # faster on the CPU: benchmarks/bench_train_step.py); False: the old step
+    fast_step: bool = True                   # channels-last weights and max-pool before ReLU (the same results
+                                             # to float rounding, 1.06-1.10x: bench_train_step.py); False: the old step
     progress: bool = True
     time_limit_min: float | None = None      # stop after the epoch that crosses this wall time
     time_budget_min: float | None = None     # stop mid-epoch at this wall time, write the state, exit 0 (0: none)
@@ -1021,7 +1021,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="disk-backed decode-once frame cache (memory-mapped, keyed by preprocessing and image "
                         "hash; the next run decodes nothing); 'memory': keep the decoded frames in RAM instead")
     p.add_argument("--plain-step", action="store_true",
-                   help="the old training step (contiguous memory, ReLU before max-pool): same numbers, slower")
+                   help="the old training step (contiguous weights, ReLU before max-pool): the same results to float "
+                        "rounding, a little slower (benchmarks/bench_train_step.py)")
     p.add_argument("--time-limit-min", type=float, default=None, help="stop after the epoch that passes this")
     p.add_argument("--time-budget-min", type=float, default=None,
                    help="stop mid-epoch when this many minutes have passed, write the state, exit 0 (resume later); "
