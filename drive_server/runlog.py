@@ -132,7 +132,6 @@ class RunLog:
         self.stats.name = self.dir.name
         self.on_fault = on_fault
         self.started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        self.rows = 0                   # rows added (written or waiting)
         self.rows_written = 0
         self.rows_lost = 0              # dropped beyond MAX_PENDING_ROWS
         self.frames_not_saved = 0       # --record-frames JPEGs the disk refused
@@ -225,7 +224,6 @@ class RunLog:
         if self.closed:
             return
         self.stats.add(rec)
-        self.rows += 1
         frame_file = self._save_frame(rec.jpeg) if self.record_frames and rec.jpeg else ""
         self._pending.append(self._line([self.stats.frames, _fmt(rec.time_s), rec.event] + [
             _fmt(getattr(rec, name)) for name in CSV_COLUMNS[3:-3]] + [frame_file, rec.error, rec.fault.name if rec.fault else ""]))

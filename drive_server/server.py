@@ -86,7 +86,6 @@ class DriveServer:
         self.stop_reason = ""
         self.closing = False          # set when stopping: no new connection, no new frame
         self._in_flight = 0           # telemetries being answered right now
-        self.frames_refused_closing = 0
         self.log_faults_total = 0     # writes the disk refused, all run logs together (/status)
         self.last_log_fault = ""
         self.transport = TransportSettings(max_message_bytes=int(max_message_bytes), fast_unmask=fast_unmask)
@@ -220,7 +219,6 @@ class DriveServer:
         """The connection of sid; None when stopping (the run logs are closing: a frame now
         would be answered but logged nowhere, so it gets no reply)."""
         if self.closing:
-            self.frames_refused_closing += 1
             return None
         conn = self.connections.get(sid)
         if conn is None:      # an event before connect (e.g. after a '41' left the namespace)

@@ -358,8 +358,6 @@ def http_protocol_class(settings: TransportSettings) -> type:
     class GuardedHttpProtocol(eventlet.wsgi.HttpProtocol):
         active = 0          # connections being served (class-wide: one class per server)
         refused = 0
-        timed_out = 0
-        displaced = 0
         _counted = False    # this connection holds one of the served slots
         waiting: dict = {}  # connections still waiting for a request head, oldest first
         busy: dict = {}     # connections in a non-WebSocket request (head read), oldest first
@@ -376,7 +374,6 @@ def http_protocol_class(settings: TransportSettings) -> type:
                 # WebSocket is never displaced here (max_websockets decides among those).
                 oldest = next(iter(pool.values()))
                 pool.pop(id(oldest), None)
-                cls.displaced += 1
                 greenio.shutdown_safe(oldest.connection)
                 if oldest._counted:
                     oldest._counted = False     # its slot is free now, not when its greenthread next runs
@@ -408,12 +405,10 @@ def http_protocol_class(settings: TransportSettings) -> type:
             try:
                 super().handle_one_request()
             except _HeaderTimeout:
-                cls.timed_out += 1
                 log.debug("%s: no complete request head in %.0f s; closed", self.client_address,
                           settings.header_timeout_s)
                 self.close_connection = True
             except _RequestTimeout:
-                cls.timed_out += 1
                 log.warning("%s: request not done in %.0f s; closed", self.client_address[0] if
                             self.client_address else "?", settings.request_timeout_s)
                 self.close_connection = True
@@ -467,9 +462,7 @@ class SimulatorSocketServer(socketio.Server):
         self.on_websocket_open = on_websocket_open
         self.websockets: dict[str, CappedWebSocket] = {}    # open WebSockets, oldest first
         self.last_telemetry: dict[str, float] = {}          # sid -> time.monotonic() of its last telemetry
-        self.displaced = 0
         self.refused_websockets = 0
-        self.send_failures = 0
         # engineio keeps its driver table shared between servers: give this one its own copy.
         self.eio._async = dict(self.eio._async, websocket=websocket_wsgi_class(settings, self))
 
@@ -489,7 +482,6 @@ class SimulatorSocketServer(socketio.Server):
                     log.warning("%d WebSocket sessions open, all streaming: a new one refused (1013; %d so far)",
                                 len(self.websockets), self.refused_websockets)
                 return False
-            self.displaced += 1
             log.warning("%d WebSocket sessions open: closing %s (least recently driving) for a new one",
                         len(self.websockets), victim)
             old = self.websockets.pop(victim)
@@ -534,7 +526,6 @@ class SimulatorSocketServer(socketio.Server):
     def _drop_websocket(self, sid: str, ws) -> None:
         """Close sid's WebSocket after a failed send: part of a frame may be on the wire, so
         nothing more may be written to it (its reader ends the session)."""
-        self.send_failures += 1
         self.websockets.pop(sid, None)
         greenio.shutdown_safe(ws.socket)
 
