@@ -143,8 +143,9 @@ class FrameHandler:
         frozen (a frame we could not steer on must not wind it up), and only a braking output is
         sent: the car never accelerates blind.
         """
-        if fault.kind.action is not SafeAction.STRAIGHT_COAST:
-            raise ValueError(f"a {fault.kind.name!r} fault is not answered on the frame path")
+        if fault.kind.action is not SafeAction.STRAIGHT_COAST:     # a kind the frame path never raises
+            log.error("%s: a %r fault raised on the frame path; answered with the safe reply",
+                      conn.name, fault.kind.name)
         error = protocol.printable(fault.message, 300)     # client text: one line in the log and the CSV
         speed_mph, tel = fault.speed_mph, fault.tel
         if not quiet:
