@@ -112,11 +112,14 @@ def train_run(name: str, recs: list[Path], anchor: str, ckpt_dir: Path, args) ->
             "train_wall_s": wall if wall is not None else round(sum(h["seconds"] for h in p["history"]), 1)}
 
 
-def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0) -> dict:
+def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0, unknown_share: float = 0.0,
+                 road_unknown: str = "driver", block_rows: int = 100) -> dict:
     """The slope of the training labels against the images' TRUE offset / heading from the road
     (no images needed): the samples as models.train makes them with this recipe, each with a
     random view as the augmentation draws them. A model that sees only the road can at best
-    learn this slope; regression toward the mean is what lowers it for driver-anchored labels."""
+    learn this slope; regression toward the mean is what lowers it for driver-anchored labels.
+    unknown_share > 0: that share of the rows (whole blocks of block_rows, as an estimator loses
+    bends or bridges) is given no road truth, and road_unknown says what training does with them."""
     from models.augment import AugmentConfig, anchored_steering
     from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
     from models.dataset import make_samples, road_truth, smooth_rows
@@ -126,12 +129,20 @@ def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0) -
     cfg = AugmentConfig()
     recordings = read_recordings([str(r) for r in recs])
     truth = road_truth(recordings)
+    known = truth
+    if unknown_share > 0:
+        mask_rng = np.random.default_rng(seed + 1)
+        blocks: dict = {}
+        known = {}
+        for (rec, i), v in truth.items():      # one draw per block of rows
+            lost = blocks.setdefault((rec, i // block_rows), mask_rng.random() < unknown_share)
+            known[(rec, i)] = None if lost else v
     rows = []
     for r in recordings:
         rows += smooth_rows(r.rows, 5)
     rows = rows[::2]
     samples = make_samples(rows, side_offset_m=UNITY_CAMERA.side_offset_m, return_distance_m=cfg.return_distance_m,
-                           road=truth if anchor == "road" else None)
+                           road=known if anchor == "road" else None, road_unknown=road_unknown)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(samples), size=min(n, len(samples)), replace=False)
     side = {"center": 0.0, "left": -UNITY_CAMERA.side_offset_m, "right": UNITY_CAMERA.side_offset_m}
@@ -225,6 +236,11 @@ def score(runs: dict, sets: dict, args, ckpt_dir: Path) -> None:
 
     heldout = sets["heldout"]
     taught = label_gains(10.0)
+    if "wander_road" in runs and "label_slopes_partial_truth" not in runs["wander_road"]:
+        # frames without road truth (40 % of the rows, in blocks): keep driver labels, or leave out
+        runs["wander_road"]["label_slopes_partial_truth"] = {
+            policy: label_slopes(sets["wander"], "road", unknown_share=0.4, road_unknown=policy)
+            for policy in ("driver", "drop")}
     for name, info in runs.items():
         if "closed_loop" in info:          # scored in an earlier invocation (same checkpoint)
             continue
