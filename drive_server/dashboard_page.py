@@ -364,7 +364,8 @@ PAGE_JS = r"""
       setStatus("down", "server unreachable");
     }
     polling = false;
-    if (!document.hidden) timer = setTimeout(poll, Math.max(0, pollMs - (performance.now() - t0)));
+    if (document.hidden) setStatus("wait", "paused while hidden");   // hidden while this answer was on its way
+    else timer = setTimeout(poll, Math.max(0, pollMs - (performance.now() - t0)));
   }
   document.addEventListener("visibilitychange", () => {
     document.body.dataset.visibility = document.visibilityState;
