@@ -128,7 +128,8 @@ def _crc32_file(path: Path) -> int:
             crc = zlib.crc32(block, crc)
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a folder (after a rename into it), ignoring file systems that refuse it."""
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
         try:
@@ -405,7 +406,7 @@ class FrameCache:
                     "dtype": "uint8", "crc32": crc, "hashes": hashes, "failed": failed}
             os.replace(tmp, data_path)
             _write_atomic(index_path, json.dumps(meta).encode())   # the commit point
-            _fsync_dir(self.dir)
+            fsync_dir(self.dir)
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()

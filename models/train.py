@@ -54,7 +54,7 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from models.augment import AugmentConfig
-from models.cache import default_cache_dir, spec_key
+from models.cache import default_cache_dir, fsync_dir, spec_key
 from models.checkpoint import save_checkpoint
 from models.dataset import LABEL_ANCHORS, SteeringDataset, make_samples, road_truth, smooth_rows, split_by_time
 from models.distributed import (DistContext, all_gather_objects, all_reduce_sum, barrier, cleanup,
@@ -440,15 +440,6 @@ def _set_rng_state(rng: dict) -> None:
     random.setstate((p[0], tuple(p[1]), p[2]))
 
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def write_state_file(path: Path, payload: dict) -> Path:
     """torch.save to a temporary file beside `path`, fsync, os.replace, fsync the folder: a crash
     at any moment leaves the previous state or the new one, never half of one."""
@@ -460,7 +451,7 @@ def write_state_file(path: Path, payload: dict) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
