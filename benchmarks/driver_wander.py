@@ -12,7 +12,6 @@ Writes OUT.json and OUT.md; default: every recording under data/public/ and data
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -22,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import blocks, track_of  # noqa: E402
+from benchmarks.road_validation import blocks, track_of, write_results  # noqa: E402
 from models import road  # noqa: E402
 from models.data import PUBLIC_SOURCES  # noqa: E402
 from models.recordings import read_recording  # noqa: E402
@@ -82,11 +81,7 @@ def main() -> int:
         res["recordings"].append(wander(rec, args.block, args.blocks))
         print(res["recordings"][-1], flush=True)
     res["seconds"] = time.perf_counter() - t0
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(markdown(res))
-    print(markdown(res))
+    write_results(ROOT / args.out, res, markdown(res))
     return 0
 
 

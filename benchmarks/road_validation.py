@@ -87,6 +87,14 @@ def side_check(rows, est: dict) -> dict:
             "centre_offsets_m": [None if p.offset_m is None else round(p.offset_m, 3) for p in est["center"]]}
 
 
+def write_results(out: Path, res: dict, md: str) -> None:
+    """OUT.json (the numbers) and OUT.md (the table), and the table on stdout."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    out.with_suffix(".md").write_text(md)
+    print(md)
+
+
 def synth_check(recs: list[str], frames_per_rec: int) -> dict:
     vs = ViewSynthesizer(UNITY_CAMERA)
     errs = []
@@ -94,13 +102,9 @@ def synth_check(recs: list[str], frames_per_rec: int) -> dict:
         rows = read_recording(rec).rows
         for r in rows[:: max(1, len(rows) // frames_per_rec)][:frames_per_rec]:
             rgb = read_image(r.center)
-            base = road.estimate_frame(rgb)
-            if not base.known:
-                continue
-            for d in SHIFTS_M:
-                p = road.estimate_frame(vs.warp(rgb, lateral_m=d).copy())
-                if p.known:
-                    errs.append(p.offset_m - base.offset_m - d)
+            for d, moved in road.read_shifted_views(rgb, SHIFTS_M, vs).items():
+                if moved is not None:
+                    errs.append(moved - d)
     return _stats(errs)
 
 
@@ -175,11 +179,7 @@ def main() -> int:
             e[k].pop("_errors")
     res["synthesized"] = synth_check(recs, args.synth_frames)
     res["seconds"] = time.perf_counter() - t0
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
-    out.with_suffix(".md").write_text(markdown(res))
-    print(markdown(res))
+    write_results(ROOT / args.out, res, markdown(res))
     return 0
 
 

@@ -441,6 +441,19 @@ class RoadFilter:
         return out
 
 
+
+def read_shifted_views(rgb_320x160: np.ndarray, shifts_m, synthesizer) -> dict:
+    """The offset change read on views of one frame synthesized `shift` metres to the side (a
+    models.camera.ViewSynthesizer): {shift: estimate(view).offset - estimate(frame).offset, or None
+    where either reading is unknown}. Geometry makes it read `shift`; what it reads otherwise is the
+    estimator's own error (benchmarks/road_validation.py, tests/test_road.py)."""
+    base = estimate_frame(rgb_320x160)
+    out = {}
+    for shift in shifts_m:
+        moved = estimate_frame(synthesizer.warp(rgb_320x160, lateral_m=shift).copy()) if base.known else None
+        out[shift] = moved.offset_m - base.offset_m if moved is not None and moved.known else None
+    return out
+
 def _motion(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Speed (m/s), front wheel angle (rad) and time step (s, from the image names; 0.1 s where
     they do not say) of every row."""

@@ -53,13 +53,9 @@ def test_a_view_synthesized_at_a_known_offset_reads_that_offset():
     moved = {-0.8: [], 0.8: []}
     for r in read_recording(FIX / "lake_w_10").rows:
         rgb = read_image(r.center)
-        base = road.estimate_frame(rgb)
-        if not base.known:
-            continue
-        for d in moved:
-            p = road.estimate_frame(vs.warp(rgb, lateral_m=d).copy())
-            if p.known:
-                moved[d].append(p.offset_m - base.offset_m)
+        for d, offset_change_m in road.read_shifted_views(rgb, tuple(moved), vs).items():
+            if offset_change_m is not None:
+                moved[d].append(offset_change_m)
     assert len(moved[-0.8]) >= 5 and len(moved[0.8]) >= 5
     err = np.abs(np.concatenate([np.array(moved[-0.8]) + 0.8, np.array(moved[0.8]) - 0.8]))
     assert np.median(err) < 0.35
