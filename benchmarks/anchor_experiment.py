@@ -13,8 +13,8 @@ End to end, in the built-in simulator, where the road is known exactly:
    driver's path (`--label-anchor driver`) and toward the road centre (`--label-anchor road`),
    and once on the centred recording (the reference): same seed, rows, recipe and epochs, the
    last epoch kept (no validation split, so no selection by driver-anchored labels);
-3. score each checkpoint on the held-out tracks: the feedback gains by models.feedback's
-   definition both on warped recorded frames (models.feedback) and on exactly rendered views
+3. score each checkpoint on the held-out tracks: the feedback gains by models.evaluation.feedback's
+   definition both on warped recorded frames (models.evaluation.feedback) and on exactly rendered views
    (+-0.5 m, +-0.05 rad from centre-line poses); the built-in closed loop at 10 mph through the
    real drive server (150 s per track: time on road, road departures, mean |offset|, and NVIDIA's
    autonomy mode with its 1 m interventions); offline MSE against the centred expert; and the
@@ -37,11 +37,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]   # tests/server_process.py starts the server
 
 import numpy as np  # noqa: E402
 
-from drive_server.launch import start_drive_server  # noqa: E402
+from server_process import start_drive_server  # noqa: E402
 from drive_server.sim import LOCKSTEP_DT_S  # noqa: E402
 from drive_server.sim.recorder import record  # noqa: E402
 from drive_server.sim.render import encode_jpeg, use_single_thread  # noqa: E402
@@ -103,7 +103,7 @@ def train_run(name: str, recs: list[Path], anchor: str, ckpt_dir: Path, args) ->
         (ckpt_dir / f"{name}.log").write_text(proc.stdout + proc.stderr)
         if proc.returncode != 0:
             raise RuntimeError(f"training {name} failed: {proc.stderr[-2000:]}")
-    from models.checkpoint import load_checkpoint
+    from models.core.checkpoint import load_checkpoint
     p = load_checkpoint(out).provenance
     return {"checkpoint": str(out.relative_to(ROOT)) if out.is_relative_to(ROOT) else str(out),
             "label_anchor": p.get("label_anchor"), "train_samples": p["train_samples"],
@@ -115,16 +115,16 @@ def train_run(name: str, recs: list[Path], anchor: str, ckpt_dir: Path, args) ->
 def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0, unknown_share: float = 0.0,
                  road_unknown: str = "driver", block_rows: int = 100) -> dict:
     """The slope of the training labels against the images' TRUE offset / heading from the road
-    (no images needed): the samples as models.train makes them with this recipe, each with a
+    (no images needed): the samples as models.training.train makes them with this recipe, each with a
     random view as the augmentation draws them. A model that sees only the road can at best
     learn this slope; regression toward the mean is what lowers it for driver-anchored labels.
     unknown_share > 0: that share of the rows (whole blocks of block_rows, as an estimator loses
     bends or bridges) is given no road truth, and road_unknown says what training does with them."""
-    from models.augment import AugmentConfig, anchored_steering
-    from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
-    from models.dataset import make_samples, road_truth, smooth_rows
-    from models.recordings import read_recordings
-    from models.vehicle import corrective_steering
+    from models.training.augment import AugmentConfig, anchored_steering
+    from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
+    from models.training.dataset import make_samples, road_truth, smooth_rows
+    from models.recordings.drivelog import read_recordings
+    from models.core.vehicle import corrective_steering
 
     cfg = AugmentConfig()
     recordings = read_recordings([str(r) for r in recs])
@@ -154,7 +154,7 @@ def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0, u
         if rng.random() < cfg.view_prob:
             dl = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
             dy = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
-        if s.anchor is not None:          # as models.augment.viewpoint labels a view
+        if s.anchor is not None:          # as models.training.augment.viewpoint labels a view
             label = anchored_steering(s.anchor, dl, dy, cfg.return_distance_m)
         elif dl or dy:
             label = corrective_steering(s.steering, dl, dy, UNITY_WHEELBASE_M, cfg.return_distance_m)
@@ -164,7 +164,7 @@ def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0, u
         yaw.append(pose.heading_rad + dy)
         lab.append(label)
     lat, yaw, lab = np.asarray(lat), np.asarray(yaw), np.asarray(lab)
-    # least squares label ~ a + b_lat * lateral + c_yaw * yaw (the gains as models.feedback signs them: -slope)
+    # least squares label ~ a + b_lat * lateral + c_yaw * yaw (the gains as models.evaluation.feedback signs them: -slope)
     x = np.stack([np.ones_like(lat), lat, yaw], axis=1)
     coef, *_ = np.linalg.lstsq(x, lab, rcond=None)
     return {"offset_gain_per_m": round(float(-coef[1]), 4), "heading_gain_per_rad": round(float(-coef[2]), 3),
@@ -173,10 +173,10 @@ def label_slopes(recs: list[Path], anchor: str, n: int = 20000, seed: int = 0, u
 
 def rendered_gains(predict, track: str, poses: int = 40, lateral_m: float = 0.5, yaw_rad: float = 0.05,
                    quality: int = 75) -> dict:
-    """models.feedback's gains on exactly rendered views: the car on the centre line at `poses`
+    """models.evaluation.feedback's gains on exactly rendered views: the car on the centre line at `poses`
     arc lengths, moved +-lateral_m sideways and yawed +-yaw_rad (+ = right), each frame JPEG-coded
     as the recorder writes them."""
-    from models.preprocess import decode_jpeg
+    from models.core.preprocess import decode_jpeg
 
     world = World(track)
     length = world.track.length_m
@@ -195,8 +195,8 @@ def rendered_gains(predict, track: str, poses: int = 40, lateral_m: float = 0.5,
 
 
 def offline(pilot, recs: list[Path], every: int = 2) -> dict:
-    from models.preprocess import read_image
-    from models.recordings import read_recording
+    from models.core.preprocess import read_image
+    from models.recordings.drivelog import read_recording
 
     err, zero = [], []
     preds, truth = [], []
@@ -231,8 +231,8 @@ def closed_loop(ckpt: Path, tracks, duration_s: float, log_dir: Path) -> dict:
 
 
 def score(runs: dict, sets: dict, args, ckpt_dir: Path) -> None:
-    from models.feedback import feedback_gains, label_gains
-    from models.pilot import Pilot
+    from models.evaluation.feedback import feedback_gains, label_gains
+    from models.core.pilot import Pilot
 
     heldout = sets["heldout"]
     taught = label_gains(10.0)

@@ -26,7 +26,7 @@ from flask import Flask
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from models.checkpoint import load_checkpoint  # noqa: E402
+from models.core.checkpoint import load_checkpoint  # noqa: E402
 
 sio = socketio.Server()
 app = Flask(__name__)

@@ -1,4 +1,4 @@
-"""Speed of the real-frame closed loop (models.closedloop): evaluated frames per second.
+"""Speed of the real-frame closed loop (models.evaluation.closedloop): evaluated frames per second.
 
     .venv/bin/python benchmarks/bench_closedloop.py [--data REC] [--model checkpoints/laksnet.pt] [--rounds 3]
 
@@ -23,10 +23,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
-from models.closedloop import ClosedLoop, pilot_policy, prepare_reference  # noqa: E402
-from models.pilot import Pilot  # noqa: E402
-from models.preprocess import read_image  # noqa: E402
+from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
+from models.evaluation.closedloop import ClosedLoop, pilot_policy, prepare_reference  # noqa: E402
+from models.core.pilot import Pilot  # noqa: E402
+from models.core.preprocess import read_image  # noqa: E402
 
 
 def main() -> int:

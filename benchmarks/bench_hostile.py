@@ -36,7 +36,7 @@ import zlib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path[:0] = [str(REPO), str(REPO / "tests")]   # tests/server_process.py starts the server
 
 HOST = "127.0.0.1"            # loopback only, never another address
 KINDS = ("idle", "slowloris", "squatter", "garbage", "fragments", "broken", "polling",
@@ -253,11 +253,11 @@ def _hostile_process(port: int, n: int, duration_s: float, period_s: float, jpeg
 
 
 def header_walk_ms(jpeg: bytes, repeats: int = 30) -> dict:
-    """Median time of models.preprocess.check_jpeg_header (in this process) on the headerwalk
+    """Median time of models.core.preprocess.check_jpeg_header (in this process) on the headerwalk
     client's two JPEGs: the server-side cost of one such frame before any decoding."""
     import statistics
 
-    from models.preprocess import ImageDecodeError, check_jpeg_header
+    from models.core.preprocess import ImageDecodeError, check_jpeg_header
     out = {}
     for name, data in (("fill_600kb", jpeg[:2] + b"\xff" * 600_000 + jpeg[2:]),
                        ("comments_150000", jpeg[:2] + b"\xff\xfe\x00\x02" * 150_000 + jpeg[2:])):
@@ -310,13 +310,12 @@ def main(argv=None) -> int:
     if args.hostile > 200:
         p.error("--hostile: at most 200")
 
-    from drive_server.launch import start_drive_server
-    from models.recordings import read_recording
+    from server_process import start_drive_server
+    from models.recordings.drivelog import read_recording
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-hostile-"))
     model = args.model
     if model is None:
-        sys.path.insert(0, str(REPO / "tests"))
         from conftest import make_checkpoint
         model = make_checkpoint(tmp / "laksnet-seed0.pt")
     frames = [row.center.read_bytes() for row in read_recording(REPO / "tests" / "fixtures" / "lake_a_40").rows]

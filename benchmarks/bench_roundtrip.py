@@ -1,7 +1,7 @@
 """Round trip per frame: our drive server vs a Udacity-style drive.py, side by side in one run.
 
     nice python benchmarks/bench_roundtrip.py [--model checkpoints/laksnet.pt] [--frames 500] [--rounds 3]
-    nice python benchmarks/bench_roundtrip.py --dashboard [--watcher page|browser] [--rounds 6] [--before DIR]
+    nice python benchmarks/bench_roundtrip.py --dashboard [--watcher page|browser] [--rounds 6] [--before [LABEL=]DIR ...]
 
 Every server runs as its own process on an ephemeral loopback port; a simulator-like client
 (drive_server.simclient: raw WebSocket, no CONNECT, N4 strings, real 320x160 JPEGs from
@@ -13,7 +13,8 @@ the same frames with the baseline's code path.
 
 --dashboard measures what the live dashboard costs the control loop instead: one server of ours,
 rounds with the page closed and open in turn (ABBA order, so drift hits both alike); with
---before DIR also another checkout's server, its rounds interleaved with ours in the same run. "Open" is
+--before DIR also another checkout's server (repeat it, LABEL=DIR naming each, for several), its rounds
+interleaved with ours in the same run. "Open" is
 a watcher doing what the page does (--watcher page, the default: a separate process that polls
 /dashboard.json every 100 ms after each answer, adding ?pictures=SEQ at most once per
 PICTURE_MS and getting the pictures of a newer frame in that answer, like dashboard.js) or the page itself in headless Chromium (--watcher browser, which also
@@ -36,9 +37,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path[:0] = [str(REPO), str(REPO / "tests")]   # tests/server_process.py starts the server
 
-from drive_server.launch import start_process  # noqa: E402
+from server_process import start_process  # noqa: E402
 from drive_server.replay import load_frames, replay  # noqa: E402
 from drive_server.stats import STAGES  # noqa: E402
 
@@ -52,7 +53,7 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
     import torch
     from PIL import Image
 
-    from models.pilot import Pilot
+    from models.core.pilot import Pilot
 
     b64 = [base64.b64encode(j).decode() for j in jpegs]
     pilot = Pilot(model_path, device="cpu", runtime="onnx", threads=threads_ours)
@@ -71,7 +72,7 @@ def stage_split_offline(model_path: str, jpegs: list[bytes], threads_ours: int |
     # baseline: PIL decode, hand-written preprocessing, torch eager with torch's default threads
     sys.path.insert(0, str(REPO / "benchmarks"))
     import baseline_drivepy as base
-    from models.checkpoint import load_checkpoint
+    from models.core.checkpoint import load_checkpoint
     ckpt = load_checkpoint(model_path)
     base.model, base.spec = ckpt.model, ckpt.preprocess
     torch.set_num_threads(os.cpu_count() or 1)
@@ -128,7 +129,6 @@ def watch_like_the_page(base_url: str, watching, stop, counts) -> None:
 
 def _browser():
     """Headless Chromium over its DevTools protocol (tests/chromium_cdp.py): only `chromium` needed."""
-    sys.path.insert(0, str(REPO / "tests"))
     from chromium_cdp import BrowserError, Chromium
     try:
         return Chromium(width=1400, height=1000)
@@ -163,15 +163,24 @@ def tree_cpu_s(pid: int) -> float:
     return total
 
 
+def _checkouts(values) -> dict[str, Path]:
+    """--before values (DIR or LABEL=DIR) as {label: directory}; unlabelled: before, before2, ..."""
+    out = {}
+    for i, value in enumerate(values or []):
+        label, sep, folder = value.partition("=")
+        if not sep:
+            label, folder = ("before" if i == 0 else f"before{i + 1}"), value
+        out[label] = Path(folder).resolve()
+    return out
+
+
 def dashboard_cost(args, model: Path, frames, tmp: Path, env: dict) -> int:
     """Round trip of our default server with the dashboard closed and open, same process; with
     --before, the same for another checkout's server, round after round in the same run."""
     import multiprocessing as mp
     import urllib.request
 
-    versions = {"now": REPO}
-    if args.before:
-        versions["before"] = Path(args.before).resolve()
+    versions = {"now": REPO, **_checkouts(args.before)}
     procs, urls = {}, {}
     ctx = mp.get_context("spawn")
     watchers = {}
@@ -311,9 +320,10 @@ def main() -> int:
     ap.add_argument("--watcher", choices=("page", "browser"), default="page",
                     help="with --dashboard: who watches (page: a process doing the page's requests; "
                          "browser: the page in headless Chromium)")
-    ap.add_argument("--before", default=None, metavar="DIR",
+    ap.add_argument("--before", action="append", default=None, metavar="[LABEL=]DIR",
                     help="also run the server of another checkout (e.g. `git worktree add DIR REV`), "
-                         "as 'ours before', to compare two versions in the same run")
+                         "as 'ours before', to compare two versions in the same run; with --dashboard it "
+                         "may be repeated, LABEL naming each (default before, before2, ...)")
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_roundtrip_"))
@@ -321,8 +331,8 @@ def main() -> int:
     if not model.is_file():
         import torch
 
-        from models.checkpoint import save_checkpoint
-        from models.registry import create_model, get_preprocess
+        from models.core.checkpoint import save_checkpoint
+        from models.core.registry import create_model, get_preprocess
         torch.manual_seed(0)
         model = save_checkpoint(tmp / "laksnet-seed0.pt", create_model("laksnet"), "laksnet", {},
                                 get_preprocess("laksnet"), {"seed": 0, "purpose": "benchmark"})
@@ -342,7 +352,7 @@ def main() -> int:
     cwd = {}
     if args.before:
         servers[BEFORE] = (ours_cmd + ["--log-dir", str(tmp / "runs_before")], 0.0)
-        cwd[BEFORE] = Path(args.before).resolve()
+        cwd[BEFORE] = next(iter(_checkouts(args.before[:1]).values()))
     if not args.no_torch_variant:
         servers["ours (fast unmask + torch)"] = ([py, "-m", "drive_server", "--model", str(model), "--port", "0",
                                                   "--runtime", "torch", "--log-dir", str(tmp / "runs_torch"),

@@ -5,7 +5,7 @@ decoding every JPEG per sample, side by side in one run.
         [--repeats 3] [--threads 1] [--cache-dir DIR] [--out benchmarks/results/train_cache]
 
 All three do the same work per sample except where the frame comes from: augmentation
-(models.augment defaults), batching (batch 32) and to_input_tensor, as one training epoch's data
+(models.training.augment defaults), batching (batch 32) and to_input_tensor, as one training epoch's data
 loading does (no model). One process; per repeat the three run one after the other (alternating,
 so a load change hits all three); medians of --repeats epochs. Also timed: building each cache
 (the first run: hash + decode + write for the disk cache) and opening the disk cache again (what
@@ -34,13 +34,13 @@ from torch.utils.data import DataLoader
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models import cache as cache_mod  # noqa: E402
-from models.augment import AugmentConfig  # noqa: E402
-from models.cache import FrameCache  # noqa: E402
-from models.dataset import SteeringDataset, make_samples  # noqa: E402
-from models.preprocess import to_input_tensor  # noqa: E402
-from models.recordings import combine, read_recordings  # noqa: E402
-from models.registry import get_preprocess  # noqa: E402
+from models.training import cache as cache_mod  # noqa: E402
+from models.training.augment import AugmentConfig  # noqa: E402
+from models.training.cache import FrameCache  # noqa: E402
+from models.training.dataset import SteeringDataset, make_samples  # noqa: E402
+from models.core.preprocess import to_input_tensor  # noqa: E402
+from models.recordings.drivelog import combine, read_recordings  # noqa: E402
+from models.core.registry import get_preprocess  # noqa: E402
 
 MODES = ("disk cache (memmap)", "in-memory cache", "decode per sample")
 

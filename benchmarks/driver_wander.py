@@ -1,12 +1,13 @@
-"""How far each public recording's driver wanders from the road's centre line (models.road).
+"""How far each public recording's driver wanders from the road's centre line (models.evaluation.road).
 
     .venv/bin/python benchmarks/driver_wander.py [--block 30 --blocks 10] [--out benchmarks/results/driver_wander] [REC ...]
 
 Per recording, over BLOCKS runs of BLOCK consecutive rows spread over it (the centre camera,
-the time-filtered estimate of models.road): coverage (share of rows with a known offset), the
+the time-filtered estimate of models.evaluation.road): coverage (share of rows with a known offset), the
 mean and standard deviation of the offset from the road's centre line (m, + right), and the
 shares of known rows more than 0.5 m and 1 m off the centre. The estimator's own error
-(benchmarks/road_validation.py: a median of about 0.1-0.3 m) widens the spread a little.
+(benchmarks/road_validation.py: a median of about 0.1 m, a 90th percentile of 0.5-0.7 m on
+held-out recordings) widens the spread a little.
 Writes OUT.json and OUT.md; default: every recording under data/public/ and data/udacity/.
 """
 from __future__ import annotations
@@ -22,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.road_validation import blocks, track_of, write_results  # noqa: E402
-from models import road  # noqa: E402
-from models.data import PUBLIC_SOURCES  # noqa: E402
-from models.recordings import read_recording  # noqa: E402
+from models.evaluation import road  # noqa: E402
+from models.recordings.data import PUBLIC_SOURCES  # noqa: E402
+from models.recordings.drivelog import read_recording  # noqa: E402
 
 
 def wander(rec: str, block: int, count: int) -> dict:

@@ -4,12 +4,12 @@
         [--scales 1 2 4] [--out benchmarks/results/feedback_whatif]
 
 A model's steering at a pose (offset, heading error) is split into its feedforward (what it
-steers on the recorded, unwarped view) and its feedback, measured by models.feedback as a
+steers on the recorded, unwarped view) and its feedback, measured by models.evaluation.feedback as a
 per-metre and a per-radian gain. The linearized policy
 
     steering = feedforward(frame) - k * (offset_gain * offset + heading_gain * heading)
 
-is driven through the same closed loop (models.closedloop, no view synthesized: the policy
+is driven through the same closed loop (models.evaluation.closedloop, no view synthesized: the policy
 reads the loop's pose). With k = 1 it should need about as many interventions as the model
 itself (the check that the split explains the model); larger k tell what a model with the same
 feedforward and k times the feedback would do, and the labels' gains what one that learned its
@@ -28,12 +28,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models.closedloop import ClosedLoop, pilot_policy, prepare_reference  # noqa: E402
-from models.dataset import smooth_steering  # noqa: E402
-from models.feedback import label_gains, measure_gains, trained_return_distance_m  # noqa: E402
-from models.pilot import Pilot  # noqa: E402
-from models.preprocess import read_image  # noqa: E402
-from models.vehicle import clamp_steering  # noqa: E402
+from models.evaluation.closedloop import ClosedLoop, pilot_policy, prepare_reference  # noqa: E402
+from models.training.dataset import smooth_steering  # noqa: E402
+from models.evaluation.feedback import label_gains, measure_gains, trained_return_distance_m  # noqa: E402
+from models.core.pilot import Pilot  # noqa: E402
+from models.core.preprocess import read_image  # noqa: E402
+from models.core.vehicle import clamp_steering  # noqa: E402
 
 
 def linear_policy(loop: ClosedLoop, feed: np.ndarray, index: dict, offset_gain: float, heading_gain: float):

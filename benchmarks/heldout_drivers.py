@@ -5,8 +5,8 @@
 
 For every checkpoint and recording: MSE against the recorded steering and its ratio to the
 zero predictor's, correlation with the recorded and with the smoothed human steering
-(models.evaluate), and the real-frame closed loop (models.closedloop): interventions, per minute,
-DAVE-2 autonomy, time to the first intervention, and the feedback gains (models.feedback); the
+(models.evaluation.evaluate), and the real-frame closed loop (models.evaluation.closedloop): interventions, per minute,
+DAVE-2 autonomy, time to the first intervention, and the feedback gains (models.evaluation.feedback); the
 zero-steering baseline beside them.
 Writes OUT.json and OUT.md.
 
@@ -16,8 +16,8 @@ Writes OUT.json and OUT.md.
 
 With --road-judges: the closed loop at the drive server's speed (10 mph) with the Unity car, judged
 three ways side by side (the driver's path, 1 m from the road centre, a wheel over the road's
-edge; models.closedloop), for the checkpoints and the baselines zero, bias and the road-centre
-servo. The road truth of each recording is models.road's estimate, read from
+edge; models.evaluation.closedloop), for the checkpoints and the baselines zero, bias and the road-centre
+servo. The road truth of each recording is models.evaluation.road's estimate, read from
 ROAD_DIR/<recording>.json, or estimated and written there first (data/ is git-ignored). The
 recorded-speed numbers of the same labels in --old stand beside them.
 """
@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.recipes_real import score_checkpoint  # noqa: E402
-from models.closedloop import JUDGES, LoopConfig, evaluate_closed_loop  # noqa: E402
+from models.evaluation.closedloop import JUDGES, LoopConfig, evaluate_closed_loop  # noqa: E402
 
 ROAD_BASELINES = ("zero", "bias", "road_servo")
 
@@ -54,10 +54,10 @@ def markdown(rows: list[dict]) -> str:
 
 
 def road_truth(rec: str, road_dir: Path, max_rows: int | None = None) -> tuple[list, float]:
-    """models.road's estimate for one recording's first max_rows rows (all: None), cached as
+    """models.evaluation.road's estimate for one recording's first max_rows rows (all: None), cached as
     ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache)."""
-    from models.recordings import read_recording
-    from models.road import estimate_rows, read_json, write_json
+    from models.recordings.drivelog import read_recording
+    from models.evaluation.road import estimate_rows, read_json, write_json
 
     path = road_dir / (f"{Path(rec).name}_first{max_rows}.json" if max_rows else f"{Path(rec).name}.json")
     if path.exists():
@@ -129,8 +129,8 @@ def diagnose_servo(args) -> int:
     that motion explains, or the truth appearing or vanishing) beside the share of all frames
     that do, the servo on the estimate smoothed over 5 frames, and on the estimated offset alone
     (the estimated heading set to 0: the truth's heading says the driver is yawed from the road)."""
-    from models.closedloop import ClosedLoop, RoadTruth, prepare_reference, road_servo_policy
-    from models.vehicle import MPS_PER_MPH
+    from models.evaluation.closedloop import ClosedLoop, RoadTruth, prepare_reference, road_servo_policy
+    from models.core.vehicle import MPS_PER_MPH
 
     cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
     loop = ClosedLoop(config=cfg)
@@ -185,13 +185,16 @@ def road_judges(args) -> int:
     cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
     items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
     timing: dict[str, float] = {}
-    from models.pilot import Pilot
+    from models.core.pilot import Pilot
     pilots = {p: Pilot(p, device="cpu", threads=args.threads) for _, p in items}   # loaded (and exported) once
     for rec in args.data:
         truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows)
         timing[Path(rec).name] = round(est_s, 1)
         name = Path(rec).name
-        rows = [r for r in rows if r["recording"] != name]
+        labels = {**{b: b for b in ROAD_BASELINES}, **{p: label for label, p in items}}
+        # --add keeps the other policies' rows of this recording (checkpoints scored before) and
+        # replaces the ones scored now
+        rows = [r for r in rows if r["recording"] != name or r["label"] not in labels.values()]
         t0 = time.perf_counter()
         ckpts = [p for _, p in items]
         results = evaluate_closed_loop(ckpts, [rec], baselines=ROAD_BASELINES, config=cfg,
@@ -201,7 +204,6 @@ def road_judges(args) -> int:
                         ckpts, [rec], baselines=ROAD_BASELINES[:2], threads=args.threads, judges=("driver_path",),
                         config=LoopConfig(car=car, max_rows=args.max_rows), pilots=pilots)}
                     for car in ("builtin", "unity")}
-        labels = {**{b: b for b in ROAD_BASELINES}, **{p: label for label, p in items}}
         for r in results:
             rec_speed = {f"recorded_{car}_per_min": (recorded[car][r["checkpoint"]]["interventions_per_min"]
                                                       if r["checkpoint"] in recorded[car] else None)
@@ -227,7 +229,7 @@ def main() -> int:
     ap.add_argument("--road-judges", action="store_true",
                     help="the closed loop at --speed-mph with the road judges and baselines (see above)")
     ap.add_argument("--speed-mph", type=float, default=10.0)
-    ap.add_argument("--road-dir", default="data/road_truth", help="models.road estimates per recording (cache)")
+    ap.add_argument("--road-dir", default="data/road_truth", help="models.evaluation.road estimates per recording (cache)")
     ap.add_argument("--old", default="benchmarks/results/heldout_drivers.json",
                     help="recorded-speed results to show beside (--road-judges)")
     ap.add_argument("--threads", type=int, default=1)

@@ -7,8 +7,8 @@ real-frame closed loop side by side (issue: checkpoints that drive for everybody
 
 Each recipe is a set of `python -m models.train` options, trained on the same data with the
 same budget and seed; every checkpoint is then scored on each evaluation recording by
-models.evaluate (MSE vs the zero predictor, correlation with the recorded and the smoothed
-human steering) and models.closedloop (interventions, autonomy, time to the first one).
+models.evaluation.evaluate (MSE vs the zero predictor, correlation with the recorded and the smoothed
+human steering) and models.evaluation.closedloop (interventions, autonomy, time to the first one).
 Writes OUT.json and OUT.md; checkpoints go to data/<OUT name>_ckpt/ (git-ignored).
 """
 from __future__ import annotations
@@ -26,9 +26,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models.closedloop import LoopConfig, evaluate_closed_loop  # noqa: E402
-from models.evaluate import evaluate  # noqa: E402
-from models.feedback import feedback_gains  # noqa: E402
+from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop  # noqa: E402
+from models.evaluation.evaluate import evaluate  # noqa: E402
+from models.evaluation.feedback import feedback_gains  # noqa: E402
 
 log = logging.getLogger("recipes_real")
 
@@ -43,7 +43,7 @@ RECIPES: dict[str, list[str]] = {
     "views_smooth1": ["--side-labels", "geometric", "--label-smooth-window", "1"],
     "views_smooth11": ["--side-labels", "geometric", "--label-smooth-window", "11"],
     "views_smooth21": ["--side-labels", "geometric", "--label-smooth-window", "21"],
-    # shorter return distances: corrective labels that steer back harder (models.feedback measured
+    # shorter return distances: corrective labels that steer back harder (models.evaluation.feedback measured
     # the 10 m model's gains at about half its labels')
     "views_d7": ["--side-labels", "geometric", "--label-smooth-window", "5", "--return-distance-m", "7"],
     "views_d5": ["--side-labels", "geometric", "--label-smooth-window", "5", "--return-distance-m", "5"],
@@ -59,8 +59,8 @@ RECIPES: dict[str, list[str]] = {
 
 
 def score_checkpoint(ckpt, recordings, baselines=(), config: LoopConfig = LoopConfig()) -> list[dict]:
-    """Offline metrics (models.evaluate), the real-frame closed loop and the feedback gains
-    (models.feedback) for one checkpoint on each recording: one dict per recording (baselines,
+    """Offline metrics (models.evaluation.evaluate), the real-frame closed loop and the feedback gains
+    (models.evaluation.feedback) for one checkpoint on each recording: one dict per recording (baselines,
     if asked, as extra entries, without offline numbers or gains)."""
     offline = {Path(r["recording"]).name: r for r in evaluate([ckpt], recordings)["results"]}
     gains = {r["recording"]: r for r in feedback_gains([ckpt], recordings, threads=1)}

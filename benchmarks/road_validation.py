@@ -1,4 +1,4 @@
-"""Validation of models.road that cannot be fooled: the side cameras' known offsets, and views
+"""Validation of models.evaluation.road that cannot be fooled: the side cameras' known offsets, and views
 synthesized at known offsets.
 
     .venv/bin/python benchmarks/road_validation.py [--block 50 --blocks 6] [--out benchmarks/results/road_validation] [REC ...]
@@ -6,12 +6,15 @@ synthesized at known offsets.
 The left and right cameras are the centre camera moved -0.806 m and +0.825 m sideways
 (Unity's CarWaypointBased.prefab): on every row that has all three images, estimate(left) -
 estimate(centre) must read -0.806 m and estimate(right) - estimate(centre) +0.825 m. Each
-camera is estimated on its own, with the same time filter (models.road.estimate_rows over
+camera is estimated on its own, with the same time filter (models.evaluation.road.estimate_rows over
 BLOCKS runs of BLOCK consecutive rows per recording); the error is the difference minus the known offset, over the rows where
-both estimates are known. Coverage is the share of rows with a known centre estimate.
-The synthesized check warps centre frames by a known lateral shift (models.camera) and reads
-the shift back from the per-frame estimates.
-Writes OUT.json and OUT.md; default: the held-out recordings that are present under data/.
+both estimates are known. Coverage is the share of rows with a known centre estimate. Per track
+it also reports the error per band of confidence and the coverage and error when rows below a
+confidence threshold count as unknown.
+The synthesized check warps centre frames by a known lateral shift (models.evaluation.camera) and reads
+the shift back, from per-frame estimates and from a smoothed run of warped frames.
+Writes OUT.json and OUT.md (--readings JSON: also every raw per-frame reading, to study the time
+filter without reading the frames again); default: the held-out recordings present under data/.
 """
 from __future__ import annotations
 
@@ -26,11 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models import road  # noqa: E402
-from models.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
-from models.data import PUBLIC_SOURCES  # noqa: E402
-from models.preprocess import read_image  # noqa: E402
-from models.recordings import read_recording  # noqa: E402
+from models.evaluation import road  # noqa: E402
+from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
+from models.recordings.data import PUBLIC_SOURCES  # noqa: E402
+from models.core.preprocess import read_image  # noqa: E402
+from models.recordings.drivelog import read_recording  # noqa: E402
 
 HELDOUT = ["data/udacity/lake_a", "data/udacity/jungle_a_1200", "data/udacity/lake_w_150"] + [
     f"data/public/{s.name}" for s in PUBLIC_SOURCES if s.role == "heldout"]
@@ -73,18 +76,43 @@ def estimate_blocks(runs: list[list], camera: str, filtered: bool) -> list:
 
 
 def side_check(rows, est: dict) -> dict:
-    errs: dict[str, list[float]] = {"left": [], "right": []}
+    pairs = []      # (side, error, the less confident of the two estimates)
     for i in range(len(rows)):
         c = est["center"][i]
         for side in ("left", "right"):
             s = est[side][i]
             if c.known and s.known:
-                errs[side].append(s.offset_m - c.offset_m - UNITY_CAMERA.camera_offset_m(side))
+                pairs.append((side, s.offset_m - c.offset_m - UNITY_CAMERA.camera_offset_m(side),
+                              min(c.confidence, s.confidence)))
     known = sum(p.known for p in est["center"])
+    side_errs = {side: [e for sd, e, _ in pairs if sd == side] for side in ("left", "right")}
     return {"rows": len(rows), "coverage_pct": round(100.0 * known / max(1, len(rows)), 1),
-            "both": _stats(errs["left"] + errs["right"]), "left": _stats(errs["left"]),
-            "right": _stats(errs["right"]), "_errors": errs["left"] + errs["right"],
+            "both": _stats([e for _, e, _ in pairs]), "left": _stats(side_errs["left"]),
+            "right": _stats(side_errs["right"]), "_pairs": pairs,
+            "_centre_confidence": [p.confidence if p.known else None for p in est["center"]],
             "centre_offsets_m": [None if p.offset_m is None else round(p.offset_m, 3) for p in est["center"]]}
+
+
+CONFIDENCE_BANDS = ((0.9, 1.01), (0.75, 0.9), (0.5, 0.75), (0.0, 0.5))
+MIN_CONFIDENCES = (0.5, 0.6, 0.7, 0.8)
+
+
+def at_min_confidence(entries: list[dict]) -> list[dict]:
+    """Coverage and side-camera error when rows less confident than c count as unknown (what
+    models.evaluation.closedloop --road-min-confidence c and the training labels' threshold do)."""
+    out = []
+    for c in MIN_CONFIDENCES:
+        rows = sum(e["filtered"]["rows"] for e in entries)
+        known = sum(sum(x is not None and x >= c for x in e["filtered"]["_centre_confidence"]) for e in entries)
+        errs = [err for e in entries for _, err, conf in e["filtered"]["_pairs"] if conf >= c]
+        out.append({"min_confidence": c, "coverage_pct": round(100.0 * known / max(1, rows), 1), **_stats(errs)})
+    return out
+
+
+def by_confidence(pairs) -> list[dict]:
+    """The side-camera error per band of confidence (the less confident estimate of each pair)."""
+    return [{"confidence": [lo, min(hi, 1.0)], **_stats([e for _, e, c in pairs if lo <= c < hi])}
+            for lo, hi in CONFIDENCE_BANDS]
 
 
 def write_results(out: Path, res: dict, md: str) -> None:
@@ -96,8 +124,12 @@ def write_results(out: Path, res: dict, md: str) -> None:
 
 
 def synth_check(recs: list[str], frames_per_rec: int) -> dict:
+    """Per-frame: `frames_per_rec` centre frames spread over each recording, each warped by every
+    shift and read alone. Filtered: `frames_per_rec` consecutive rows from the middle of each
+    recording, every frame warped by the same shift (the car driven that far to the side all
+    along), read and smoothed as a recording; the smoothed offsets' change must read the shift."""
     vs = ViewSynthesizer(UNITY_CAMERA)
-    errs = []
+    errs, errs_f = [], []
     for rec in recs:
         rows = read_recording(rec).rows
         for r in rows[:: max(1, len(rows) // frames_per_rec)][:frames_per_rec]:
@@ -105,7 +137,13 @@ def synth_check(recs: list[str], frames_per_rec: int) -> dict:
             for d, moved in road.read_shifted_views(rgb, SHIFTS_M, vs).items():
                 if moved is not None:
                     errs.append(moved - d)
-    return _stats(errs)
+        run = rows[len(rows) // 2:len(rows) // 2 + frames_per_rec]     # mid-recording: the car is moving
+        frames = [read_image(r.center) for r in run]
+        base = road.smooth(road.read_frames(frames), run)
+        for d in SHIFTS_M:
+            moved = road.smooth(road.read_frames([vs.warp(f, lateral_m=d).copy() for f in frames]), run)
+            errs_f += [m.offset_m - b.offset_m - d for m, b in zip(moved, base) if m.known and b.known]
+    return {**_stats(errs), "filtered": _stats(errs_f)}
 
 
 def markdown(res: dict) -> str:
@@ -121,11 +159,29 @@ def markdown(res: dict) -> str:
     for track, t in res["by_track"].items():
         out.append(f"| **all {track}** | {track} | {t['rows']} | {t['coverage_pct']:.1f} | {t['pairs']} | "
                    f"{f(t['median_abs_m'])} | {f(t['p90_abs_m'])} | | |")
+    out.append("")
+    out.append("Error by confidence (the less confident estimate of each pair; pairs, median / p90 m):")
+    out.append("")
+    out.append("| track | " + " | ".join(f"{lo:.2f}-{min(hi, 1.0):.2f}" for lo, hi in CONFIDENCE_BANDS) + " |")
+    out.append("| --- |" + " --- |" * len(CONFIDENCE_BANDS))
+    for track, t in res["by_track"].items():
+        out.append(f"| {track} | " + " | ".join(f"{b['pairs']}: {f(b['median_abs_m'])} / {f(b['p90_abs_m'])}"
+                                              for b in t["by_confidence"]) + " |")
+    out.append("")
+    out.append("Rows less confident than a threshold counted as unknown (coverage %, median / p90 m):")
+    out.append("")
+    out.append("| track | " + " | ".join(f"confidence >= {c:.1f}" for c in MIN_CONFIDENCES) + " |")
+    out.append("| --- |" + " --- |" * len(MIN_CONFIDENCES))
+    for track, t in res["by_track"].items():
+        out.append(f"| {track} | " + " | ".join(f"{a['coverage_pct']:.1f} %: {f(a['median_abs_m'])} / {f(a['p90_abs_m'])}"
+                                              for a in t["at_min_confidence"]) + " |")
     s = res["synthesized"]
     out.append("")
-    out.append(f"Synthesized views (centre frames warped by {', '.join(f'{d:+.1f}' for d in SHIFTS_M)} m, per-frame "
-               f"estimates): {s['pairs']} read back, median error {f(s['median_abs_m'])} m, p90 {f(s['p90_abs_m'])} m, "
-               f"mean signed {f(s['mean_signed_m'])} m.")
+    out.append(f"Synthesized views (centre frames warped by {', '.join(f'{d:+.1f}' for d in SHIFTS_M)} m), per-frame "
+               f"estimates: {s['pairs']} read back, median error {f(s['median_abs_m'])} m, p90 {f(s['p90_abs_m'])} m, "
+               f"mean signed {f(s['mean_signed_m'])} m; a run of consecutive frames all warped by the shift, "
+               f"smoothed: {s['filtered']['pairs']} read back, median {f(s['filtered']['median_abs_m'])} m, "
+               f"p90 {f(s['filtered']['p90_abs_m'])} m, mean signed {f(s['filtered']['mean_signed_m'])} m.")
     out.append("")
     out.append(f"{res['blocks']} blocks of {res['block']} consecutive rows per recording (every {res['every']}. row); "
                f"{res['seconds']:.0f} s; command: `{res['command']}`")
@@ -140,6 +196,7 @@ def main() -> int:
     ap.add_argument("--blocks", type=int, default=6, help="blocks per recording (default 6; 0 = all rows)")
     ap.add_argument("--synth-frames", type=int, default=20, help="frames per recording for the synthesized check")
     ap.add_argument("--out", default="benchmarks/results/road_validation")
+    ap.add_argument("--readings", metavar="JSON", help="also write every raw per-frame reading here (to study the filter)")
     args = ap.parse_args()
     recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
     if not recs:
@@ -150,6 +207,7 @@ def main() -> int:
         args.blocks, args.block = 1, 10 ** 9
     res = {"every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}
+    readings: dict = {}
     for rec in recs:
         runs = blocks(side_rows(rec, args.every), args.block, args.blocks)
         rows = [r for run in runs for r in run]
@@ -160,6 +218,9 @@ def main() -> int:
             for run in runs:
                 filt[c] += road.smooth(raw[c][i:i + len(run)], run)
                 i += len(run)
+        if args.readings:
+            readings[rec] = {"runs": [len(run) for run in runs], "rows": [[r.speed_mph, r.steering, r.center.name] for r in rows],
+                             **{c: [[p.offset_m, p.heading_rad, p.road_width_m, p.confidence] for p in raw[c]] for c in raw}}
         entry = {"recording": Path(rec).name, "track": track_of(rec),
                  "filtered": side_check(rows, filt), "raw": side_check(rows, raw)}
         res["recordings"].append(entry)
@@ -170,13 +231,18 @@ def main() -> int:
         ents = [e for e in res["recordings"] if e["track"] == track]
         if not ents:
             continue
-        errs = [x for e in ents for x in e["filtered"]["_errors"]]
+        pairs = [x for e in ents for x in e["filtered"]["_pairs"]]
+        errs = [x[1] for x in pairs]
         rows = sum(e["filtered"]["rows"] for e in ents)
         known = sum(e["filtered"]["coverage_pct"] * e["filtered"]["rows"] / 100.0 for e in ents)
-        res["by_track"][track] = {"rows": rows, "coverage_pct": round(100.0 * known / max(1, rows), 1), **_stats(errs)}
+        res["by_track"][track] = {"rows": rows, "coverage_pct": round(100.0 * known / max(1, rows), 1), **_stats(errs),
+                                  "by_confidence": by_confidence(pairs), "at_min_confidence": at_min_confidence(ents)}
     for e in res["recordings"]:
         for k in ("filtered", "raw"):
-            e[k].pop("_errors")
+            e[k].pop("_pairs")
+            e[k].pop("_centre_confidence")
+    if args.readings:
+        Path(args.readings).write_text(json.dumps(readings))
     res["synthesized"] = synth_check(recs, args.synth_frames)
     res["seconds"] = time.perf_counter() - t0
     write_results(ROOT / args.out, res, markdown(res))

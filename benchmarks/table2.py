@@ -30,9 +30,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]   # tests/server_process.py starts the server
 
-from drive_server.launch import start_drive_server  # noqa: E402
+from server_process import start_drive_server  # noqa: E402
 from drive_server.sim.conditions import Conditions  # noqa: E402
 from drive_server.sim.render import use_single_thread  # noqa: E402
 from drive_server.sim import LOCKSTEP_DT_S  # noqa: E402

@@ -1,5 +1,5 @@
 """The paper's Table 2 on real Unity imagery: same data, same budget, then the real-frame closed
-loop (models.closedloop) on recordings none of the models trained on.
+loop (models.evaluation.closedloop) on recordings none of the models trained on.
 
     .venv/bin/python benchmarks/table2_real.py --data REC [REC ...] --eval-data REC [REC ...] \
         [--archs laksnet nvidia ...] [--epochs 6] [--time-limit-min 2] [--out benchmarks/results/table2_real]
@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.table2 import train  # noqa: E402  (one training command for both tables)
-from models.closedloop import evaluate_closed_loop  # noqa: E402
-from models.registry import create_model  # noqa: E402
+from models.evaluation.closedloop import evaluate_closed_loop  # noqa: E402
+from models.core.registry import create_model  # noqa: E402
 
 log = logging.getLogger("table2_real")
 DEFAULT_ARCHS = ["laksnet", "nvidia", "ablation_7conv_3x3", "ablation_5conv_5x5",
@@ -79,7 +79,7 @@ def main() -> int:
     ap.add_argument("--time-limit-min", type=float, default=2.0)
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--rows-every", type=int, default=1, help="train on every N-th row (passed to models.train)")
+    ap.add_argument("--rows-every", type=int, default=1, help="train on every N-th row (passed to models.training.train)")
     ap.add_argument("--reuse", action="store_true", help="reuse checkpoints already in the checkpoint folder")
     ap.add_argument("--ckpt-dir", default=None)
     ap.add_argument("--out", default="benchmarks/results/table2_real")

@@ -1,4 +1,4 @@
-"""Does models.calibrate find the Unity prefab's camera in a built-in recording of unity_lake?
+"""Does models.evaluation.calibrate find the Unity prefab's camera in a built-in recording of unity_lake?
 
     .venv/bin/python -m drive_server.sim record --out data/sim/unity_lake_lap --track unity_lake \
         --duration 250 --expert-seed 3 --no-perturb --line centre
@@ -6,13 +6,13 @@
         [--json benchmarks/results/unity_camera_check.json]
 
 The built-in simulator renders unity_lake with the Unity profile's cameras (drive_server.sim.profile:
-the prefab's pose), so its frames have known geometry. This runs models.calibrate's fits on them:
+the prefab's pose), so its frames have known geometry. This runs models.evaluation.calibrate's fits on them:
 1. the side-camera fit (horizon row and the left/right offset in camera heights) with the prefab's
    focal length (60 deg vertical field of view: 138.56 px);
 2. the camera height from forward motion with that focal length and the fitted horizon;
    and, with the horizon fixed at the prefab's, the side offset alone (both cameras together and
    each on its own: the prefab's are not symmetric), by a grid and a parabola through its minimum;
-3. models.calibrate's full procedure, whose focal length comes from a closed lap: the recording is
+3. models.evaluation.calibrate's full procedure, whose focal length comes from a closed lap: the recording is
    cut to exactly one lap first (the rows between two passes of the same arc length, from road.json).
 and prints each number beside the prefab's.
 """
@@ -31,8 +31,8 @@ sys.path.insert(0, str(ROOT))
 
 from drive_server.sim.profile import get_profile  # noqa: E402
 from drive_server.sim.track import get_track  # noqa: E402
-from models import calibrate as cal  # noqa: E402
-from models.camera import CameraModel, ViewSynthesizer, road_error  # noqa: E402
+from models.evaluation import calibrate as cal  # noqa: E402
+from models.evaluation.camera import CameraModel, ViewSynthesizer, road_error  # noqa: E402
 
 
 def offset_alone(cam: CameraModel, triplets, side: str | None = None) -> float:

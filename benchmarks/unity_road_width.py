@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drive_server.sim.profile import get_profile  # noqa: E402
-from models.recordings import read_recording  # noqa: E402
+from models.recordings.drivelog import read_recording  # noqa: E402
 
 ROWS = range(100, 119, 2)
 LINE_INSET_M = 0.45          # the built-in painting: yellow line centre 0.45 m inside the edge

@@ -19,7 +19,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from models.vehicle import MAX_SPEED_MPH
+from models.core.vehicle import MAX_SPEED_MPH
 
 log = logging.getLogger("drive_server")
 
@@ -95,8 +95,8 @@ def check_writable(log_dir: Path) -> None:
 def _build(args):
     # Imported here so that --help and argument errors stay fast.
     from drive_server.server import DriveServer
-    from models.checkpoint import CheckpointError
-    from models.pilot import Pilot, PilotError
+    from models.core.checkpoint import CheckpointError
+    from models.core.pilot import Pilot, PilotError
 
     if args.speed <= 0 or args.speed > MAX_SPEED_MPH:
         raise StartupError(f"--speed {args.speed}: must be in (0, {MAX_SPEED_MPH:g}] mph "

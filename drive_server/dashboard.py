@@ -8,12 +8,13 @@
                                those two pictures as data URLs (what the page asks at most once
                                per PICTURE_MS; new pictures are made at most once per PICTURE_MS)
     GET /dashboard/camera.jpg?seq=N   frame N's image exactly as the simulator sent it
-    GET /dashboard/input.bmp?seq=N    frame N as the network sees it: models.preprocess
+    GET /dashboard/input.bmp?seq=N    frame N as the network sees it: models.core.preprocess
                                       decode_jpeg + crop_resize (the pilot's own preprocessing)
 
 Cost to the control loop (docs/server.md, "Dashboard"): on every frame the server calls
 observe() **after** the reply has been sent; it keeps references (the telemetry dict and the
-FrameRecord) and a counter, nothing else: no decoding, no copy, no encoding. Work happens only
+FrameRecord) and the frame's number in the server's own count (RunStats: the dashboard counts
+no frame itself), nothing else: no decoding, no copy, no encoding. Work happens only
 when a page asks: a JSON poll reads one read-only server snapshot (drive_server.snapshot: the
 dashboard holds no server); the camera picture is the frame's own base64 text from the
 telemetry (or its bytes, base64-decoded), never re-encoded; the model input is decoded,
@@ -47,17 +48,17 @@ from drive_server import protocol
 from drive_server.dashboard_page import PAGE_CSS, PAGE_HTML, PAGE_JS
 from drive_server.snapshot import ServerSnapshot
 from drive_server.stats import STAGES
-from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH, crop_resize, decode_jpeg
-from models.vehicle import MAX_STEER_ANGLE_DEG
+from models.core.preprocess import FRAME_HEIGHT, FRAME_WIDTH, crop_resize, decode_jpeg
+from models.core.vehicle import MAX_STEER_ANGLE_DEG
 
 log = logging.getLogger("drive_server")
 
 #: How often the page asks for the numbers (ms); it asks again only once an answer came back.
-POLL_MS = 100
+POLL_MS = 500
 #: Pictures change at most this often (ms), for every page together: a new model input is
 #: rendered at most once per PICTURE_MS, and a page asks for pictures at most once per PICTURE_MS
 #: (the numbers keep their POLL_MS). docs/server.md, "Dashboard": the measured cost.
-PICTURE_MS = 250
+PICTURE_MS = 500
 #: /dashboard.json answers (the numbers) are reused for this long (s): many pages, or a client
 #: polling in a loop, cost one answer per STATE_CACHE_S.
 STATE_CACHE_S = 0.05
@@ -121,7 +122,6 @@ class Dashboard:
     def __init__(self, snapshot: "Callable[[int], ServerSnapshot] | None", spec, *, offload=None):
         self._snapshot = snapshot
         self.spec = spec
-        self.seq = 0                    # frames observed
         self._latest = None             # (seq, sid, FrameRecord) of the last answered frame
         self._image = None              # (seq, sid, telemetry dict) of the last frame that was steered on
         self._pinned: collections.OrderedDict = collections.OrderedDict()   # seq -> (sid, dict)
@@ -131,7 +131,7 @@ class Dashboard:
         self._render_lock = threading.Lock()
         self._render_at = -1e9                  # time.monotonic() of the last model-input render
         self._state_cache: tuple[float, dict, bytes] | None = None
-        self._last_error = None                 # (sid, time.monotonic(), text) of the newest error frame
+        self._last_error_from = None            # (sid, time.monotonic()) of the newest error frame (its text: RunStats)
         self._niced_threads: set[int] = set()
         self._fps_samples: collections.deque = collections.deque(maxlen=64)
         self.renders = 0                # model inputs decoded + preprocessed + encoded for pages
@@ -143,14 +143,15 @@ class Dashboard:
         self._offload = offload
 
     # ------------------------------------------------------------------ the frame path
-    def observe(self, sid: str, args, rec) -> None:
-        """Called once per answered telemetry, after its reply went out: references only."""
-        self.seq += 1
-        self._latest = (self.seq, sid, rec)
+    def observe(self, sid: str, args, rec, seq: int) -> None:
+        """Called once per answered telemetry, after its reply went out: references only.
+        seq: the frame's number in the server's count of answered frames (its server-wide
+        RunStats, which counted it just before: the dashboard counts nothing itself)."""
+        self._latest = (seq, sid, rec)
         if rec.error:
-            self._last_error = (sid, time.monotonic(), rec.error)
+            self._last_error_from = (sid, time.monotonic())
         elif args and rec.event == "steer":
-            self._image = (self.seq, sid, args[0])
+            self._image = (seq, sid, args[0])
 
     # ------------------------------------------------------------------ what a poll returns
     def state(self, pictures_shown: str | None = None) -> dict:
@@ -218,7 +219,7 @@ class Dashboard:
                            "recent": [round(v, 3) for v in snap.recent_latencies_ms]},
             "frame": None,
             "image_seq": image[0] if image else None,
-            "connections": [self._connection(c) for c in snap.connections],
+            "connections": [c.as_dict() for c in snap.connections],
             "dashboard": {"renders": self.renders, "camera_served": self.camera_served, "polls": self.polls,
                           "picture_ms": PICTURE_MS},
         }
@@ -243,10 +244,10 @@ class Dashboard:
 
     def _error_origin(self, now: float, snap: ServerSnapshot) -> dict | None:
         """Which connection the last error came from, how long ago, and whether it is still connected."""
-        last = self._last_error
+        last = self._last_error_from
         if last is None:
             return None
-        sid, at, _ = last
+        sid, at = last
         return {"sid": sid, "age_s": round(now - at, 1), "connected": snap.connection(sid) is not None}
 
     def pictures_for(self, pictures_shown: str | None) -> dict | None:
@@ -272,23 +273,25 @@ class Dashboard:
 
     def _make_pictures(self, image) -> dict | None:
         """Frame `image`'s camera picture (the telemetry's own base64: no decode, no encode) and
-        its model input (rendered once, in a native thread), as data URLs."""
+        its model input (rendered once, in a native thread), as data URLs. When a render of
+        another frame came less than PICTURE_MS ago (another page, /dashboard/input.bmp), the
+        pictures are of that frame: the two always show the same frame."""
         seq, _, data = image
         self._pin(image)
-        camera_b64 = data["image"]
         rendered = self.model_input(seq)
-        if rendered is None or rendered[0] != seq:
+        if rendered is None:
             return None
+        if rendered[0] != seq:
+            entry = self._pinned.get(rendered[0])
+            if entry is None:
+                return None
+            seq, data = rendered[0], entry[1]
+        camera_b64 = data["image"]
         self.camera_served += 1
         head = base64.b64decode(camera_b64[:12])
         self._pictures = {"seq": seq, "camera": f"data:{_image_type(head)};base64,{camera_b64}",
                           "input": f"data:image/bmp;base64,{rendered[2]}"}
         return self._pictures
-
-    @staticmethod
-    def _connection(conn) -> dict:
-        return {"sid": conn.sid, "client": conn.client, "frames": conn.frames, "errors": conn.errors,
-                "run_time_s": conn.run_time_s, "stuck": conn.stuck, "run_dir": conn.run_dir}
 
     def _frames_per_s(self, now: float, frames: int) -> float | None:
         samples = self._fps_samples

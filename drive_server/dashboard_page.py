@@ -5,11 +5,15 @@ it adds ?pictures=SEQ (SEQ: the frame whose pictures it shows); the answer then 
 latest pictures (data URLs) when they are of a newer frame: one request per update. While the
 page is hidden (another tab, a minimised window: the Page Visibility API) it sends nothing, and
 it polls again at once when it is shown.
+Each update writes only the values that differ from what the page shows (setText, setAttr,
+setStyle, setClass), so an update that changes nothing makes the browser render nothing: every
+rendered update costs the browser ~15 ms of CPU on the machine the server shares
+(benchmarks/results/dashboard_roundtrip.md, run 4). It counts its writes in body[data-dom-writes].
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
-The car's 25 degrees and 30 mph come from models.vehicle (filled in below, not repeated here).
+The car's 25 degrees and 30 mph come from models.core.vehicle (filled in below, not repeated here).
 """
-from models.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG
+from models.core.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG
 
 PAGE_HTML = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
@@ -34,7 +38,7 @@ PAGE_HTML = """<!doctype html>
   </section>
   <section class="card wide">
     <h2>Model input <small>(what the network sees)</small></h2>
-    <div class="input"><img id="input" alt="model input of the latest frame"></div>
+    <div id="input-box" class="input"><img id="input" alt="model input of the latest frame"></div>
     <p class="caption"><span id="input-size">–</span> · <span id="input-color">–</span> ·
       rows <span id="input-rows">–</span>, columns <span id="input-cols">–</span> · decode
       <span id="stage-decode">–</span> · preprocess <span id="stage-preprocess">–</span> · inference
@@ -180,39 +184,55 @@ PAGE_JS = r"""
 "use strict";
 (function () {
   const $ = (id) => document.getElementById(id);
-  let pollMs = 100, pictureMs = 250;
+  let pollMs = 500, pictureMs = 500;
   const MAX_STEER_DEG = @STEER@, MAX_SPEED_MPH = @SPEED@;
   let shownSeq = null;        // frame whose pictures are on the page
   let lastPictureAsk = -1e9;  // performance.now() when pictures were last asked for
   let timer = null, polling = false;
-  let lastFrameSeq = null, lastFrameChange = 0;
+  let lastFrameSeq = null, lastFrameChange = 0, lastSpark = "", factsKey = "", lastRateShown = -1e9;
+  let writes = 0;             // DOM writes made (text, attributes, styles): none when nothing changed
+  const written = new Map();  // "id|what" -> the value last written there
   const updateTimes = [];
+
+  // Every write goes through one of these three, and only when the value differs from the one on
+  // the page: an update where nothing changed touches nothing, so the browser re-renders nothing.
+  function setText(id, text, el) {
+    el = el || $(id);
+    const t = String(text);
+    if (el.textContent !== t) { el.textContent = t; writes++; }     // textContent only: never markup
+  }
+  function setAttr(id, name, value) {
+    const key = id + "|" + name, v = String(value);
+    if (written.get(key) !== v) { written.set(key, v); $(id).setAttribute(name, v); writes++; }
+  }
+  function setStyle(id, prop, value) {
+    const key = id + "|style." + prop, v = String(value);
+    if (written.get(key) !== v) { written.set(key, v); $(id).style[prop] = v; writes++; }
+  }
+  function setClass(id, name, on) {
+    const el = $(id);
+    if (el.classList.contains(name) !== !!on) { el.classList.toggle(name, !!on); writes++; }
+  }
 
   function num(v, digits) {
     return (v === null || v === undefined || !Number.isFinite(Number(v))) ? "–" : Number(v).toFixed(digits);
   }
-  function setText(id, text) {
-    const el = $(id);
-    const t = String(text);
-    if (el.textContent !== t) el.textContent = t;     // textContent only: never markup
-  }
-  function duration(s) {
+  function duration(s, digits) {
     if (s === null || s === undefined) return "–";
-    const m = Math.floor(s / 60);
-    return m > 0 ? m + " min " + (s - 60 * m).toFixed(1) + " s" : Number(s).toFixed(1) + " s";
+    const d = digits === undefined ? 1 : digits, m = Math.floor(s / 60);
+    return m > 0 ? m + " min " + (s - 60 * m).toFixed(d) + " s" : Number(s).toFixed(d) + " s";
   }
   function clamp(v, lo, hi) { return Math.max(lo, Math.min(hi, v)); }
+  function pct(v) { return v.toFixed(1) + "%"; }
   function needle(id, value) {
-    const el = $(id);
-    if (value === null || value === undefined) { el.setAttribute("visibility", "hidden"); return; }
-    el.setAttribute("visibility", "visible");
-    el.setAttribute("transform", "rotate(" + (clamp(Number(value), -1, 1) * 90).toFixed(2) + " 100 100)");
+    if (value === null || value === undefined) { setAttr(id, "visibility", "hidden"); return; }
+    setAttr(id, "visibility", "visible");
+    setAttr(id, "transform", "rotate(" + (clamp(Number(value), -1, 1) * 90).toFixed(1) + " 100 100)");
   }
   function centeredBar(id, value) {          // value in [-1, 1] around the middle of the track
-    const el = $(id);
     const v = (value === null || value === undefined) ? 0 : clamp(Number(value), -1, 1);
-    el.style.left = (50 + Math.min(0, v) * 50) + "%";
-    el.style.width = (Math.abs(v) * 50) + "%";
+    setStyle(id, "left", pct(50 + Math.min(0, v) * 50));
+    setStyle(id, "width", pct(Math.abs(v) * 50));
   }
   function steer(v, deg) {
     if (v === null || v === undefined) return "–";
@@ -220,8 +240,8 @@ PAGE_JS = r"""
   }
 
   function setStatus(kind, text) {
-    const el = $("status");
-    el.className = "pill " + kind;
+    const el = $("status"), cls = "pill " + kind;
+    if (el.className !== cls) { el.className = cls; writes++; }
     setText("status", text);
   }
 
@@ -231,102 +251,117 @@ PAGE_JS = r"""
         typeof p.input !== "string" || !p.input.startsWith("data:image/bmp;base64,")) return;
     $("camera").src = p.camera;
     $("input").src = p.input;
+    writes += 2;
     shownSeq = p.seq;
     document.body.dataset.imageSeq = String(p.seq);
     document.body.dataset.pictureUpdates = String(Number(document.body.dataset.pictureUpdates || 0) + 1);
   }
 
-  function render(s) {
-    pollMs = (s.server && s.server.poll_ms) || pollMs;
-    pictureMs = (s.dashboard && s.dashboard.picture_ms) || pictureMs;
-    const m = s.model;
+  function renderFacts(s) {               // the checkpoint's facts: written once, not every update
+    const m = s.model, key = JSON.stringify([m, s.server.listening]);
+    if (key === factsKey) return;
+    factsKey = key;
     setText("model-arch", m.arch);
     setText("model-runtime", m.runtime + " on " + m.device + (m.threads ? ", " + m.threads + " thread(s)" : ""));
     setText("model-checkpoint", m.checkpoint);
     setText("listening", s.server.listening);
-    const crop = $("crop"), fw = m.frame[0], fh = m.frame[1];
-    crop.style.left = (100 * m.crop.left / fw) + "%";
-    crop.style.top = (100 * m.crop.top / fh) + "%";
-    crop.style.width = (100 * (m.crop.right - m.crop.left) / fw) + "%";
-    crop.style.height = (100 * (m.crop.bottom - m.crop.top) / fh) + "%";
-    $("input").parentElement.style.aspectRatio = m.input[0] + " / " + m.input[1];
+    const fw = m.frame[0], fh = m.frame[1];
+    setStyle("crop", "left", pct(100 * m.crop.left / fw));
+    setStyle("crop", "top", pct(100 * m.crop.top / fh));
+    setStyle("crop", "width", pct(100 * (m.crop.right - m.crop.left) / fw));
+    setStyle("crop", "height", pct(100 * (m.crop.bottom - m.crop.top) / fh));
+    setStyle("input-box", "aspectRatio", m.input[0] + " / " + m.input[1]);
     setText("input-size", m.input[0] + "×" + m.input[1]);
     setText("input-color", m.color_space === "rgb" ? "RGB" : m.color_space.toUpperCase() + " planes shown as R, G, B");
     setText("input-rows", m.crop.top + "–" + m.crop.bottom);
     setText("input-cols", m.crop.left + "–" + m.crop.right);
+  }
 
-    const f = s.frame;
-    if (f) {
-      setText("frame-seq", f.number === null || f.number === undefined ? "–" : f.number);
-      setText("frame-time", num(f.time_s, 2));
-      setText("frame-event", f.event);
-      setText("frame-sid", f.sid);
-      needle("needle-predicted", f.steering.predicted);
-      needle("needle-sent", f.steering.sent);
-      needle("needle-reported", f.steering.reported);
-      setText("steer-predicted", steer(f.steering.predicted));
-      setText("steer-sent", steer(f.steering.sent));
-      setText("steer-reported", steer(f.steering.reported, f.steering.reported_deg));
-      setText("speed", num(f.speed_mph, 1));
-      $("speed-bar").style.width = clamp(100 * (f.speed_mph || 0) / MAX_SPEED_MPH, 0, 100) + "%";
-      setText("throttle", num(f.throttle.sent, 3));
-      setText("throttle-reported", num(f.throttle.reported, 3));
-      centeredBar("throttle-bar", f.throttle.sent);
-      centeredBar("p-bar", f.throttle.p_term);
-      centeredBar("i-bar", f.throttle.i_term);
-      setText("p-term", num(f.throttle.p_term, 3));
-      setText("i-term", num(f.throttle.i_term, 3));
-      setText("stage-decode", num(f.stages_ms.decode, 2));
-      setText("stage-preprocess", num(f.stages_ms.preprocess, 2));
-      setText("stage-inference", num(f.stages_ms.inference, 2));
-      setText("run-time", duration(f.run_time_s));
-      setText("frame-error", f.error || "none");
-      $("frame-error").classList.toggle("none", !f.error);
-      if (f.seq !== lastFrameSeq) { lastFrameSeq = f.seq; lastFrameChange = performance.now(); }
+  function renderFrame(f) {
+    setText("frame-seq", f.number === null || f.number === undefined ? "–" : f.number);
+    setText("frame-time", num(f.time_s, 2));
+    setText("frame-event", f.event);
+    setText("frame-sid", f.sid);
+    needle("needle-predicted", f.steering.predicted);
+    needle("needle-sent", f.steering.sent);
+    needle("needle-reported", f.steering.reported);
+    setText("steer-predicted", steer(f.steering.predicted));
+    setText("steer-sent", steer(f.steering.sent));
+    setText("steer-reported", steer(f.steering.reported, f.steering.reported_deg));
+    setText("speed", num(f.speed_mph, 1));
+    setStyle("speed-bar", "width", pct(clamp(100 * (f.speed_mph || 0) / MAX_SPEED_MPH, 0, 100)));
+    setText("throttle", num(f.throttle.sent, 3));
+    setText("throttle-reported", num(f.throttle.reported, 3));
+    centeredBar("throttle-bar", f.throttle.sent);
+    centeredBar("p-bar", f.throttle.p_term);
+    centeredBar("i-bar", f.throttle.i_term);
+    setText("p-term", num(f.throttle.p_term, 3));
+    setText("i-term", num(f.throttle.i_term, 3));
+    setText("stage-decode", num(f.stages_ms.decode, 2));
+    setText("stage-preprocess", num(f.stages_ms.preprocess, 2));
+    setText("stage-inference", num(f.stages_ms.inference, 2));
+    setText("run-time", duration(f.run_time_s));
+    setText("frame-error", f.error || "none");
+    setClass("frame-error", "none", !f.error);
+    if (f.seq !== lastFrameSeq) { lastFrameSeq = f.seq; lastFrameChange = performance.now(); }
+  }
+
+  function renderSpark(pts) {             // redrawn only when the latencies changed
+    setText("spark-n", pts.length);
+    const key = pts.length + ":" + pts[0] + ":" + pts[pts.length - 1];
+    if (pts.length < 2 || key === lastSpark) return;
+    lastSpark = key;
+    const sorted = pts.slice().sort((a, b) => a - b);
+    const top = Math.max(0.5, sorted[Math.floor(0.99 * (sorted.length - 1))] * 1.25);
+    const coords = pts.map((v, i) => (300 * i / (pts.length - 1)).toFixed(1) + "," +
+                                     (70 - 68 * Math.min(v, top) / top).toFixed(1));
+    setAttr("spark-line", "points", coords.join(" "));
+    setText("spark-max", num(top, 2));
+  }
+
+  function renderConnections(conns) {     // rows kept and their cells rewritten only where changed
+    const body = $("connections");
+    while (body.rows.length > conns.length) { body.deleteRow(-1); writes++; }
+    while (body.rows.length < conns.length) {
+      const tr = body.insertRow(-1);
+      for (let i = 0; i < 6; i++) tr.insertCell(-1);
+      writes++;
     }
+    conns.forEach((c, r) => {
+      const cells = body.rows[r].cells;
+      [c.client, c.sid, c.frames, c.errors, duration(c.run_time_s, 0), c.run_dir || "off"].forEach(
+        (v, i) => setText(null, v, cells[i]));
+    });
+  }
+
+  function render(s) {
+    pollMs = (s.server && s.server.poll_ms) || pollMs;
+    pictureMs = (s.dashboard && s.dashboard.picture_ms) || pictureMs;
+    renderFacts(s);
+    if (s.frame) renderFrame(s.frame);
     setText("target", num(s.server.target_speed_mph, 1));
-    $("target-mark").style.left = clamp(100 * s.server.target_speed_mph / MAX_SPEED_MPH, 0, 100) + "%";
+    setStyle("target-mark", "left", pct(clamp(100 * s.server.target_speed_mph / MAX_SPEED_MPH, 0, 100)));
     setText("lat-p50", num(s.latency_ms.p50, 2));
     setText("lat-p99", num(s.latency_ms.p99, 2));
-    const pts = s.latency_ms.recent;
-    setText("spark-n", pts.length);
-    if (pts.length > 1) {
-      const sorted = pts.slice().sort((a, b) => a - b);
-      const top = Math.max(0.5, sorted[Math.floor(0.99 * (sorted.length - 1))] * 1.25);
-      const coords = pts.map((v, i) => (300 * i / (pts.length - 1)).toFixed(1) + "," +
-                                       (70 - 68 * Math.min(v, top) / top).toFixed(1));
-      $("spark-line").setAttribute("points", coords.join(" "));
-      setText("spark-max", num(top, 2));
-    }
+    renderSpark(s.latency_ms.recent);
     setText("fps", num(s.frames_per_s, 0));
-    setText("uptime", duration(s.server.uptime_s));
+    setText("uptime", duration(s.server.uptime_s, 0));
     setText("errors", s.errors);
     setText("last-error", s.last_error || "none");
-    $("last-error").classList.toggle("none", !s.last_error);
+    setClass("last-error", "none", !s.last_error);
     const from = s.last_error_from;
-    $("last-error").classList.toggle("old", !!(s.last_error && from && !from.connected));
+    setClass("last-error", "old", !!(s.last_error && from && !from.connected));
     setText("last-error-from", !s.last_error || !from ? "" : "(connection " + from.sid + ", " +
-            (from.connected ? "connected" : "ended") + ", " + duration(from.age_s) + " ago)");
+            (from.connected ? "connected" : "ended") + ", " + duration(from.age_s, 0) + " ago)");
     setText("log-faults", s.log_faults ? s.log_faults + ": " + s.last_log_fault : "none");
-    $("log-faults").classList.toggle("none", !s.log_faults);
+    setClass("log-faults", "none", !s.log_faults);
     setText("n-connections", s.connections.length);
     setText("connections-total", s.connections_total);
     document.querySelectorAll("[data-k]").forEach((el) => {
       const v = s.totals[el.dataset.k];
-      const t = (v === undefined || v === null) ? "–" : String(v);
-      if (el.textContent !== t) el.textContent = t;
+      setText(null, (v === undefined || v === null) ? "–" : v, el);
     });
-    const rows = s.connections.map((c) => {
-      const tr = document.createElement("tr");
-      for (const v of [c.client, c.sid, c.frames, c.errors, duration(c.run_time_s), c.run_dir || "off"]) {
-        const td = document.createElement("td");
-        td.textContent = String(v);
-        tr.appendChild(td);
-      }
-      return tr;
-    });
-    $("connections").replaceChildren(...rows);
-
+    renderConnections(s.connections);
     if (!s.connections.length) setStatus("wait", "waiting for a simulator");
     else if (performance.now() - lastFrameChange < 1500) setStatus("live", "live");
     else setStatus("wait", "connected, no new frame");
@@ -336,9 +371,11 @@ PAGE_JS = r"""
   function counted() {
     const now = performance.now();
     updateTimes.push(now);
-    while (updateTimes.length && now - updateTimes[0] > 2000) updateTimes.shift();
+    while (updateTimes.length && now - updateTimes[0] > 4000) updateTimes.shift();
     document.body.dataset.updates = String(Number(document.body.dataset.updates) + 1);
-    if (updateTimes.length > 1) {
+    document.body.dataset.domWrites = String(writes);
+    if (updateTimes.length > 1 && now - lastRateShown >= 1000) {     // the footer's rate: once a second
+      lastRateShown = now;
       const rate = (updateTimes.length - 1) / ((now - updateTimes[0]) / 1000);
       setText("updates-rate", rate.toFixed(1));
       document.body.dataset.rate = rate.toFixed(2);
@@ -351,7 +388,7 @@ PAGE_JS = r"""
     polling = true;
     const t0 = performance.now();
     let url = "/dashboard.json";
-    if (t0 - lastPictureAsk >= pictureMs) {        // pictures at a lower rate than the numbers
+    if (t0 - lastPictureAsk >= pictureMs - pollMs / 2) {   // pictures at a lower rate than the numbers
       lastPictureAsk = t0;
       url += "?pictures=" + (shownSeq === null ? "none" : shownSeq);
     }

@@ -44,9 +44,9 @@ PROTOCOL = FaultKind("protocol", "protocol: {detail}", SafeAction.STRAIGHT_COAST
 BAD_PACKET = FaultKind("bad packet", "bad packet: {detail}", SafeAction.STRAIGHT_COAST, True,
                        "a Socket.IO packet naming telemetry that Socket.IO cannot parse (drive_server.transport)")
 IMAGE = FaultKind("image", "image: {detail}", SafeAction.STRAIGHT_COAST, True,
-                  "the JPEG cannot be decoded or has the wrong size (models.preprocess)")
+                  "the JPEG cannot be decoded or has the wrong size (models.core.preprocess)")
 MODEL = FaultKind("model", "model: {detail}", SafeAction.STRAIGHT_COAST, True,
-                  "the model's output is not finite (models.pilot)")
+                  "the model's output is not finite (models.core.pilot)")
 INTERNAL = FaultKind("internal", "internal: {detail}", SafeAction.STRAIGHT_COAST, True,
                      "a bug in the server on this frame (logged with its traceback); a frame that "
                      "triggers one may be sent again, so it is paced too")

@@ -4,16 +4,18 @@
     conn = handler.new_connection(now_s=time.perf_counter())
     reply = handler.handle(conn, args, now_s=time.perf_counter())   # args: the event's arguments
     reply.event, reply.payload, reply.record      # 'steer' | 'manual', the dict to send, the run-log row
+    conn.stats.add(reply.record)                  # the caller counts each answered frame (the server does)
 
 FrameHandler does everything between the Socket.IO event and the reply: it reads the payload
 (drive_server.protocol), asks the pilot for a steering angle, steps the speed controller **once**
-and keeps each connection's clock (run-log time and the controller's dt). It never raises: every
+and keeps each connection's clock (run-log time and the controller's dt; the lockstep clock reads
+the frames answered so far from the connection's RunStats). It never raises: every
 telemetry gets exactly one reply, a safe one (straight wheel, coast, or brake when far too fast)
 for anything that cannot be used: a check that fails raises a drive_server.faults.FrameFault,
 handle() answers it by its kind's safe action, with the kind in FrameRecord.fault and the
 message in FrameRecord.error. It knows nothing of
-sockets, eventlet or the run log; the server sends the reply, then fills FrameRecord.latency_ms
-and hands the record to the run statistics and the run log. See docs/server.md ("A frame's
+sockets, eventlet or the run log; the server sends the reply, then fills FrameRecord.latency_ms,
+counts the record in the connection's RunStats and hands it to the run log. See docs/server.md ("A frame's
 journey").
 """
 from __future__ import annotations
@@ -27,15 +29,16 @@ from drive_server import protocol
 from drive_server.controller import SpeedController
 from drive_server.faults import BAD_PACKET, IMAGE, INTERNAL, MODEL, PROTOCOL, FrameFault, SafeAction
 from drive_server.runlog import FrameRecord
-from models.preprocess import ImageDecodeError
+from drive_server.stats import RunStats
+from models.core.preprocess import ImageDecodeError
 
 log = logging.getLogger("drive_server")
 
 
 class SteeringSource(Protocol):
-    """What the handler needs of a pilot (models.pilot.Pilot; tests use a stand-in)."""
+    """What the handler needs of a pilot (models.core.pilot.Pilot; tests use a stand-in)."""
 
-    def predict_jpeg(self, jpeg: bytes):  # -> models.pilot.Prediction
+    def predict_jpeg(self, jpeg: bytes):  # -> models.core.pilot.Prediction
         ...
 
 
@@ -49,25 +52,27 @@ class Reply:
 
 @dataclass
 class ConnectionState:
-    """The per-connection state of the frame path: the controller and the connection's clock."""
+    """The per-connection state of the frame path: the controller, the connection's clock and its
+    run statistics (the one count of its answered frames, drive_server.stats)."""
     name: str                              # for log lines (the Socket.IO sid)
     controller: SpeedController
     started_s: float                       # when the connection began (the server's clock)
+    stats: RunStats                        # counted by the caller, once per answered frame
     decimal_comma: bool = False            # the client's culture writes "12,3456": answer in kind
-    frames: int = 0                        # telemetries handled so far
     last_frame_s: float | None = None      # arrival of the previous telemetry
 
     def advance_clock(self, now_s: float, fixed_dt_s: float | None) -> tuple[float, float]:
-        """Count one telemetry arriving at now_s; return (run-log time_s, controller dt_s).
+        """A telemetry arrives at now_s: return (run-log time_s, controller dt_s).
 
-        With a fixed step (a lockstep simulator) both are simulated time: frame k is at
-        k * fixed_dt_s and every step is fixed_dt_s. Otherwise time_s is wall time since the
-        connection and dt_s the time since the previous telemetry (0 for the first one).
+        With a fixed step (a lockstep simulator) both are simulated time: the frame answered
+        after k others (stats.frames == k: the caller counts each reply before the next frame of
+        the connection is handled) is at k * fixed_dt_s, and every step is fixed_dt_s. Otherwise
+        time_s is wall time since the connection and dt_s the time since the previous telemetry
+        (0 for the first one).
         """
-        self.frames += 1
         previous, self.last_frame_s = self.last_frame_s, now_s
         if fixed_dt_s is not None:
-            return (self.frames - 1) * fixed_dt_s, fixed_dt_s
+            return self.stats.frames * fixed_dt_s, fixed_dt_s
         return now_s - self.started_s, 0.0 if previous is None else now_s - previous
 
 
@@ -86,7 +91,7 @@ class FrameHandler:
     def new_connection(self, now_s: float, name: str = "") -> ConnectionState:
         controller = self._make_controller()
         controller.reset()
-        return ConnectionState(name=name, controller=controller, started_s=now_s)
+        return ConnectionState(name=name, controller=controller, started_s=now_s, stats=RunStats(name))
 
     # ------------------------------------------------------------------ entry points
     def handle(self, conn: ConnectionState, args: tuple, now_s: float) -> Reply:

@@ -16,8 +16,8 @@ import re
 from dataclasses import dataclass
 
 # -1..1 steering maps to -25..25 degrees of wheel angle in the simulator (m_MaximumSteerAngle);
-# the car's facts have their one home in models.vehicle (re-exported here).
-from models.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, clamp_steering  # noqa: F401
+# the car's facts have their one home in models.core.vehicle (re-exported here).
+from models.core.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, clamp_steering  # noqa: F401
 
 TELEMETRY_FIELDS = ("steering_angle", "throttle", "speed", "image")
 

@@ -74,7 +74,7 @@ class ReplayResult:
 
 
 def _read_recording_rows(path: Path) -> list[ReplayFrame]:
-    from models.recordings import read_recording
+    from models.recordings.drivelog import read_recording
 
     rec = read_recording(path)
     if rec.report.rows_skipped:

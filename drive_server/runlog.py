@@ -4,8 +4,8 @@ Each row is formatted completely and written with one write call at the end of t
 row, so a crash, a signal or a full disk never leaves half a row (a short write is cut back).
 A disk that refuses writes is a fault, counted and retried, never the end of the log (RunLog).
 summary.json is written atomically (temp file + rename) when the connection ends or the server
-stops. The numbers of the summary come from the run's drive_server.stats.RunStats; the run log
-only writes.
+stops. The run log only writes: the caller counts each frame in the run's
+drive_server.stats.RunStats first, and the rows' numbers and the summary's come from there.
 """
 from __future__ import annotations
 
@@ -110,9 +110,10 @@ RESERVE_NAME = ".summary-reserve"
 
 
 class RunLog:
-    """The log of one connection. add() one FrameRecord per answered telemetry; close() once.
+    """The log of one connection. write() one FrameRecord per answered telemetry; close() once.
 
-    stats: the run's RunStats, which add() feeds and close() summarizes (a new one by default).
+    stats: the run's RunStats, which the caller feeds (stats.add(rec) before write(rec)): a row's
+    `frame` number is stats.frames, and close() summarizes it. The run log counts no frame itself.
     on_fault(message): called for each write the disk refused (the server counts them for /status).
 
     When the disk misbehaves (full, unwritable for a moment) the log degrades instead of giving up:
@@ -123,12 +124,12 @@ class RunLog:
     Opening raises OSError and leaves no folder behind when the folder cannot be set up.
     """
 
-    def __init__(self, log_dir: str | Path, record_frames: bool = False, meta: dict | None = None,
-                 stats: RunStats | None = None, on_fault=None):
+    def __init__(self, log_dir: str | Path, stats: RunStats, *, record_frames: bool = False,
+                 meta: dict | None = None, on_fault=None):
         self.dir = new_run_dir(log_dir)
         self.record_frames = record_frames
         self.meta = dict(meta or {})
-        self.stats = stats if stats is not None else RunStats()
+        self.stats = stats
         self.stats.name = self.dir.name
         self.on_fault = on_fault
         self.started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
@@ -218,12 +219,12 @@ class RunLog:
             return ""
         return name
 
-    def add(self, rec: FrameRecord) -> None:
-        """Count rec in the run's stats, then write its row (and its JPEG with record_frames).
-        Never raises for a disk that refuses writes: that is counted and retried."""
+    def write(self, rec: FrameRecord) -> None:
+        """Write the row of rec, which the caller has just counted in stats (its `frame` is
+        stats.frames), and its JPEG with record_frames. Never raises for a disk that refuses
+        writes: that is counted and retried."""
         if self.closed:
             return
-        self.stats.add(rec)
         frame_file = self._save_frame(rec.jpeg) if self.record_frames and rec.jpeg else ""
         self._pending.append(self._line([self.stats.frames, _fmt(rec.time_s), rec.event] + [
             _fmt(getattr(rec, name)) for name in CSV_COLUMNS[3:-3]] + [frame_file, rec.error, rec.fault.name if rec.fault else ""]))

@@ -33,7 +33,7 @@ from drive_server.stats import RunStats
 from drive_server.status import status_app
 from drive_server.transport import (DEFAULT_MAX_MESSAGE_BYTES, SimulatorSocketServer, TransportSettings,
                                     http_protocol_class)
-from models.pilot import Pilot
+from models.core.pilot import Pilot
 
 log = logging.getLogger("drive_server")
 
@@ -51,14 +51,18 @@ LOG_RETRY_S = 1.0
 
 @dataclass
 class Connection:
-    """One connected simulator: its frame-path state and its run log."""
+    """One connected simulator: its frame-path state (its RunStats included) and its run log."""
     sid: str
     state: ConnectionState
-    stats: RunStats
     runlog: RunLog | None
     remote_addr: str = ""
     log_pending: bool = False      # the run log opens at the first telemetry (no folder for a silent socket)
     log_retry_s: float = 0.0       # time.monotonic() before which a run log that could not open is not retried
+
+    @property
+    def stats(self) -> RunStats:
+        """The run's statistics: the one count of this connection's answered frames."""
+        return self.state.stats
 
 
 class DriveServer:
@@ -138,8 +142,8 @@ class DriveServer:
             return None
         remote = f"{environ.get('REMOTE_ADDR', '?')}:{environ.get('REMOTE_PORT', '?')}"
         state = self.frame_handler.new_connection(time.perf_counter(), name=sid)
-        self.connections[sid] = Connection(sid=sid, state=state, stats=RunStats(sid), runlog=None,
-                                           remote_addr=remote, log_pending=self.write_logs)
+        self.connections[sid] = Connection(sid=sid, state=state, runlog=None, remote_addr=remote,
+                                           log_pending=self.write_logs)
         self.connections_total += 1
         log.info("simulator connected: %s (sid %s)", remote, sid)
         return self.connections[sid]
@@ -148,7 +152,7 @@ class DriveServer:
         """The run log of conn, at its first telemetry; when the disk refuses it, tried again
         LOG_RETRY_S later (the frames meanwhile are counted in conn.stats, hence in its summary)."""
         try:
-            conn.runlog = RunLog(self.log_dir, record_frames=self.record_frames, stats=conn.stats,
+            conn.runlog = RunLog(self.log_dir, conn.stats, record_frames=self.record_frames,
                                  on_fault=self._log_fault, meta=self.snapshot().run_meta(conn.remote_addr))
         except OSError as exc:
             if conn.log_retry_s == 0.0:
@@ -195,7 +199,7 @@ class DriveServer:
         cost_ms = (time.thread_time() - cpu0) * 1e3     # CPU time: a busy machine's preemption is not the frame's
         fault = reply.record.fault          # the frame's own fault (a failed send may take its place)
         self._send(conn, reply, t0)
-        self.dashboard.observe(sid, args, reply.record)      # after the reply: references only
+        self.dashboard.observe(sid, args, reply.record, self.totals.frames)   # after the reply: references only
         rec = reply.record          # the input's own cost: the model's inference is not the client's doing
         if (fault is not None and fault.paces) or cost_ms - (rec.inference_ms or 0.0) > SLOW_FRAME_MS:
             self.sio.pace_bad_packet(sid)       # after the reply: a flood of bad or slow frames is slowed down
@@ -211,7 +215,7 @@ class DriveServer:
         reply = self.frame_handler.handle_unparseable(conn.state, why, t0)
         fault = reply.record.fault
         self._send(conn, reply, t0)
-        self.dashboard.observe(sid, None, reply.record)
+        self.dashboard.observe(sid, None, reply.record, self.totals.frames)
         if fault is not None and fault.paces:
             self.sio.pace_bad_packet(sid)
 
@@ -260,11 +264,12 @@ class DriveServer:
         return ""
 
     def _account(self, conn: Connection, rec: FrameRecord) -> None:
+        """The one place an answered frame is counted: in its run's RunStats and the server's
+        totals; then its row is written (the run log only writes; disk faults: counted, retried)."""
+        conn.stats.add(rec)
         self.totals.add(rec)
-        if conn.runlog is None:
-            conn.stats.add(rec)
-            return
-        conn.runlog.add(rec)          # counts rec in conn.stats, then writes the row (disk faults: counted, retried)
+        if conn.runlog is not None:
+            conn.runlog.write(rec)
 
     # ------------------------------------------------------------------ running
     def listen(self, host: str = "127.0.0.1", port: int = 4567):

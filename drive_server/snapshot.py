@@ -10,7 +10,7 @@ threads, spec).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from types import MappingProxyType
 from typing import Any, Mapping
 
@@ -23,7 +23,7 @@ class ModelFacts:
     runtime: str
     device: str
     threads: int | None
-    spec: Any                      # the checkpoint's models.preprocess.PreprocessSpec
+    spec: Any                      # the checkpoint's models.core.preprocess.PreprocessSpec
 
     @classmethod
     def of(cls, pilot) -> "ModelFacts":
@@ -49,6 +49,10 @@ class ConnectionFacts:
         return cls(sid=conn.sid, client=conn.remote_addr, frames=st.frames, errors=st.errors,
                    run_time_s=round(st.run_time_s(), 3), stuck=st.stuck.stuck_at_s is not None,
                    run_dir=str(conn.runlog.dir) if conn.runlog is not None else "")
+
+    def as_dict(self) -> dict:
+        """Its fields as JSON-ready values (/status's `connections`)."""
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -83,7 +87,8 @@ class ServerSnapshot:
     def status(self) -> dict:
         """GET /status and /counters: the totals, the connections, the static facts."""
         out = {"status": "up", "connections_total": self.connections_total,
-               "connected_clients": len(self.connections)}
+               "connected_clients": len(self.connections),
+               "connections": [c.as_dict() for c in self.connections]}
         out.update(self.totals)
         m = self.model
         out.update(model=m.checkpoint, arch=m.arch, runtime=m.runtime, device=m.device,

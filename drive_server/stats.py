@@ -8,7 +8,12 @@ a copy: snapshot() (live counters, for the status page or a dashboard) and summa
 numbers of summary.json). Both hold the lock only while copying, so a second greenlet or thread
 may read while frames are added. StuckDetector says when the car stopped moving for good.
 
-One RunStats per connection (its run) and one for the whole server (the status page's totals).
+The one counter of answered frames: one RunStats per connection (its run) and one for the whole
+server (the status page's totals), both fed by one call site, DriveServer._account, once per
+answered frame. Everything else reads them: the run log numbers its rows and writes
+summary.json from its run's RunStats, the frame path's lockstep clock reads the frames answered
+so far (drive_server.pipeline.ConnectionState), /status and the dashboard read copies
+(drive_server.snapshot).
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ import time
 
 import numpy as np
 
-from models.vehicle import MPS_PER_MPH
+from models.core.vehicle import MPS_PER_MPH
 
 log = logging.getLogger(__name__)
 
@@ -61,10 +66,6 @@ def percentiles(values_ms) -> dict:
     p50, p90, p99 = np.percentile(arr, [50, 90, 99])
     return {"p50": round(float(p50), 4), "p90": round(float(p90), 4), "p99": round(float(p99), 4),
             "max": round(float(arr.max()), 4), "mean": round(float(arr.mean()), 4)}
-
-
-def _run_time_s(duration_s: float, stuck_at_s: float | None, first_time_s: float | None) -> float:
-    return stuck_at_s - (first_time_s or 0.0) if stuck_at_s is not None else duration_s
 
 
 class RunStats:
@@ -146,10 +147,16 @@ class RunStats:
             recent = list(self.recent_latency_ms)
         return recent[-n:] if n > 0 else []
 
+    def _run_time_locked_s(self) -> float:
+        """How long the car drove: to the stall when it got stuck, else the whole run (the lock held)."""
+        if self.stuck.stuck_at_s is not None:
+            return self.stuck.stuck_at_s - (self.first_time_s or 0.0)
+        return self.duration_s
+
     def run_time_s(self) -> float:
         """How long the car drove: to the stall when it got stuck (summary.json's run_time_s)."""
         with self._lock:
-            return _run_time_s(self.duration_s, self.stuck.stuck_at_s, self.first_time_s)
+            return self._run_time_locked_s()
 
     def snapshot(self) -> dict:
         """Live counters (the status page's keys), a consistent copy."""
@@ -188,7 +195,7 @@ class RunStats:
                 "mean_speed_mph": round(self.distance_m / MPS_PER_MPH / duration_s, 4) if duration_s > 0 else 0.0,
                 "max_speed_mph": round(self.max_speed_mph, 4),
             }
-            run_time_s = _run_time_s(duration_s, stuck_at_s, self.first_time_s)
+            run_time_s = self._run_time_locked_s()
         if stuck_at_s is not None:
             end_reason = (f"stuck: speed below {STUCK_SPEED_MPH} mph for {STUCK_AFTER_S:.0f} s "
                           "with throttle applied")

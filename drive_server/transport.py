@@ -347,98 +347,114 @@ def _is_websocket_request(environ) -> bool:
             and environ.get("HTTP_UPGRADE", "").lower() == "websocket")
 
 
-def http_protocol_class(settings: TransportSettings) -> type:
-    """eventlet.wsgi's HttpProtocol for one server: at most settings.max_connections served at
-    once; when full, the connection that has waited longest for its request head makes room,
-    else the oldest non-WebSocket request, else the newcomer gets 503. A request line + headers
-    that take longer than settings.header_timeout_s (idle, half-open or drip-fed connections)
-    and a non-WebSocket request that takes longer than settings.request_timeout_s close the
-    connection; a request body is never drained (the connection closes after the response)."""
+class GuardedHttpProtocol(eventlet.wsgi.HttpProtocol):
+    """eventlet.wsgi's HttpProtocol with limits: at most settings.max_connections served at once;
+    when full, the connection that has waited longest for its request head makes room, else the
+    oldest non-WebSocket request, else the newcomer gets 503. A request line + headers that take
+    longer than settings.header_timeout_s (idle, half-open or drip-fed connections) and a
+    non-WebSocket request that takes longer than settings.request_timeout_s close the
+    connection; a request body is never drained (the connection closes after the response).
 
-    class GuardedHttpProtocol(eventlet.wsgi.HttpProtocol):
-        active = 0          # connections being served (class-wide: one class per server)
-        refused = 0
-        _counted = False    # this connection holds one of the served slots
-        waiting: dict = {}  # connections still waiting for a request head, oldest first
-        busy: dict = {}     # connections in a non-WebSocket request (head read), oldest first
-        _head_timer = None
-        _request_timer = None
+    `settings` and the bookkeeping below are class attributes: http_protocol_class() makes one
+    subclass per server, so that two servers in one process never share them."""
+    settings: TransportSettings = TransportSettings()
+    active = 0          # connections being served (class-wide: one class per server)
+    refused = 0
+    waiting: dict = {}  # connections still waiting for a request head, oldest first
+    busy: dict = {}     # connections in a non-WebSocket request (head read), oldest first
+    _counted = False    # this connection holds one of the served slots
+    _head_timer = None
+    _request_timer = None
 
-        def handle(self):
-            cls = type(self)
-            pool = cls.waiting or cls.busy
-            if cls.active >= settings.max_connections and pool:
-                # Full: the connection that has waited longest without sending a request makes
-                # room, so that idle or half-open sockets cannot lock a simulator out; then the
-                # oldest plain HTTP request (a dripped body, a slow reader of /status). A
-                # WebSocket is never displaced here (max_websockets decides among those).
-                oldest = next(iter(pool.values()))
-                pool.pop(id(oldest), None)
-                greenio.shutdown_safe(oldest.connection)
-                if oldest._counted:
-                    oldest._counted = False     # its slot is free now, not when its greenthread next runs
-                    cls.active -= 1
-            if cls.active >= settings.max_connections:
-                cls.refused += 1
-                if cls.refused <= LOGGED_REFUSALS or cls.refused % 1000 == 0:
-                    log.warning("%d connections already: %s refused (%d so far)", cls.active,
-                                self.client_address[0] if self.client_address else "?", cls.refused)
-                try:
-                    self.connection.sendall(b"HTTP/1.1 503 Service Unavailable\r\nConnection: close\r\n"
-                                            b"Content-Length: 0\r\n\r\n")
-                except OSError:
-                    pass
-                self.close_connection = True
-                return
-            cls.active += 1
-            self._counted = True
-            try:
-                super().handle()
-            finally:
-                if self._counted:
-                    cls.active -= 1
+    def handle(self):
+        cls = type(self)
+        if cls.active >= self.settings.max_connections:
+            cls._make_room()
+        if cls.active >= self.settings.max_connections:
+            self._refuse()
+            return
+        cls.active += 1
+        self._counted = True
+        try:
+            super().handle()
+        finally:
+            if self._counted:
+                cls.active -= 1
 
-        def handle_one_request(self):
-            cls = type(self)
-            self._head_timer = eventlet.Timeout(settings.header_timeout_s, _HeaderTimeout())
-            cls.waiting[id(self)] = self
-            try:
-                super().handle_one_request()
-            except _HeaderTimeout:
-                log.debug("%s: no complete request head in %.0f s; closed", self.client_address,
-                          settings.header_timeout_s)
-                self.close_connection = True
-            except _RequestTimeout:
-                log.warning("%s: request not done in %.0f s; closed", self.client_address[0] if
-                            self.client_address else "?", settings.request_timeout_s)
-                self.close_connection = True
-            finally:
-                self._head_timer.cancel()
-                if self._request_timer is not None:
-                    self._request_timer.cancel()
-                    self._request_timer = None
-                cls.waiting.pop(id(self), None)
-                cls.busy.pop(id(self), None)
+    @classmethod
+    def _make_room(cls) -> None:
+        """Full: the connection that has waited longest without sending a request makes room, so
+        that idle or half-open sockets cannot lock a simulator out; then the oldest plain HTTP
+        request (a dripped body, a slow reader of /status). A WebSocket is never displaced here
+        (max_websockets decides among those)."""
+        pool = cls.waiting or cls.busy
+        if not pool:
+            return
+        oldest = next(iter(pool.values()))
+        pool.pop(id(oldest), None)
+        greenio.shutdown_safe(oldest.connection)
+        if oldest._counted:
+            oldest._counted = False     # its slot is free now, not when its greenthread next runs
+            cls.active -= 1
 
-        def get_environ(self):
-            cls = type(self)
-            if self._head_timer is not None:
-                self._head_timer.cancel()      # the head is complete: now the request's own deadline
+    def _refuse(self) -> None:
+        """503 to this connection (every slot holds a WebSocket or a request that just began)."""
+        cls = type(self)
+        cls.refused += 1
+        if cls.refused <= LOGGED_REFUSALS or cls.refused % 1000 == 0:
+            log.warning("%d connections already: %s refused (%d so far)", cls.active,
+                        self.client_address[0] if self.client_address else "?", cls.refused)
+        try:
+            self.connection.sendall(b"HTTP/1.1 503 Service Unavailable\r\nConnection: close\r\n"
+                                    b"Content-Length: 0\r\n\r\n")
+        except OSError:
+            pass
+        self.close_connection = True
+
+    def handle_one_request(self):
+        cls = type(self)
+        settings = self.settings
+        self._head_timer = eventlet.Timeout(settings.header_timeout_s, _HeaderTimeout())
+        cls.waiting[id(self)] = self
+        try:
+            super().handle_one_request()
+        except _HeaderTimeout:
+            log.debug("%s: no complete request head in %.0f s; closed", self.client_address,
+                      settings.header_timeout_s)
+            self.close_connection = True
+        except _RequestTimeout:
+            log.warning("%s: request not done in %.0f s; closed", self.client_address[0] if
+                        self.client_address else "?", settings.request_timeout_s)
+            self.close_connection = True
+        finally:
+            self._head_timer.cancel()
+            if self._request_timer is not None:
+                self._request_timer.cancel()
+                self._request_timer = None
             cls.waiting.pop(id(self), None)
-            environ = super().get_environ()
-            if not _is_websocket_request(environ):
-                self._request_timer = eventlet.Timeout(settings.request_timeout_s, _RequestTimeout())
-                cls.busy[id(self)] = self
-                if environ.get("CONTENT_LENGTH", "0") not in ("", "0") or "chunked" in \
-                        environ.get("HTTP_TRANSFER_ENCODING", "").lower():
-                    # No route reads a body: answer, then close instead of draining it (a body
-                    # dripped one byte at a time would hold the connection for as long as it lasts).
-                    self.close_connection = 1
-            return environ
+            cls.busy.pop(id(self), None)
 
-    GuardedHttpProtocol.waiting = {}
-    GuardedHttpProtocol.busy = {}
-    return GuardedHttpProtocol
+    def get_environ(self):
+        cls = type(self)
+        if self._head_timer is not None:
+            self._head_timer.cancel()      # the head is complete: now the request's own deadline
+        cls.waiting.pop(id(self), None)
+        environ = super().get_environ()
+        if not _is_websocket_request(environ):
+            self._request_timer = eventlet.Timeout(self.settings.request_timeout_s, _RequestTimeout())
+            cls.busy[id(self)] = self
+            if environ.get("CONTENT_LENGTH", "0") not in ("", "0") or "chunked" in \
+                    environ.get("HTTP_TRANSFER_ENCODING", "").lower():
+                # No route reads a body: answer, then close instead of draining it (a body
+                # dripped one byte at a time would hold the connection for as long as it lasts).
+                self.close_connection = 1
+        return environ
+
+
+def http_protocol_class(settings: TransportSettings) -> type[GuardedHttpProtocol]:
+    """GuardedHttpProtocol for one server: its settings, its own counts and queues."""
+    return type("GuardedHttpProtocol", (GuardedHttpProtocol,),
+                {"settings": settings, "active": 0, "refused": 0, "waiting": {}, "busy": {}})
 
 
 class SimulatorSocketServer(socketio.Server):

@@ -1,23 +1,23 @@
 """Models of the LaksNet paper, their preprocessing, training and evaluation.
 
-Importing the package imports nothing heavy: the car and frame facts (models.vehicle) stay free of
+Importing the package imports nothing heavy: the car and frame facts (models.core.vehicle) stay free of
 torch and cv2, so the drive server's wire path (drive_server.protocol, stats, controller) loads
 neither. The names below are resolved on first use (PEP 562), and each architecture module is
-imported when a model of it is first created or listed (models.registry, timm-style).
+imported when a model of it is first created or listed (models.core.registry, timm-style).
 """
 from __future__ import annotations
 
 import importlib
 
 _LAZY = {
-    "PreprocessSpec": "models.preprocess",
-    "decode_jpeg": "models.preprocess",
-    "crop_resize": "models.preprocess",
-    "to_input_tensor": "models.preprocess",
-    "create_model": "models.registry",
-    "list_models": "models.registry",
-    "get_preprocess": "models.registry",
-    "register_model": "models.registry",
+    "PreprocessSpec": "models.core.preprocess",
+    "decode_jpeg": "models.core.preprocess",
+    "crop_resize": "models.core.preprocess",
+    "to_input_tensor": "models.core.preprocess",
+    "create_model": "models.core.registry",
+    "list_models": "models.core.registry",
+    "get_preprocess": "models.core.registry",
+    "register_model": "models.core.registry",
 }
 
 __all__ = sorted(_LAZY)

@@ -13,12 +13,12 @@ from pathlib import Path
 import pytest
 
 # Training run by the tests (and their subprocesses) keeps its frame cache in a folder of its own,
-# never in the user's ~/.cache (models.cache.default_cache_dir reads this variable).
+# never in the user's ~/.cache (models.training.cache.default_cache_dir reads this variable).
 _TEST_CACHE = tempfile.mkdtemp(prefix="laksnet-test-frame-cache-")
 os.environ["LAKSNET_CACHE_DIR"] = _TEST_CACHE
 atexit.register(shutil.rmtree, _TEST_CACHE, True)
 
-from drive_server.launch import ServerProcess, server_env, start_drive_server
+from server_process import ServerProcess, server_env, start_drive_server
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO / "tests" / "fixtures"
@@ -29,8 +29,8 @@ def make_checkpoint(path: Path, arch: str = "laksnet", seed: int = 0) -> Path:
     """A small untrained checkpoint with fixed weights (seeded), saved the project's way."""
     import torch
 
-    from models.checkpoint import save_checkpoint
-    from models.registry import create_model, get_preprocess
+    from models.core.checkpoint import save_checkpoint
+    from models.core.registry import create_model, get_preprocess
 
     torch.manual_seed(seed)
     model = create_model(arch)
@@ -45,7 +45,7 @@ def checkpoint_path(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def fixture_frames() -> list[bytes]:
     """Center-camera JPEGs (320x160) of the lake fixture recording, in recording order."""
-    from models.recordings import read_recording
+    from models.recordings.drivelog import read_recording
 
     rec = read_recording(FIXTURES / "lake_a_40")
     frames = [row.center.read_bytes() for row in rec.rows]
@@ -55,11 +55,11 @@ def fixture_frames() -> list[bytes]:
 
 @pytest.fixture(scope="session")
 def offline_predictions(checkpoint_path, fixture_frames) -> list[float]:
-    """What the model predicts for each fixture frame offline: plain torch, models.preprocess."""
+    """What the model predicts for each fixture frame offline: plain torch, models.core.preprocess."""
     import torch
 
-    from models.checkpoint import load_checkpoint
-    from models.preprocess import jpeg_to_input
+    from models.core.checkpoint import load_checkpoint
+    from models.core.preprocess import jpeg_to_input
 
     ckpt = load_checkpoint(checkpoint_path)
     with torch.no_grad():

@@ -1,4 +1,4 @@
-"""Viewpoint synthesis and photometric augmentation for training (models.augment), on real
+"""Viewpoint synthesis and photometric augmentation for training (models.training.augment), on real
 frames: the synthesized views are the closed loop's geometry, and their labels steer back."""
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.augment import AugmentConfig, augment, blur, contrast, jpeg_roundtrip, saturation, viewpoint
-from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
-from models.dataset import load_model_image, make_samples
-from models.laksnet import LAKSNET_PREPROCESS
-from models.nvidia import NVIDIA_PREPROCESS
-from models.recordings import read_recording
-from models.vehicle import corrective_steering
+from models.training.augment import AugmentConfig, augment, blur, contrast, jpeg_roundtrip, saturation, viewpoint
+from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
+from models.training.dataset import load_model_image, make_samples
+from models.core.laksnet import LAKSNET_PREPROCESS
+from models.core.nvidia import NVIDIA_PREPROCESS
+from models.recordings.drivelog import read_recording
+from models.core.vehicle import corrective_steering
 
 FIX = Path(__file__).parent / "fixtures"
 

@@ -1,4 +1,4 @@
-"""The disk-backed decode-once frame cache (models.cache), on real recorded frames in a tmp dir."""
+"""The disk-backed decode-once frame cache (models.training.cache), on real recorded frames in a tmp dir."""
 from __future__ import annotations
 
 import json
@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models import cache as cache_mod
-from models import preprocess
-from models.augment import AugmentConfig
-from models.cache import FrameCache, FrameStore, spec_key
-from models.dataset import SteeringDataset, build_cache, make_samples
-from models.laksnet import LAKSNET_PREPROCESS
-from models.nvidia import NVIDIA_PREPROCESS
-from models.recordings import read_recording
+from models.training import cache as cache_mod
+from models.core import preprocess
+from models.training.augment import AugmentConfig
+from models.training.cache import FrameCache, FrameStore, spec_key
+from models.training.dataset import SteeringDataset, build_cache, make_samples
+from models.core.laksnet import LAKSNET_PREPROCESS
+from models.core.nvidia import NVIDIA_PREPROCESS
+from models.recordings.drivelog import read_recording
 
 FIX = Path(__file__).parent / "fixtures"
 
@@ -242,8 +242,8 @@ def test_a_claim_left_by_a_dead_process_does_not_block(rec_dir, tmp_path, counte
 def test_training_with_a_disk_cache(tmp_path):
     import torch
 
-    from models.checkpoint import load_checkpoint
-    from models.train import TrainConfig, main, train
+    from models.core.checkpoint import load_checkpoint
+    from models.training.train import TrainConfig, main, train
 
     torch.set_num_threads(1)
     out = train(TrainConfig(data=[str(FIX / "lake_a_40")], epochs=1, out=str(tmp_path / "m.pt"), progress=False,

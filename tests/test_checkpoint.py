@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_dict, save_checkpoint
-from models.registry import create_model, get_preprocess
+from models.core.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_dict, save_checkpoint
+from models.core.registry import create_model, get_preprocess
 
 
 def test_provenance_with_non_plain_values_still_loads_with_weights_only(tmp_path):

@@ -1,5 +1,5 @@
-"""The real-frame closed loop (models.closedloop) and the calibrated view synthesis behind it
-(models.camera), on real Unity frames from tests/fixtures."""
+"""The real-frame closed loop (models.evaluation.closedloop) and the calibrated view synthesis behind it
+(models.evaluation.camera), on real Unity frames from tests/fixtures."""
 from __future__ import annotations
 
 import json
@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 import torch
 
-from models.augment import AugmentConfig
-from models.calibrate import ROAD_ROWS, fit_side_cameras, side_error_ratio, side_triplets
-from models.camera import UNITY_CAMERA, ViewSynthesizer, road_error
-from models.closedloop import (ClosedLoop, constant_policy, evaluate_closed_loop, human_policy, pilot_policy,
+from models.training.augment import AugmentConfig
+from models.evaluation.calibrate import ROAD_ROWS, fit_side_cameras, side_error_ratio, side_triplets
+from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer, road_error
+from models.evaluation.closedloop import (ClosedLoop, constant_policy, evaluate_closed_loop, human_policy, pilot_policy,
                                prepare_reference)
-from models.pilot import Pilot
-from models.preprocess import read_image
-from models.recordings import image_file_name, read_recording
-from models.train import TrainConfig, train
+from models.core.pilot import Pilot
+from models.core.preprocess import read_image
+from models.recordings.drivelog import image_file_name, read_recording
+from models.training.train import TrainConfig, train
 
 FIX = Path(__file__).parent / "fixtures"
 ROOT = Path(__file__).resolve().parents[1]
@@ -201,7 +201,7 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
 
 # --- the Unity car, the server's speed, the road judges ------------------------------------------
 
-from models.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
+from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
                                RoadTruth, reference_policy, road_servo_policy)
 
 JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames"}
@@ -362,7 +362,7 @@ def test_a_driver_at_a_known_constant_offset_gives_that_road_offset(loop10):
 
 
 def test_command_reads_road_truth_from_models_road_json(tmp_path):
-    from models.road import RoadPose, write_json
+    from models.evaluation.road import RoadPose, write_json
 
     rows = read_recording(FIX / "lake_a_40").rows
     road = tmp_path / "road.json"

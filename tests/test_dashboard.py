@@ -20,7 +20,7 @@ from drive_server import protocol
 from drive_server.simclient import SimulatorClient
 
 from chromium_cdp import Chromium, find_chromium
-from drive_server.dashboard import PICTURE_MS
+from drive_server.dashboard import PICTURE_MS, POLL_MS
 from conftest import start_server, wait_for
 
 HOSTILE = "<img src=x onerror=alert(1)>"
@@ -39,6 +39,7 @@ class FrameStream(threading.Thread):
         self.error: BaseException | None = None
         self.extra: list[dict] = []       # telemetry to send next, as is (e.g. hostile fields)
         self.connected = threading.Event()
+        self.paused = threading.Event()   # set: no telemetry sent (the connection stays open)
 
     def run(self) -> None:
         speed_mph, steering_deg, throttle = 0.0, 0.0, 0.0
@@ -47,6 +48,10 @@ class FrameStream(threading.Thread):
                 self.connected.set()
                 next_t = time.monotonic()
                 while not self.stop_event.is_set():
+                    if self.paused.is_set():
+                        time.sleep(0.02)
+                        next_t = time.monotonic()
+                        continue
                     if self.extra:
                         sim.send_telemetry(self.extra.pop(0))
                     else:
@@ -131,8 +136,8 @@ def test_json_has_every_number_of_the_live_frame(dash_server, stream):
 
 
 def test_pictures_are_the_received_frame_and_the_pilots_model_input(dash_server, stream, fixture_frames):
-    from models.checkpoint import load_checkpoint
-    from models.preprocess import crop_resize, decode_jpeg
+    from models.core.checkpoint import load_checkpoint
+    from models.core.preprocess import crop_resize, decode_jpeg
 
     s = state(dash_server)
     seq = s["image_seq"]
@@ -155,12 +160,12 @@ def test_pictures_are_the_received_frame_and_the_pilots_model_input(dash_server,
 def test_the_page_gets_both_pictures_in_its_poll_only_for_a_new_frame(dash_server, stream, fixture_frames):
     import base64
 
-    from models.checkpoint import load_checkpoint
-    from models.preprocess import crop_resize, decode_jpeg
+    from models.core.checkpoint import load_checkpoint
+    from models.core.preprocess import crop_resize, decode_jpeg
 
     s = json.loads(get(dash_server, "/dashboard.json?pictures=none").read())
     p = s["pictures"]
-    assert p["seq"] >= s["image_seq"]           # the numbers may be up to STATE_CACHE_S old
+    assert abs(p["seq"] - s["image_seq"]) <= 100     # a recent frame: the latest, or one rendered < PICTURE_MS ago
     assert p["camera"].startswith("data:image/jpeg;base64,") and p["input"].startswith("data:image/bmp;base64,")
     jpeg = base64.b64decode(p["camera"].split(",", 1)[1], validate=True)
     assert jpeg in fixture_frames                      # the simulator's own bytes
@@ -182,7 +187,7 @@ def test_pictures_change_at_most_every_picture_ms(dash_server, stream):
     before = state(dash_server)["dashboard"]["renders"]
     shown, changes, seqs = "none", 0, set()
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 2.0:
+    while time.monotonic() - t0 < 6 * PICTURE_MS / 1e3:         # room for >= 3 new pictures under load
         s = json.loads(get(dash_server, f"/dashboard.json?pictures={shown}").read())
         if "pictures" in s:
             changes += 1
@@ -290,10 +295,12 @@ def test_observe_keeps_references_only():
     dash = Dashboard(snapshot=None, spec=None, offload=lambda fn, *a: fn(*a))
     data = Untouchable()
     rec = FrameRecord(time_s=0.0, event="steer", sent_steering=0.1)
-    dash.observe("sid", (data,), rec)
-    dash.observe("sid", None, FrameRecord(time_s=0.05, event="steer", error="protocol: broken"))
-    assert dash.seq == 2 and dash._image[2] is data and dash._latest[2].error == "protocol: broken"
+    dash.observe("sid", (data,), rec, 7)
+    dash.observe("sid", None, FrameRecord(time_s=0.05, event="steer", error="protocol: broken"), 8)
+    assert dash._image[:2] == (7, "sid") and dash._image[2] is data      # numbered by the server's count
+    assert dash._latest[0] == 8 and dash._latest[2].error == "protocol: broken"
     assert dash.renders == 0 and dash.camera_served == 0
+    assert not hasattr(dash, "seq")                 # no frame counter of its own (issue 19: one counter)
 
 
 # ---------------------------------------------------------------------- the page in a browser
@@ -315,6 +322,7 @@ PAGE_VALUES_JS = """(() => {
     const t = (id) => document.getElementById(id).textContent;
     const cam = document.getElementById('camera'), inp = document.getElementById('input');
     return {updates: Number(document.body.dataset.updates), rate: Number(document.body.dataset.rate || 0),
+            writes: Number(document.body.dataset.domWrites || 0),
             imageSeq: document.body.dataset.imageSeq || null, pictureUpdates: Number(document.body.dataset.pictureUpdates || 0),
             cam: [cam.naturalWidth, cam.naturalHeight], inp: [inp.naturalWidth, inp.naturalHeight],
             frameSeq: t('frame-seq'), telemetry: document.querySelector('[data-k=telemetry_total]').textContent,
@@ -355,18 +363,36 @@ def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixtur
         browser.navigate(f"http://{dash_server.host}:{dash_server.port}/")
         first = wait_for(lambda: (lambda v: v if v["cam"] == [320, 160] and v["inp"] == [200, 66] else None)(
             page_values(browser)), timeout_s=30, what="both pictures on the page")
-        time.sleep(2.5)
+        window_s = 3.0
+        time.sleep(window_s)
         later = page_values(browser)
+        polls_per_s = 1000 / POLL_MS
         assert later["imageSeq"] != first["imageSeq"], "the pictures did not change while frames flowed"
         assert int(later["frameSeq"]) > int(first["frameSeq"])
         assert int(later["telemetry"]) > int(first["telemetry"])
-        assert later["rate"] >= 5, f"only {later['rate']} updates/s"
-        assert later["updates"] - first["updates"] >= 12                   # >= 5/s over 2.5 s
+        assert later["rate"] >= 0.7 * polls_per_s, f"only {later['rate']} updates/s"
+        assert later["updates"] - first["updates"] >= int(0.7 * window_s * polls_per_s)
+        live_writes = (later["writes"] - first["writes"]) / (later["updates"] - first["updates"])
+        assert live_writes >= 10, live_writes          # the numbers change while frames flow ...
         pictures = later["pictureUpdates"] - first["pictureUpdates"]      # pictures at <= 1 per PICTURE_MS
-        assert 3 <= pictures <= int(2.5 * 1000 / PICTURE_MS) + 2, pictures
+        assert int(0.5 * window_s * 1000 / PICTURE_MS) <= pictures <= int(window_s * 1000 / PICTURE_MS) + 2, pictures
         assert later["status"] == "live" and later["rows"] == 1 and later["spark"] > 10
         for key in ("speed", "p50", "fps", "steer"):
             assert later[key] not in ("", "–"), (key, later)
+        # ... and an update that changes nothing writes nothing (no re-render): frames paused
+        fs.paused.set()
+        time.sleep(2.0)                       # "connected, no new frame"; frames/s falls to 0
+        idle0 = page_values(browser)
+        idle_window_s = 4.0
+        time.sleep(idle_window_s)
+        idle = page_values(browser)
+        assert idle["status"] == "connected, no new frame", idle["status"]
+        assert idle["updates"] - idle0["updates"] >= int(0.7 * idle_window_s * polls_per_s)
+        idle_writes_per_s = (idle["writes"] - idle0["writes"]) / idle_window_s
+        # only the once-a-second clocks change (server up, the connection's run time, updates/s): at
+        # most 3 a second, and a window of N s can hold N + 1 ticks of each; live, >= 10 per update
+        assert idle_writes_per_s <= 3 * (idle_window_s + 1) / idle_window_s, idle_writes_per_s
+        fs.paused.clear()
         browser.screenshot(str(tmp_path / "dashboard.png"))
         if os.environ.get("DASHBOARD_SCREENSHOT"):
             browser.screenshot(os.environ["DASHBOARD_SCREENSHOT"])
@@ -387,8 +413,8 @@ def test_page_in_headless_chromium_updates_while_frames_flow(dash_server, fixtur
         assert polls == 0, f"{polls} polls while hidden"
         assert page_values(browser)["status"] == "paused while hidden"
         browser.evaluate(SET_VISIBILITY_JS % ("visible", "false"))
-        polls = _polls_over(dash_server, 1.0)
-        assert polls >= 5, f"only {polls} polls/s once shown again"
+        polls = _polls_over(dash_server, 2.0)
+        assert polls >= int(0.7 * 2.0 * polls_per_s), f"only {polls} polls in 2 s once shown again"
     finally:
         fs.stop()
         browser.close()

@@ -1,5 +1,5 @@
 """data/udacity/ rebuilt from its public sources: `python -m models.data sources --udacity --script`
-(git clone + checkout of the pinned commit, then `models.data subset`), on real fixture frames."""
+(git clone + checkout of the pinned commit, then `models.recordings.data subset`), on real fixture frames."""
 from __future__ import annotations
 
 import shutil
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from models.data import UDACITY_SUBSETS, SubsetSource, main, subset_recording, udacity_script
+from models.recordings.data import UDACITY_SUBSETS, SubsetSource, main, subset_recording, udacity_script
 
 REPO = Path(__file__).resolve().parents[1]
 FIX = REPO / "tests" / "fixtures"

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from models.data import (HELDOUT_DRIVERS, PUBLIC_SOURCES, SOURCES_BY_NAME, describe, find_duplicates, main,
+from models.recordings.data import (HELDOUT_DRIVERS, PUBLIC_SOURCES, SOURCES_BY_NAME, describe, find_duplicates, main,
                          manifest_paths, rebuild_script)
-from models.recordings import read_recording
+from models.recordings.drivelog import read_recording
 
 FIX = Path(__file__).parent / "fixtures"
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from models.checkpoint import save_checkpoint
-from models.evaluate import evaluate, main, pearson, smooth_steering, steering_metrics
-from models.laksnet import LAKSNET_PREPROCESS
-from models.registry import create_model
+from models.core.checkpoint import save_checkpoint
+from models.evaluation.evaluate import evaluate, main, pearson, smooth_steering, steering_metrics
+from models.core.laksnet import LAKSNET_PREPROCESS
+from models.core.registry import create_model
 
 FIX = Path(__file__).parent / "fixtures"
 

@@ -5,9 +5,9 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from models.pilot import Pilot
-from models.export import read_onnx_preprocess
-from models.preprocess import jpeg_to_input
+from models.core.pilot import Pilot
+from models.core.export import read_onnx_preprocess
+from models.core.preprocess import jpeg_to_input
 
 from conftest import make_checkpoint, run_cli
 
@@ -53,7 +53,7 @@ def test_export_cli_writes_onnx_with_preprocessing_metadata(tmp_path, checkpoint
     res = run_cli("-m", "models.export", str(checkpoint_path), "--onnx", str(out))
     assert res.returncode == 0, res.stderr
     spec = read_onnx_preprocess(out)
-    from models.checkpoint import load_checkpoint
+    from models.core.checkpoint import load_checkpoint
     assert spec == load_checkpoint(checkpoint_path).preprocess
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     x = jpeg_to_input(fixture_frames[2], spec).numpy()
@@ -71,8 +71,8 @@ def test_export_cli_refuses_a_non_checkpoint(tmp_path):
 def test_export_leaves_the_callers_model_as_it_was():
     import torch
 
-    from models.export import export_onnx_bytes
-    from models.registry import create_model, get_preprocess
+    from models.core.export import export_onnx_bytes
+    from models.core.registry import create_model, get_preprocess
 
     model = create_model("laksnet").train()
     before = {k: v.clone() for k, v in model.state_dict().items()}
@@ -89,12 +89,12 @@ YUV_SIDE_CROP = dict(crop_top=60, crop_bottom=140, crop_left=10, crop_right=310,
 @pytest.mark.parametrize("arch, spec_kw", [("laksnet", None), ("nvidia", None), ("laksnet", YUV_SIDE_CROP)])
 def test_fast_frame_path_equals_the_torch_path(tmp_path, fixture_frames, arch, spec_kw):
     """The ONNX path (BGR decode, crop, resize, small color conversion, uint8 into a graph that
-    normalizes) against plain torch on models.preprocess's chain: 1e-5 on real frames."""
+    normalizes) against plain torch on models.core.preprocess's chain: 1e-5 on real frames."""
     import torch
 
-    from models.checkpoint import save_checkpoint
-    from models.preprocess import FrameToModelImage, PreprocessSpec, crop_resize, decode_jpeg
-    from models.registry import create_model, get_preprocess
+    from models.core.checkpoint import save_checkpoint
+    from models.core.preprocess import FrameToModelImage, PreprocessSpec, crop_resize, decode_jpeg
+    from models.core.registry import create_model, get_preprocess
 
     torch.manual_seed(3)
     spec = PreprocessSpec(**spec_kw) if spec_kw else get_preprocess(arch)

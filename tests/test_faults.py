@@ -18,8 +18,8 @@ from drive_server.pipeline import FrameHandler
 from drive_server.reporting.rundata import load_run
 from drive_server.runlog import CSV_COLUMNS, RunLog
 from drive_server.server import DriveServer
-from models.pilot import Prediction
-from models.preprocess import ImageDecodeError, PreprocessSpec
+from models.core.pilot import Prediction
+from models.core.preprocess import ImageDecodeError, PreprocessSpec
 
 JPEG = b"\xff\xd8 stand-in \xff\xd9"
 
@@ -129,13 +129,17 @@ def test_a_failed_send_is_a_send_fault_in_the_row(tmp_path):
 def test_the_report_counts_faults_by_kind_from_a_run_folder_old_or_new(tmp_path):
     h = FrameHandler(StandInPilot())
     conn = h.new_connection(now_s=0.0)
-    log = RunLog(tmp_path / "runs", meta={"model": "stand-in.pt"})
-    log.add(h.handle(conn, (telemetry(),), now_s=0.0).record)
-    log.add(h.handle(conn, ("not an object",), now_s=0.05).record)
-    log.add(h.handle(conn, (telemetry(), telemetry()), now_s=0.1).record)
-    log.add(h.handle_unparseable(conn, "ValueError: x", now_s=0.15).record)
+    log = RunLog(tmp_path / "runs", conn.stats, meta={"model": "stand-in.pt"})
+
+    def write(reply):               # as the server does: counted in the run's RunStats, then written
+        conn.stats.add(reply.record)
+        log.write(reply.record)
+    write(h.handle(conn, (telemetry(),), now_s=0.0))
+    write(h.handle(conn, ("not an object",), now_s=0.05))
+    write(h.handle(conn, (telemetry(), telemetry()), now_s=0.1))
+    write(h.handle_unparseable(conn, "ValueError: x", now_s=0.15))
     h.pilot = StandInPilot(ImageDecodeError("empty image"))
-    log.add(h.handle(conn, (telemetry(),), now_s=0.2).record)
+    write(h.handle(conn, (telemetry(),), now_s=0.2))
     summary = log.close()
     want = {"protocol": 2, "bad packet": 1, "image": 1}
     assert summary["error_kinds"] == want

@@ -1,4 +1,4 @@
-"""Feedback gains (models.feedback): how strongly a checkpoint steers back when the view says
+"""Feedback gains (models.evaluation.feedback): how strongly a checkpoint steers back when the view says
 it is off the path, on real Unity frames from tests/fixtures."""
 from __future__ import annotations
 
@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.augment import AugmentConfig
-from models.camera import UNITY_WHEELBASE_M
-from models.feedback import feedback_gains, label_gains, measure_gains
-from models.preprocess import read_image
-from models.recordings import read_recording
-from models.train import TrainConfig, train
-from models.vehicle import MAX_STEER_ANGLE_DEG
+from models.training.augment import AugmentConfig
+from models.evaluation.camera import UNITY_WHEELBASE_M
+from models.evaluation.feedback import feedback_gains, label_gains, measure_gains
+from models.core.preprocess import read_image
+from models.recordings.drivelog import read_recording
+from models.training.train import TrainConfig, train
+from models.core.vehicle import MAX_STEER_ANGLE_DEG
 
 FIX = Path(__file__).parent / "fixtures"
 ROOT = Path(__file__).resolve().parents[1]

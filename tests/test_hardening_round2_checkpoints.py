@@ -8,9 +8,9 @@ import zipfile
 import pytest
 import torch
 
-import models.checkpoint as checkpoint_module
-from models.checkpoint import CheckpointError, read_checkpoint_dict
-from models.pilot import Pilot
+import models.core.checkpoint as checkpoint_module
+from models.core.checkpoint import CheckpointError, read_checkpoint_dict
+from models.core.pilot import Pilot
 
 from conftest import run_cli
 

@@ -300,7 +300,7 @@ def test_a_frame_that_costs_over_10_ms_of_cpu_counts_as_a_bad_one(tmp_path):
     from test_server_inprocess import StandInPilot, make_server, telemetry
 
     from drive_server.server import SLOW_FRAME_MS
-    from models.pilot import Prediction
+    from models.core.pilot import Prediction
 
     def burn_ms(ms: float) -> None:
         end = time.thread_time() + ms / 1e3

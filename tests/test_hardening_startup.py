@@ -15,8 +15,8 @@ from drive_server import protocol
 from drive_server.httpguard import OriginGuard
 from drive_server.runlog import read_rows
 from drive_server.simclient import SimulatorClient
-from models.checkpoint import CheckpointError, read_checkpoint_dict
-from models.pilot import Pilot
+from models.core.checkpoint import CheckpointError, read_checkpoint_dict
+from models.core.pilot import Pilot
 
 from conftest import run_cli, start_server
 from test_server_inprocess import make_server, telemetry

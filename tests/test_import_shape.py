@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from models import registry
+from models.core import registry
 
 WIRE_PATH = ("drive_server.protocol", "drive_server.stats", "drive_server.controller", "drive_server.snapshot",
-             "models.vehicle", "models.autonomy")
+             "models.core.vehicle", "models.evaluation.autonomy")
 
 
 @pytest.mark.parametrize("module", WIRE_PATH)
@@ -43,7 +43,7 @@ def test_every_registered_name_is_in_the_module_table():
 
 def test_a_model_is_found_without_importing_the_package_first():
     code = ("import sys; from models import create_model; m = create_model('laksnet'); "
-            "print('models.backbones' in sys.modules, sum(p.numel() for p in m.parameters()))")
+            "print('models.core.backbones' in sys.modules, sum(p.numel() for p in m.parameters()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "274017"]    # only LaksNet's module was imported

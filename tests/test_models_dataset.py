@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.augment import AugmentConfig, augment, brightness, flip, shadow, shift
-from models.dataset import SteeringDataset, load_model_image, make_samples, split_by_time
-from models.laksnet import LAKSNET_PREPROCESS
-from models.recordings import read_recording
+from models.training.augment import AugmentConfig, augment, brightness, flip, shadow, shift
+from models.training.dataset import SteeringDataset, load_model_image, make_samples, split_by_time
+from models.core.laksnet import LAKSNET_PREPROCESS
+from models.recordings.drivelog import read_recording
 
 FIX = Path(__file__).parent / "fixtures"
 
@@ -102,7 +102,7 @@ def test_augment_keeps_steering_in_range():
 
 
 def test_label_smoothing_replaces_steering_by_its_moving_average(lake):
-    from models.dataset import smooth_rows
+    from models.training.dataset import smooth_rows
     rows = lake.rows[:10]
     sm = smooth_rows(rows, 3)
     s = [r.steering for r in rows]

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from models import create_model, get_preprocess, list_models
-from models.backbones import BACKBONES
-from models.dataset import load_model_image
-from models.preprocess import decode_jpeg, to_input_tensor
+from models.core.backbones import BACKBONES
+from models.training.dataset import load_model_image
+from models.core.preprocess import decode_jpeg, to_input_tensor
 
 FIX = Path(__file__).parent / "fixtures"
 FRAME = FIX / "lake_a_40" / "IMG" / "center_2018_07_16_17_12_41_135.jpg"

@@ -10,8 +10,8 @@ import pytest
 from drive_server import protocol
 from drive_server.controller import SpeedController
 from drive_server.pipeline import FrameHandler
-from models.pilot import Prediction
-from models.preprocess import ImageDecodeError
+from models.core.pilot import Prediction
+from models.core.preprocess import ImageDecodeError
 
 JPEG = b"\xff\xd8 not decoded by the stand-in pilot \xff\xd9"
 
@@ -49,6 +49,14 @@ def handler_for(pilot=None, **kwargs) -> tuple[FrameHandler, object]:
     return h, h.new_connection(now_s=100.0, name="sid-1")
 
 
+def answer(h, conn, args, now_s):
+    """handle(), then the reply's record counted in the connection's RunStats, as the server does
+    before it handles the connection's next frame (the lockstep clock reads that count)."""
+    reply = h.handle(conn, args, now_s=now_s)
+    conn.stats.add(reply.record)
+    return reply
+
+
 def test_good_frame_steers_with_the_pilot_and_the_controller():
     pilot = StandInPilot(steering=0.25)
     h, conn = handler_for(pilot)
@@ -72,10 +80,10 @@ def test_fixed_step_gives_simulated_time_and_a_fixed_dt():
     h, conn = handler_for(fixed_dt_s=0.05)
     times = []
     for now in (100.0, 100.001, 107.0):      # wall time does not matter in lockstep
-        reply = h.handle(conn, (telemetry(speed="10.0000"),), now_s=now)
+        reply = answer(h, conn, (telemetry(speed="10.0000"),), now)
         times.append(reply.record.time_s)
         assert reply.payload["throttle"] == "0.000000"
-    assert times == [0.0, 0.05, 0.1]
+    assert times == [0.0, 0.05, 0.1] and conn.stats.frames == 3
     reply = h.handle(conn, (telemetry(speed="5.0000"),), now_s=100.0)
     assert reply.payload["throttle"] == "0.510000"          # 0.5 + 0.04 * 5 * 0.05
 
@@ -152,7 +160,7 @@ def test_unexpected_error_still_gets_one_safe_reply():
 
 def test_unparseable_packet_gets_a_safe_reply_and_counts_as_a_frame():
     h, conn = handler_for(fixed_dt_s=0.05)
-    h.handle(conn, (telemetry(),), now_s=100.0)
+    answer(h, conn, (telemetry(),), 100.0)
     reply = h.handle_unparseable(conn, "ValueError: broken", now_s=100.01)
     assert reply.payload == {"steering_angle": "0.000000", "throttle": "0.000000"}
     assert reply.record.error == "bad packet: ValueError: broken" and reply.record.time_s == 0.05

@@ -11,7 +11,7 @@ import subprocess
 import sys
 import time
 
-from drive_server.launch import REPO, server_env, start_process
+from server_process import REPO, server_env, start_process
 
 from conftest import SERVER_START_TIMEOUT_S
 

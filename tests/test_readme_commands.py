@@ -6,7 +6,7 @@ import re
 import shlex
 from pathlib import Path
 
-from models.data import rebuild_script, udacity_script
+from models.recordings.data import rebuild_script, udacity_script
 
 REPO = Path(__file__).resolve().parents[1]
 TOP_DIRS = ("data", "checkpoints", "tests", "benchmarks", "docs", "models", "drive_server", "runs", "reports")

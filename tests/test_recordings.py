@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from models.recordings import (RecordingError, combine, frame_timestamp_s, image_file_name, read_recording,
+from models.recordings.drivelog import (RecordingError, combine, frame_timestamp_s, image_file_name, read_recording,
                                read_recordings)
 
 FIX = Path(__file__).parent / "fixtures"

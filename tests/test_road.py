@@ -1,19 +1,22 @@
-"""models.road on real frames: the side cameras' known offsets, synthesized views, unknown
+"""models.evaluation.road on real frames: the side cameras' known offsets, synthesized views, unknown
 frames, the recording API and the CLI's JSON."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from models import road
-from models.camera import UNITY_CAMERA, ViewSynthesizer
-from models.preprocess import read_image
-from models.recordings import read_recording
+from models.evaluation import road
+from models.evaluation.road_filter import RoadFilter
+from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer
+from models.core.preprocess import read_image
+from models.recordings.drivelog import read_recording
 
 FIX = Path(__file__).parent / "fixtures"
 LAKE_SIDE = [FIX / "lake_a_40", FIX / "lake_w_10"]     # fixtures with left/right images
@@ -45,8 +48,81 @@ def test_the_side_cameras_read_their_known_offsets(side_differences):
     assert -1.1 < np.median(dl) < -0.5 and 0.5 < np.median(dr) < 1.1
 
 
+@pytest.fixture(scope="module")
+def smoothed_side_errors():
+    """(smoothed, raw) errors of left/right minus centre against the cameras' known spacing, each
+    camera read and time-filtered on its own (models.evaluation.road.estimate_rows)."""
+    out = {"smoothed": [], "raw": []}
+    for rec in LAKE_SIDE:
+        rows = read_recording(rec).rows
+        raw = {c: road.estimate_rows(rows, c, filtered=False) for c in ("center", "left", "right")}
+        for kind, est in (("raw", raw), ("smoothed", {c: road.smooth(raw[c], rows) for c in raw})):
+            for i in range(len(rows)):
+                for side in ("left", "right"):
+                    if est["center"][i].known and est[side][i].known:
+                        out[kind].append(est[side][i].offset_m - est["center"][i].offset_m
+                                         - UNITY_CAMERA.camera_offset_m(side))
+    return {k: np.abs(np.array(v)) for k, v in out.items()}
+
+
+def test_the_time_filter_reads_the_side_cameras_spacing_to_a_few_centimetres(smoothed_side_errors):
+    """Smoothed with the car's motion, each camera on its own, the side cameras read their known
+    spacing (measured on these fixtures: median 0.04-0.05 m, p90 0.08-0.09 m; single frames:
+    median 0.16-0.20 m, p90 0.4-1.0 m)."""
+    sm, raw = smoothed_side_errors["smoothed"], smoothed_side_errors["raw"]
+    assert len(sm) >= 40
+    assert np.median(sm) < 0.10 and np.percentile(sm, 90) < 0.20
+    assert np.median(sm) < 0.6 * np.median(raw)
+
+
+def _drive(n: int, speed_mps: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """A car weaving across the lane: true offset and heading per 0.1 s row."""
+    t = np.arange(n) * 0.1
+    heading = 0.06 * np.sin(2 * np.pi * t / 6.0)
+    offset = np.concatenate([[0.3], 0.3 + np.cumsum(speed_mps * 0.1 * np.sin(heading[:-1]))])
+    return offset, heading
+
+
+def test_the_filter_takes_the_heading_from_the_motion_not_from_the_noisy_frames():
+    """Readings as the frames give them: the heading off by ~0.08 rad and the offset off by
+    3 m times that (the lines are seen 3-12 m ahead): the smoothed offset is several times
+    closer to the truth than the readings."""
+    rng = np.random.default_rng(1)
+    n, v = 120, 13.0
+    offset, heading = _drive(n, v, rng)
+    e_h = rng.normal(0.0, 0.08, n)
+    read_off = offset - 3.0 * e_h + rng.normal(0.0, 0.05, n)
+    read_hdg = heading + e_h
+    off, hdg, sd = RoadFilter().smooth(read_off, read_hdg, np.ones(n), np.full(n, v), np.zeros(n), np.full(n, 0.1))
+    raw_err = np.median(np.abs(read_off - offset))
+    err = np.median(np.abs(off - offset))
+    assert np.all(np.isfinite(off)) and err < 0.35 * raw_err
+    assert np.median(np.abs(hdg - heading)) < 0.5 * np.median(np.abs(e_h))
+
+
+def test_a_parked_car_does_not_grow_sure_of_its_repeated_misreading():
+    """A standing car sees the same frame again and again, with the same error: the filter counts
+    those frames as one, so its uncertainty stays that of a single reading, while a moving car's
+    independent frames shrink it."""
+    n = 60
+    rng = np.random.default_rng(2)
+    args = (np.full(n, 0.4), np.full(n, 0.05), np.ones(n))
+    _, _, sd_parked = RoadFilter().smooth(*args, np.zeros(n), np.zeros(n), np.full(n, 0.1))
+    offset, heading = _drive(n, 13.0, rng)
+    _, _, sd_moving = RoadFilter().smooth(offset, heading, np.ones(n), np.full(n, 13.0), np.zeros(n), np.full(n, 0.1))
+    assert np.median(sd_parked) > 2.0 * np.median(sd_moving)
+    assert np.median(sd_parked) > 0.5 * math.hypot(0.10, 3.0 * 0.15)     # about one reading's sd
+    # the estimator turns that into low confidence or unknown
+    rows = read_recording(FIX / "lake_w_10").rows
+    parked = [replace(r, speed_mph=0.0) for r in rows]
+    raw = road.estimate_rows(rows, filtered=False)
+    moving_conf = [p.confidence for p in road.smooth(raw, rows) if p.known]
+    parked_conf = [p.confidence if p.known else 0.0 for p in road.smooth(raw, parked)]
+    assert np.mean(parked_conf) < np.mean(moving_conf) - 0.2
+
+
 def test_a_view_synthesized_at_a_known_offset_reads_that_offset():
-    """Centre frames warped 0.8 m to either side (models.camera) read about 0.8 m to that side
+    """Centre frames warped 0.8 m to either side (models.evaluation.camera) read about 0.8 m to that side
     of the recorded frame's reading (measured: median error 0.23 m on these frames; the
     estimator's misreads, not the geometry, which is exact)."""
     vs = ViewSynthesizer(UNITY_CAMERA)
@@ -131,3 +207,23 @@ def test_the_command_refuses_a_missing_recording_in_one_line(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "nope" in proc.stderr
+
+
+def _line(a_m: float, pixels: int) -> road.Line:
+    """A solid yellow edge line seen over 8 m, with asphalt on its road side."""
+    inner = a_m > 0
+    return road.Line(a_m=a_m, pixels=pixels, span_m=8.0, fill=1.0, yellow=1.0, red=0.0,
+                     road_left=1.0 if inner else 0.0, road_right=0.0 if inner else 1.0, slope=0.0)
+
+
+def test_an_edge_pair_much_wider_than_the_recordings_road_is_not_taken():
+    """The outer line of a pale shoulder 7.2 m left of the camera and the road's right edge 3.6 m
+    right make a plausible-looking 10.8 m road; the recording's roads are 7.2 m wide, so with that
+    width the pair is refused and the right edge (the nearer, stronger line) alone places the
+    centre 3.6 m left of it."""
+    lines = road.FrameLines((_line(-7.2, 150), _line(3.6, 300)), slope=0.0, curvature=0.0)
+    wide = road.pose_from_lines(lines)
+    assert wide.road_width_m == pytest.approx(10.8) and wide.offset_m == pytest.approx(1.8)
+    w = 7.2
+    narrow = road.pose_from_lines(lines, w, (w - road.WIDTH_TOLERANCE_M, w + road.WIDTH_TOLERANCE_M))
+    assert narrow.known and narrow.offset_m == pytest.approx(0.0, abs=1e-9) and narrow.confidence < wide.confidence

@@ -20,15 +20,15 @@ from drive_server.sim.expert import KEY_RAMP_PER_STEP, ExpertDriver
 from drive_server.sim.recorder import record, road_direction_rad, road_pose
 from drive_server.sim.render import encode_jpeg
 from drive_server.sim.world import World
-from models.augment import Anchor, AugmentConfig, anchored_steering, augment
-from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
-from models.checkpoint import load_checkpoint
-from models.dataset import make_samples, read_road_json, road_truth
-from models.preprocess import decode_jpeg
-from models.recordings import RecordingRow, read_recording
-from models.registry import get_preprocess
-from models.train import main as train_main
-from models.vehicle import corrective_steering
+from models.training.augment import Anchor, AugmentConfig, anchored_steering, augment
+from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
+from models.core.checkpoint import load_checkpoint
+from models.training.dataset import make_samples, read_road_json, road_truth
+from models.core.preprocess import decode_jpeg
+from models.recordings.drivelog import RecordingRow, read_recording
+from models.core.registry import get_preprocess
+from models.training.train import main as train_main
+from models.core.vehicle import corrective_steering
 
 FIX = Path(__file__).parent / "fixtures"
 TRACK = "meadow"
@@ -144,7 +144,7 @@ def _row(steering: float, index: int, recording: str = "r") -> RecordingRow:
 
 
 def test_a_driver_right_of_centre_gets_a_left_pulling_road_label_and_not_a_driver_label():
-    from models.dataset import RoadPose
+    from models.training.dataset import RoadPose
     rows = [_row(0.0, 0), _row(0.0, 1)]
     road = {("r", 0): RoadPose(0.8, 0.0, 8.0), ("r", 1): None}
     anchored = make_samples(rows, side_offset_m=0.9, return_distance_m=10.0, road=road)

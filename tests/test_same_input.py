@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from models.pilot import Pilot
+from models.core.pilot import Pilot
 from drive_server.protocol import format_telemetry, parse_telemetry
-from models.checkpoint import save_checkpoint
-from models.dataset import SteeringDataset, make_samples
-from models.preprocess import PreprocessSpec
-from models.recordings import read_recording
-from models.registry import create_model, get_preprocess
-from models.train import _batch_to_input as batch_to_input  # the exact training path
+from models.core.checkpoint import save_checkpoint
+from models.training.dataset import SteeringDataset, make_samples
+from models.core.preprocess import PreprocessSpec
+from models.recordings.drivelog import read_recording
+from models.core.registry import create_model, get_preprocess
+from models.training.train import _batch_to_input as batch_to_input  # the exact training path
 
 FIXTURE = Path(__file__).parent / "fixtures" / "lake_a_40"
 

@@ -306,3 +306,37 @@ def test_odd_engine_packets_do_not_stop_the_chain(server, raw):
         sim.send_telemetry({})
         assert sim.receive_command() == ("manual", {})
     assert server.alive()
+
+
+def test_the_frame_count_has_one_home_status_run_log_and_summary_agree(server, fixture_frames):
+    """A connection's frames are counted once (its RunStats): /status shows that count live, the
+    run log numbers its rows by it and summary.json reports it; after a replay of real frames
+    mixed with empty and broken telemetries the three agree, frame by frame."""
+    before = set(server.run_dirs())
+    sent = errors = 0
+    with SimulatorClient(server.host, server.port, timeout_s=10) as sim:
+        for k, jpeg in enumerate(fixture_frames):
+            sim.send_telemetry(fields_for(jpeg))
+            sent += 1
+            if k % 7 == 3:
+                sim.receive_command()
+                sim.send_telemetry({})                       # keyboard driving: a manual reply
+                sent += 1
+            if k % 11 == 5:
+                sim.receive_command()
+                sim.send_raw(malformed_cases(jpeg)["NaN"])   # a safe reply, an error row
+                sent += 1
+                errors += 1
+            sim.receive_command()
+        status = json.loads(urllib.request.urlopen(f"http://{server.host}:{server.port}/status", timeout=5).read())
+        mine = [c for c in status["connections"] if c["sid"] == sim.sid]
+        assert len(mine) == 1, status["connections"]
+        assert (mine[0]["frames"], mine[0]["errors"]) == (sent, errors)
+        assert mine[0]["run_dir"] in status["active_runs"]
+    run_dir = run_dir_of(server, before)
+    assert str(run_dir) == mine[0]["run_dir"]
+    summary = summary_of(run_dir)
+    rows = read_rows(run_dir)
+    assert summary["frames"] == len(rows) == sent and summary["errors"] == errors
+    assert [int(r["frame"]) for r in rows] == list(range(1, sent + 1))
+    assert sum(1 for r in rows if r["error"]) == errors and sum(1 for r in rows if r["event"] == "manual") > 0

@@ -11,8 +11,8 @@ from types import SimpleNamespace
 from drive_server import protocol
 from drive_server.runlog import read_rows
 from drive_server.server import DriveServer
-from models.pilot import Prediction
-from models.preprocess import PreprocessSpec
+from models.core.pilot import Prediction
+from models.core.preprocess import PreprocessSpec
 
 JPEG = b"\xff\xd8 stand-in \xff\xd9"
 

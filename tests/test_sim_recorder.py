@@ -1,4 +1,4 @@
-"""Built-in simulator: recording mode (Unity format, read back by models.recordings), env, metrics,
+"""Built-in simulator: recording mode (Unity format, read back by models.recordings.drivelog), env, metrics,
 rendering."""
 import csv
 import re
@@ -14,8 +14,8 @@ from drive_server.sim.recorder import csharp_float, record
 from drive_server.sim.render import RayCastRenderer, Renderer
 from drive_server.sim.track import get_track
 from drive_server.sim.world import World
-from models.preprocess import decode_jpeg
-from models.recordings import read_recording
+from models.core.preprocess import decode_jpeg
+from models.recordings.drivelog import read_recording
 
 NAME_RE = re.compile(r"^(center|left|right)_\d{4}_\d{2}_\d{2}_\d{2}_\d{2}_\d{2}_\d{3}\.jpg$")
 

@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from drive_server.launch import start_drive_server
+from server_process import start_drive_server
 
 import pytest
 import torch
@@ -18,8 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _random_checkpoint(path: Path) -> Path:
-    from models.checkpoint import save_checkpoint
-    from models.registry import create_model, get_preprocess
+    from models.core.checkpoint import save_checkpoint
+    from models.core.registry import create_model, get_preprocess
     torch.manual_seed(0)
     model = create_model("laksnet")
     save_checkpoint(path, model, "laksnet", {}, get_preprocess("laksnet"), {"note": "random init (test)"})

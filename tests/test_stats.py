@@ -20,14 +20,24 @@ DOCUMENTED_SIMULATOR_KEYS = {"run_time_s", "off_track", "laps", "mean_abs_cte_m"
                              "autonomy_pct", "track", "png"}
 
 
+def new_log(tmp_path, **kwargs) -> RunLog:
+    return RunLog(tmp_path, RunStats(), **kwargs)
+
+
+def write(log: RunLog, rec: FrameRecord) -> None:
+    """As the server does: count the frame in the run's RunStats, then the run log writes its row."""
+    log.stats.add(rec)
+    log.write(rec)
+
+
 def test_stuck_car_ends_the_run(tmp_path):
     """Speed stays ~0 with throttle applied for > 5 s: run_time_s stops counting, end_reason says why."""
-    log = RunLog(tmp_path)
+    log = new_log(tmp_path)
     t = 0.0
     for i in range(100):                     # 5 s at 10 mph, then 10 s stuck at full throttle
         moving = i < 50
-        log.add(FrameRecord(time_s=t, event="steer", speed_mph=10.0 if moving else 0.1,
-                            sent_steering=0.0, sent_throttle=0.3 if moving else 1.0, latency_ms=1.0))
+        write(log, FrameRecord(time_s=t, event="steer", speed_mph=10.0 if moving else 0.1,
+                               sent_steering=0.0, sent_throttle=0.3 if moving else 1.0, latency_ms=1.0))
         t += 0.1 if moving else 0.2
     summary = log.close()
     assert summary["stuck"] and summary["end_reason"].startswith("stuck")
@@ -45,12 +55,12 @@ def test_stuck_detector_needs_throttle_and_time():
 
 
 def test_summary_has_every_documented_key_and_one_row_per_frame(tmp_path):
-    log = RunLog(tmp_path, meta={"model": "m.pt", "runtime": "onnx", "device": "cpu", "target_speed_mph": 10.0})
-    log.add(FrameRecord(time_s=0.0, event="steer", speed_mph=5.0, sent_steering=0.1, sent_throttle=0.5,
-                        latency_ms=2.0, decode_ms=0.3, preprocess_ms=0.2, inference_ms=0.5))
-    log.add(FrameRecord(time_s=0.05, event="manual", latency_ms=1.0))
-    log.add(FrameRecord(time_s=0.1, event="steer", speed_mph=5.0, sent_steering=0.0, sent_throttle=0.0,
-                        error=IMAGE.message("empty image"), fault=IMAGE, latency_ms=3.0))
+    log = new_log(tmp_path, meta={"model": "m.pt", "runtime": "onnx", "device": "cpu", "target_speed_mph": 10.0})
+    write(log, FrameRecord(time_s=0.0, event="steer", speed_mph=5.0, sent_steering=0.1, sent_throttle=0.5,
+                           latency_ms=2.0, decode_ms=0.3, preprocess_ms=0.2, inference_ms=0.5))
+    write(log, FrameRecord(time_s=0.05, event="manual", latency_ms=1.0))
+    write(log, FrameRecord(time_s=0.1, event="steer", speed_mph=5.0, sent_steering=0.0, sent_throttle=0.0,
+                           error=IMAGE.message("empty image"), fault=IMAGE, latency_ms=3.0))
     summary = log.close()
     assert DOCUMENTED_SUMMARY_KEYS <= set(summary)
     assert (summary["frames"], summary["steer_frames"], summary["manual_frames"]) == (3, 2, 1)
@@ -62,9 +72,9 @@ def test_summary_has_every_documented_key_and_one_row_per_frame(tmp_path):
 
 
 def test_simulator_metrics_merge_by_explicit_keys(tmp_path):
-    log = RunLog(tmp_path)
-    log.add(FrameRecord(time_s=0.0, event="steer", speed_mph=10.0, sent_throttle=0.3))
-    log.add(FrameRecord(time_s=1.0, event="steer", speed_mph=10.0, sent_throttle=0.3))
+    log = new_log(tmp_path)
+    write(log, FrameRecord(time_s=0.0, event="steer", speed_mph=10.0, sent_throttle=0.3))
+    write(log, FrameRecord(time_s=1.0, event="steer", speed_mph=10.0, sent_throttle=0.3))
     server = log.close()
     sim = {"run_time_s": 0.9, "off_track": True, "laps": 0, "mean_abs_cte_m": 0.2, "max_abs_cte_m": 1.1,
            "autonomy_pct": 100.0, "track": "lake", "png": "x.png", "distance_m": 4.4, "frames": 3,

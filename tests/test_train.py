@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.augment import AugmentConfig
-from models.checkpoint import load_checkpoint, save_checkpoint
-from models.dataset import load_model_image
-from models.preprocess import to_input_tensor
-from models.registry import create_model, get_preprocess
-from models.train import TrainConfig, loss_plot_path, main, train
+from models.training.augment import AugmentConfig
+from models.core.checkpoint import load_checkpoint, save_checkpoint
+from models.training.dataset import load_model_image
+from models.core.preprocess import to_input_tensor
+from models.core.registry import create_model, get_preprocess
+from models.training.train import TrainConfig, loss_plot_path, main, train
 
 FIX = Path(__file__).parent / "fixtures"
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,7 +95,7 @@ def _one_nvidia_epoch(out: Path, caplog) -> None:
     cfg = TrainConfig(data=[str(FIX / "lake_a_40")], arch="nvidia", epochs=1, batch_size=16, out=str(out),
                       val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig.none(), progress=False,
                       plot=False)
-    with caplog.at_level("WARNING", logger="models.train"):
+    with caplog.at_level("WARNING", logger="models.training.train"):
         train(cfg)
 
 
@@ -103,7 +103,7 @@ def test_a_model_that_predicts_one_constant_is_reported(tmp_path, monkeypatch, c
     """The NVIDIA model trained from scratch at lr 1e-3 without clipping came out of its first
     epoch on the public recordings steering the same for every frame (its head's ELUs stuck at
     -1). Training must say so instead of shipping it silently."""
-    import models.train as train_module
+    import models.training.train as train_module
 
     def dead_head_nvidia(name, **arch_args):
         model = create_model(name, **arch_args)
@@ -120,7 +120,7 @@ def test_a_model_that_predicts_one_constant_is_reported(tmp_path, monkeypatch, c
 
 
 def test_a_healthy_model_spreads_its_predictions(tmp_path, caplog):
-    import models.train as train_module
+    import models.training.train as train_module
     _one_nvidia_epoch(tmp_path / "h.pt", caplog)
     assert load_checkpoint(tmp_path / "h.pt").provenance["history"][0]["val_pred_std"] > train_module.CONSTANT_OUTPUT_STD
     assert "predicts the same steering" not in caplog.text

@@ -1,13 +1,13 @@
-"""Leave-recordings-out validation: k-fold by recording (models.train --fold I/K)."""
+"""Leave-recordings-out validation: k-fold by recording (models.training.train --fold I/K)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import torch
 
-from models.augment import AugmentConfig
-from models.checkpoint import load_checkpoint
-from models.train import TrainConfig, main, train
+from models.training.augment import AugmentConfig
+from models.core.checkpoint import load_checkpoint
+from models.training.train import TrainConfig, main, train
 
 FIX = Path(__file__).parent / "fixtures"
 RECS = [str(FIX / "lake_a_40"), str(FIX / "jungle_a_20"), str(FIX / "lake_w_10")]

@@ -1,4 +1,4 @@
-"""Long training in pieces (models.train): a run stopped by its time budget, SIGTERM or SIGKILL and
+"""Long training in pieces (models.training.train): a run stopped by its time budget, SIGTERM or SIGKILL and
 resumed from its state file ends with the same weights as one that never stopped; a resume on other
 data or settings is refused; the schedule, the faster step and the learning curve."""
 from __future__ import annotations
@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 import torch
 
-from models.augment import AugmentConfig
-from models.checkpoint import read_checkpoint_dict
-from models.dataset import SteeringDataset, make_samples
-from models.learning_curve import curve_path, main as curve_main, read_curve
-from models.recordings import read_recording
-from models.registry import create_model, get_preprocess
-from models.train import (TrainConfig, _Batches, commute_relu_pool, epoch_order, lr_factor, main, read_state_file,
+from models.training.augment import AugmentConfig
+from models.core.checkpoint import read_checkpoint_dict
+from models.training.dataset import SteeringDataset, make_samples
+from models.training.learning_curve import curve_path, main as curve_main, read_curve
+from models.recordings.drivelog import read_recording
+from models.core.registry import create_model, get_preprocess
+from models.training.train import (TrainConfig, _Batches, commute_relu_pool, epoch_order, lr_factor, main, read_state_file,
                           run_training)
 
 FIX = Path(__file__).parent / "fixtures"
@@ -84,12 +84,12 @@ def _cli(out: Path, *extra: str) -> list[str]:
             "--lr-schedule", "warmup-cosine", "--warmup-steps", "3", *extra]
 
 
-def _start_and_hit(out: Path, sig: int, writes: int) -> subprocess.CompletedProcess:
+def _start_and_hit(out: Path, sig: int, writes: int, *extra: str) -> subprocess.CompletedProcess:
     """Start the CLI writing its state after every batch; send `sig` once the state was written
     `writes` times."""
     state = out.with_name(out.stem + ".state.pt")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(_cli(out, "--state-every-min", "0"), cwd=ROOT, env=env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen(_cli(out, "--state-every-min", "0", *extra), cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     seen, last = 0, None
     deadline = time.monotonic() + 120
@@ -101,7 +101,7 @@ def _start_and_hit(out: Path, sig: int, writes: int) -> subprocess.CompletedProc
         time.sleep(0.005)
     assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(sig)
-    stdout, stderr = proc.communicate(timeout=120)
+    stdout, stderr = proc.communicate(timeout=120)      # EOF: every process holding the pipes (--procs ranks) ended
     return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
 
@@ -230,7 +230,7 @@ def test_a_two_process_ddp_run_resumed_matches_the_uninterrupted_one(tmp_path):
     train loss did not)."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
     torchrun = [str(Path(sys.executable).with_name("torchrun")), "--standalone", "--nproc_per_node=2", "-m",
-                "models.train"]
+                "models.training.train"]
     args = ["--data", str(FIX / "lake_a_40"), "--epochs", "1", "--batch-size", "8", "--val-fraction", "0.25",
             "--block-rows", "5", "--guard-rows", "1", "--threads", "1", "--no-progress", "--device", "cpu",
             "--cache-dir", "memory", "--seed", "2"]
@@ -260,3 +260,53 @@ def test_a_finished_constant_lr_run_is_extended_by_more_epochs(tmp_path):
     ref = run_training(_config(tmp_path / "y.pt", epochs=2, lr_schedule="constant", augment=AugmentConfig.none()))
     assert more.finished and read_state_file(more.state)["run"]["sessions"] == 2
     assert _same(read_state_file(more.state)["model"], read_state_file(ref.state)["model"])
+
+
+# ---------------------------------------------------------------- --procs N: local data-parallel processes
+def test_procs_2_trains_the_same_global_batches_as_one_process(tmp_path):
+    """Two processes each take half of every batch (the epoch's permutation dealt out round-robin)
+    and DDP averages their gradients: with dropout off (its masks are drawn per process), the
+    losses and weights are one process's to float rounding, augmentation included."""
+    kw = dict(arch_args={"dropout": 0.0}, lr_schedule="constant", cache_dir=str(tmp_path / "cache"))
+    one = run_training(_config(tmp_path / "one.pt", **kw))
+    two = run_training(_config(tmp_path / "two.pt", procs=2, **kw))
+    a, b = read_state_file(one.state), read_state_file(two.state)
+    assert (a["world_size"], b["world_size"], b["config"]["procs"]) == (1, 2, 2)
+    assert a["run"]["step"] == b["run"]["step"] > 2                        # the same number of global batches
+    for key in ("train_loss", "val_loss"):
+        assert [h[key] for h in b["run"]["history"]] == pytest.approx([h[key] for h in a["run"]["history"]], rel=1e-5)
+    for k, w in a["model"].items():
+        assert torch.allclose(b["model"][k], w, atol=5e-3), k
+    # a wrong split shows: each process taking a whole --batch-size (twice the global batch) is far off
+    wide = read_state_file(run_training(_config(tmp_path / "wide.pt", batch_size=32, **kw)).state)
+    assert abs(wide["run"]["history"][0]["train_loss"] - a["run"]["history"][0]["train_loss"]) > 1e-4
+
+
+def test_procs_2_sigterm_to_the_launcher_and_its_sigkill_both_resume_to_the_same_weights(tmp_path):
+    """SIGTERM reaches the launcher only; it forwards it to both ranks, which write the state and
+    stop. A SIGKILLed launcher is noticed by the ranks at their next batch: they write the state
+    too. Either state resumes (with its --procs 2) to the weights of the run that never stopped."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    ref = subprocess.run(_cli(tmp_path / "ref.pt", "--procs", "2"), cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    for sig, name in ((signal.SIGTERM, "term"), (signal.SIGKILL, "kill")):
+        out = tmp_path / f"{name}.pt"
+        hit = _start_and_hit(out, sig, 2, "--procs", "2")
+        assert hit.returncode == (128 + signal.SIGTERM if sig == signal.SIGTERM else -signal.SIGKILL), hit.stderr[-2000:]
+        state = read_state_file(out.with_name(f"{name}.state.pt"))
+        assert state["world_size"] == 2 and not state["run"]["finished"]
+        assert ("stopped by the SIGTERM" if sig == signal.SIGTERM else "end of the --procs launcher") in hit.stderr
+        done = _resume_cli(out)
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert "resumed" in done.stderr
+        assert _same(_weights(out), _weights(tmp_path / "ref.pt")), name
+
+
+def test_procs_errors_are_one_line(tmp_path):
+    with pytest.raises(ValueError, match="does not split into --procs 2"):
+        run_training(_config(tmp_path / "x.pt", batch_size=15, procs=2))
+    with pytest.raises(ValueError, match="recording not found"):          # raised in a rank, reported here
+        run_training(_config(tmp_path / "x.pt", data=[str(tmp_path / "nothing")], procs=2))
+    with pytest.raises(SystemExit):
+        main(["--data", str(FIX / "lake_a_40"), "--procs", "two"])

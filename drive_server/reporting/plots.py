@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drive_server.reporting.rundata import STAGES, RunData
-from models.vehicle import MAX_STEER_ANGLE_DEG
+from models.core.vehicle import MAX_STEER_ANGLE_DEG
 
 #: lines longer than this are thinned for drawing (every k-th point); the numbers are not
 MAX_POINTS = 20000

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drive_server.reporting.rundata import RunData
-from models.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W, MAX_STEER_ANGLE_DEG, clamp_steering
+from models.core.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W, MAX_STEER_ANGLE_DEG, clamp_steering
 
 FOURCC = "mp4v"
 #: MPEG-4 part 2 allows at most 65535 ticks a second; OpenCV uses 1000 ticks a frame, so <= 65 fps

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 #: Seconds of simulated time per server reply in lockstep mode.
 LOCKSTEP_DT_S = 0.05
-#: Fixed physics step of the car model (one home: models.vehicle, shared with the real-frame closed loop).
-from models.vehicle import PHYSICS_DT_S  # noqa: E402
+#: Fixed physics step of the car model (one home: models.core.vehicle, shared with the real-frame closed loop).
+from models.core.vehicle import PHYSICS_DT_S  # noqa: E402
 #: Rate of the Unity recorder (rows per second of simulated time).
 RECORD_HZ = 15.0
 

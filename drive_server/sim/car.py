@@ -16,8 +16,8 @@ import math
 from dataclasses import dataclass
 
 from drive_server.sim import PHYSICS_DT_S
-# the Unity car's units (steering ±1 = ±25°) and steering response, shared with models.closedloop
-from models.vehicle import (MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S,  # noqa: F401
+# the Unity car's units (steering ±1 = ±25°) and steering response, shared with models.evaluation.closedloop
+from models.core.vehicle import (MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG, MPS_PER_MPH, STEER_RATE_DEG_S,  # noqa: F401
                             STEER_TAU_S, clamp_steering)
 WHEELBASE_M = 2.6
 DRIVE_TAU_S = 0.25            # engine response lag

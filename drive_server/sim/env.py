@@ -20,7 +20,7 @@ import numpy as np
 from drive_server.sim import LOCKSTEP_DT_S
 from drive_server.sim.conditions import Conditions
 from drive_server.sim.world import World
-from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH
+from models.core.vehicle import FRAME_HEIGHT, FRAME_WIDTH
 
 try:  # optional
     import gymnasium as _gym

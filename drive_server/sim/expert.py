@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering
+from models.core.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering
 from drive_server.sim.world import World
 
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-# The score and the 1 m rule have their one home in models.autonomy (re-exported here).
-from models.autonomy import INTERVENTION_OFFSET_M as INTERVENTION_CTE_M, INTERVENTION_PENALTY_S, autonomy_pct  # noqa: F401
+# The score and the 1 m rule have their one home in models.evaluation.autonomy (re-exported here).
+from models.evaluation.autonomy import INTERVENTION_OFFSET_M as INTERVENTION_CTE_M, INTERVENTION_PENALTY_S, autonomy_pct  # noqa: F401
 
 MODES = ("time-on-track", "autonomy")
 
@@ -28,7 +28,6 @@ class RunMetrics:
     laps: int = 0
     off_track: bool = False
     interventions: int = 0
-    frames: int = 0
     _abs_cte_sum: float = 0.0
     _speed_sum_mph: float = 0.0
     _samples: int = 0
@@ -81,5 +80,4 @@ class RunMetrics:
             "metrics_mode": self.mode,
             "track": self.track,
             "seed": self.seed,
-            "frames": int(self.frames),
         }

@@ -26,7 +26,7 @@ from functools import lru_cache
 
 from drive_server.sim.render import CAMERAS, Camera
 from drive_server.sim.track import WHEEL_POINTS_M
-from models.vehicle import STEER_RATE_DEG_S, STEER_TAU_S
+from models.core.vehicle import STEER_RATE_DEG_S, STEER_TAU_S
 
 GRAVITY_MPS2 = 9.81
 PROFILES = ("builtin", "unity")

@@ -10,7 +10,7 @@ docs/simulator-protocol.md, "Recordings"):
     OUT/IMG/center_2026_01_01_12_00_00_000.jpg   (and left_, right_), 320x160 RGB JPEG
 
     OUT/road.json           the road truth of every row, in the format of the road estimator
-                            (models.road): a JSON list, one object per CSV row in order, with
+                            (models.evaluation.road): a JSON list, one object per CSV row in order, with
                             image (center file name), offset_m (the center camera's lateral
                             offset from the road centre, + = right), heading_rad (+ = yawed
                             right of the road direction), road_width_m, confidence (1.0: exact)

@@ -29,7 +29,7 @@ import numpy as np
 
 from drive_server.sim.looks import Look, get_look
 from drive_server.sim.track import CURB_RADIUS_M, Track
-from models.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W  # the frame size's one home
+from models.core.vehicle import FRAME_HEIGHT as FRAME_H, FRAME_WIDTH as FRAME_W  # the frame size's one home
 
 log = logging.getLogger(__name__)
 

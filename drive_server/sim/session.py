@@ -28,7 +28,7 @@ from drive_server.sim.conditions import Conditions
 from drive_server.sim.metrics import MODES
 from drive_server.sim.render import encode_jpeg
 from drive_server.sim.world import World
-from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH
+from models.core.vehicle import FRAME_HEIGHT, FRAME_WIDTH
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +60,29 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
     # imported here so that drive_server.sim does not import the socket client at import time
     from drive_server.simclient import SimulatorClient
 
+    _check_arguments(mode, duration_s, realtime, conditions)
+    world = World(track, seed=seed, start_s_m=start_s_m, mode=mode, conditions=conditions)
+    video_writer = _open_video(out_dir, world) if (video and out_dir) else None
+    run = _Run(world, duration_s=duration_s, realtime=realtime, video_writer=video_writer)
+    wall0 = time.monotonic()
+    client = SimulatorClient(host, port, timeout_s=connect_timeout_s)
+    try:
+        run.open_chains(client)
+        end_reason = run.drive(client, reply_timeout_s)
+    finally:
+        client.close()
+        if video_writer is not None:
+            video_writer.release()
+    wall_s = time.monotonic() - wall0
+    result = run.result(end_reason, wall_s=wall_s, seed=seed, conditions=conditions)
+    if out_dir is not None:
+        _save_pictures(result, world, Path(out_dir), video=video_writer is not None)
+    log.info("sim run on %s: %.1f s on track, end %s, %d frames in %.1f s wall", world.track.name,
+             result["run_time_s"], end_reason, run.frames, wall_s)
+    return result
+
+
+def _check_arguments(mode: str, duration_s: float, realtime: bool, conditions: Conditions) -> None:
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if duration_s <= 0:
@@ -67,132 +90,173 @@ def drive_session(host: str, port: int, *, duration_s: float = 150.0, track: str
     if conditions.latency_ms and realtime:
         raise ValueError("latency_ms is for the lockstep clock; in realtime the server's own "
                          "thinking time is the latency")
-    world = World(track, seed=seed, start_s_m=start_s_m, mode=mode, conditions=conditions)
-    delayed = bool(world.latency_steps) and not realtime
-    frame_steps: deque[int] = deque()      # physics step of each telemetry in flight, oldest first
-    video_writer = _open_video(out_dir, world) if (video and out_dir) else None
-    car = world.car
-    replies = 0
-    frames = 0
-    stalled_chains = 0
-    end_reason = "duration"
-    wall0 = time.monotonic()
 
-    def telemetry() -> dict[str, str]:
-        nonlocal frames
-        bgr = world.frame_bgr("center")
-        if video_writer is not None:
-            video_writer.write(bgr)
-        st = car.state
-        frames += 1
-        frame_steps.append(world.step_count)
+
+class _WallClock:
+    """The realtime clock: physics follows the wall clock, and a telemetry goes out at most once
+    per rendered frame (REALTIME_FRAME_S), as in Unity."""
+
+    def __init__(self, physics_dt_s: float):
+        self.physics_dt_s = physics_dt_s
+        self.last_s = time.monotonic()
+        self.debt_s = 0.0              # wall time not yet turned into whole physics steps
+
+    def steps_due(self) -> int:
+        """Wait for the next rendered frame; the whole physics steps owed since the last call."""
+        now = time.monotonic()
+        if now - self.last_s < REALTIME_FRAME_S:
+            time.sleep(REALTIME_FRAME_S - (now - self.last_s))
+            now = time.monotonic()
+        self.debt_s += now - self.last_s
+        self.last_s = now
+        steps = int(self.debt_s / self.physics_dt_s)
+        self.debt_s -= steps * self.physics_dt_s
+        return steps
+
+
+class _Run:
+    """One drive against a server: the world, the telemetries in flight and the session's counts.
+
+    open_chains() starts Unity's two request chains; drive() answers every reply (apply its
+    command, move the world on, send the next telemetry) until the run ends; result() is the
+    metrics."""
+
+    def __init__(self, world: World, *, duration_s: float, realtime: bool, video_writer=None):
+        self.world, self.car = world, world.car
+        self.duration_s = duration_s
+        self.delayed = bool(world.latency_steps) and not realtime   # a command acts latency_ms after its frame
+        self.video_writer = video_writer
+        self.clock: _WallClock | None = None       # realtime only, started with the chains
+        self.realtime = realtime
+        self.frame_steps: deque[int] = deque()     # physics step of each telemetry in flight, oldest first
+        self.frames = 0                            # telemetries sent
+        self.replies = 0
+        self.stalled_chains = 0
+
+    def telemetry(self) -> dict[str, str]:
+        """The next telemetry: the center camera now (into the video too) and the car's state."""
+        bgr = self.world.frame_bgr("center")
+        if self.video_writer is not None:
+            self.video_writer.write(bgr)
+        st = self.car.state
+        self.frames += 1
+        self.frame_steps.append(self.world.step_count)
         return protocol.format_telemetry(st.wheel_angle_deg, st.throttle, st.speed_mph,
                                          encode_jpeg(bgr))
 
-    client = SimulatorClient(host, port, timeout_s=connect_timeout_s)
-    try:
-        first = telemetry()
-        # Unity: the first `open` (WebSocket up) sends a telemetry before the engine OPEN is
-        # read, the second `open` (engine OPEN) sends another: two chains in flight.
+    def open_chains(self, client) -> None:
+        """Connect with two request chains in flight, as Unity: the first `open` (WebSocket up)
+        sends a telemetry before the engine OPEN is read, the second `open` (engine OPEN) sends
+        another."""
+        first = self.telemetry()
         client.connect(early_telemetry=first)
         client.send_telemetry(first)
-        frames += 1
-        frame_steps.append(frame_steps[0])
-        phys_clock = time.monotonic()
-        last_frame = phys_clock
-        phys_debt_s = 0.0
+        self.frames += 1
+        self.frame_steps.append(self.frame_steps[0])
+        if self.realtime:
+            self.clock = _WallClock(self.car.dt_s)
+
+    def drive(self, client, reply_timeout_s: float) -> str:
+        """Answer the server's replies until the run ends; returns why it ended."""
         while True:
             try:
                 event, data = client.receive_command(timeout_s=reply_timeout_s)
             except TimeoutError:
-                end_reason = "timeout"
-                log.warning("no reply from %s:%s in %.1f s: ending the run", host, port, reply_timeout_s)
-                break
+                log.warning("no reply from %s:%s in %.1f s: ending the run", client.host, client.port,
+                            reply_timeout_s)
+                return "timeout"
             except ConnectionError as exc:
-                end_reason = "disconnected"
                 log.warning("server closed the connection: %s", exc)
-                break
+                return "disconnected"
             if event not in ("steer", "manual"):
                 log.debug("ignoring event %r", event)
                 continue
-            replies += 1
+            self.replies += 1
             # the oldest telemetry in flight is the one answered (the server answers in order)
-            frame_step = frame_steps.popleft() if frame_steps else world.step_count
+            frame_step = self.frame_steps.popleft() if self.frame_steps else self.world.step_count
             command = None
             if event == "steer":
-                try:
-                    command = protocol.parse_steer(data)
-                except protocol.ProtocolError as exc:
-                    # Unity's handler throws here: this chain sends no further telemetry
-                    stalled_chains += 1
-                    log.warning("bad steer (%s): this request chain stalls, as in Unity", exc)
-                    if stalled_chains >= 2:
-                        end_reason = "stalled"     # no chain left: Unity would send nothing more
-                        break
+                command = self._read_steer(data)
+                if command is None:                 # this chain sends nothing more
+                    if self.stalled_chains >= 2:
+                        return "stalled"            # no chain left: Unity would send nothing more
                     continue
-            if realtime:
-                # the old command acted while the server was thinking; telemetry goes out at
-                # most once per rendered frame
-                now = time.monotonic()
-                if now - last_frame < REALTIME_FRAME_S:
-                    time.sleep(REALTIME_FRAME_S - (now - last_frame))
-                    now = time.monotonic()
-                last_frame = now
-                phys_debt_s += now - phys_clock
-                phys_clock = now
-                steps = int(phys_debt_s / car.dt_s)
-                phys_debt_s -= steps * car.dt_s
-                for _ in range(steps):
-                    world.step_physics()
-                    if world.off_track or world.time_s >= duration_s - 1e-9:
-                        break
-                if command is not None:
-                    car.command(*command)
+            if self.clock is not None:
+                self._act_realtime(command)
             else:
-                if command is not None:
-                    if delayed:
-                        world.command_for_frame(frame_step, *command)
-                    else:
-                        car.command(*command)
-                world.advance(LOCKSTEP_DT_S)
-            if world.off_track:
-                end_reason = "off_track"
+                self._act_lockstep(command, frame_step)
+            ended = self._ended()
+            if ended:
+                return ended
+            client.send_telemetry(self.telemetry())
+
+    def _read_steer(self, data) -> tuple[float, float] | None:
+        """A steer's (steering, throttle); None when its values are not strings: Unity's handler
+        throws there, and that request chain stalls for good."""
+        try:
+            return protocol.parse_steer(data)
+        except protocol.ProtocolError as exc:
+            self.stalled_chains += 1
+            log.warning("bad steer (%s): this request chain stalls, as in Unity", exc)
+            return None
+
+    def _act_realtime(self, command) -> None:
+        """The old command acted while the server was thinking: the physics the wall clock owes
+        first, then the new command."""
+        for _ in range(self.clock.steps_due()):
+            self.world.step_physics()
+            if self._ended():
                 break
-            if world.time_s >= duration_s - 1e-9:
-                end_reason = "duration"
-                break
-            client.send_telemetry(telemetry())
-    finally:
-        client.close()
-        if video_writer is not None:
-            video_writer.release()
-    wall_s = time.monotonic() - wall0
-    result = world.metrics.summary()
-    result["frames"] = frames
-    result.update({
-        "end_reason": end_reason,
-        "replies": replies,
-        "clock": "realtime" if realtime else "lockstep",
-        "duration_s": float(duration_s),
-        "wall_time_s": round(wall_s, 3),
-        "track_length_m": round(world.track.length_m, 1),
-        **conditions.as_metrics(),     # "actuation_latency_ms": the server's summary has a "latency_ms"
-        "car_profile": world.profile.name,     # the one driven (the track's when not asked for)
-        "sliding_s": round(car.slide_steps * car.dt_s, 2),
-    })
-    if result["seed"] is None:
-        result["seed"] = seed
-    if out_dir is not None:
-        from drive_server.sim.picture import save_run_picture
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        png = save_run_picture(world.track, world.metrics.path, out / "sim_track.png", result)
-        result["png"] = str(png)
-        if video_writer is not None:
-            result["video"] = str(out / "sim_center.mp4")
-    log.info("sim run on %s: %.1f s on track, end %s, %d frames in %.1f s wall", world.track.name,
-             result["run_time_s"], end_reason, frames, wall_s)
-    return result
+        if command is not None:
+            self.car.command(*command)
+
+    def _act_lockstep(self, command, frame_step: int) -> None:
+        """The command (at once, or latency_ms after its frame), then LOCKSTEP_DT_S of world."""
+        if command is not None:
+            if self.delayed:
+                self.world.command_for_frame(frame_step, *command)
+            else:
+                self.car.command(*command)
+        self.world.advance(LOCKSTEP_DT_S)
+
+    def _ended(self) -> str | None:
+        """'off_track', 'duration' (duration_s of simulated time), or None while the run goes on."""
+        if self.world.off_track:
+            return "off_track"
+        if self.world.time_s >= self.duration_s - 1e-9:
+            return "duration"
+        return None
+
+    def result(self, end_reason: str, *, wall_s: float, seed: int | None, conditions: Conditions) -> dict:
+        """The world's metrics (time on track, cross-track error, ...) and the session's own."""
+        world, car = self.world, self.car
+        result = world.metrics.summary()
+        result["frames"] = self.frames
+        result.update({
+            "end_reason": end_reason,
+            "replies": self.replies,
+            "clock": "realtime" if self.realtime else "lockstep",
+            "duration_s": float(self.duration_s),
+            "wall_time_s": round(wall_s, 3),
+            "track_length_m": round(world.track.length_m, 1),
+            **conditions.as_metrics(),     # "actuation_latency_ms": the server's summary has a "latency_ms"
+            "car_profile": world.profile.name,     # the one driven (the track's when not asked for)
+            "sliding_s": round(car.slide_steps * car.dt_s, 2),
+        })
+        if result["seed"] is None:
+            result["seed"] = seed
+        return result
+
+
+def _save_pictures(result: dict, world: World, out: Path, video: bool) -> None:
+    """The top-down picture of the driven path into out (and the video's path): result's png, video."""
+    from drive_server.sim.picture import save_run_picture
+
+    out.mkdir(parents=True, exist_ok=True)
+    png = save_run_picture(world.track, world.metrics.path, out / "sim_track.png", result)
+    result["png"] = str(png)
+    if video:
+        result["video"] = str(out / "sim_center.mp4")
 
 
 def _open_video(out_dir: str | Path, world: World):

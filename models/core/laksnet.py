@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from models.preprocess import ROAD_CROP_ROWS, PreprocessSpec
-from models.registry import register_model
+from models.core.preprocess import ROAD_CROP_ROWS, PreprocessSpec
+from models.core.registry import register_model
 
 LAKSNET_PREPROCESS = PreprocessSpec(*ROAD_CROP_ROWS, resize_height=66, resize_width=200,
                                     color_space="rgb")

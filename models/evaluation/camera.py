@@ -6,12 +6,12 @@ car stood somewhere else nearby: shifted sideways, moved forward, or yawed. Poin
 horizon is treated as far away and moves with the yaw only (the two maps agree at the horizon,
 so the seam is continuous). The hood rows at the bottom belong to the car and are kept as
 recorded. This is NVIDIA's DAVE-2 view synthesis ("End to End Learning for Self-Driving Cars",
-2016), used here by the real-frame closed loop (models.closedloop) and by training's viewpoint
-augmentation (models.augment), with one calibration for both.
+2016), used here by the real-frame closed loop (models.evaluation.closedloop) and by training's viewpoint
+augmentation (models.training.augment), with one calibration for both.
 
 Frames: the car frame has X to the right, Y down, Z forward, origin at the camera; a pose is
 (lateral_m to the right, forward_m, yaw_rad to the right = clockwise seen from above). The
-calibration (`UNITY_CAMERA`) was measured on real recordings by models.calibrate: the left and
+calibration (`UNITY_CAMERA`) was measured on real recordings by models.evaluation.calibrate: the left and
 right cameras are the center camera moved sideways, so warping the center frame to their
 offset must reproduce them; consecutive center frames give the scale (the car moves
 speed x dt forward between them).
@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from models.preprocess import FRAME_HEIGHT, FRAME_WIDTH
+from models.core.preprocess import FRAME_HEIGHT, FRAME_WIDTH
 
 CALIBRATION_FILE = Path(__file__).with_name("unity_camera.json")
 
@@ -234,7 +234,7 @@ def _warp_split(src, out, far_buf, H_road, H_far, road_rows, far_rows, ground) -
 
 def _frame_from_model(spec, model_hw: tuple[int, int]) -> np.ndarray:
     """3x3 map from model-image pixel coordinates to 320x160 frame pixel coordinates (the
-    crop and resize of models.preprocess.crop_resize, pixel centers aligned)."""
+    crop and resize of models.core.preprocess.crop_resize, pixel centers aligned)."""
     h, w = model_hw
     sx = (spec.crop_right - spec.crop_left) / w
     sy = (spec.crop_bottom - spec.crop_top) / h
@@ -286,5 +286,5 @@ def _load_defaults() -> tuple[CameraModel, float]:
 
 
 #: The Unity camera and the car's effective wheelbase (yaw rate vs steering), measured by
-#: models.calibrate and shipped in models/unity_camera.json.
+#: models.evaluation.calibrate and shipped in models/evaluation/unity_camera.json.
 UNITY_CAMERA, UNITY_WHEELBASE_M = _load_defaults()

@@ -1,9 +1,9 @@
 """The pilot: checkpoint -> steering for one camera frame.
 
-Preprocessing is the checkpoint's own PreprocessSpec applied by models.preprocess (the same
+Preprocessing is the checkpoint's own PreprocessSpec applied by models.core.preprocess (the same
 functions training uses); the pilot has no crop, resize or color order of its own.
 Two runtimes give the same steering (tests check it): plain torch, and ONNX Runtime on a graph
-exported in memory from the checkpoint (models.export), which is several times faster on a CPU;
+exported in memory from the checkpoint (models.core.export), which is several times faster on a CPU;
 its per-frame path decodes straight to what the crop needs and feeds the uint8 model image,
 in a buffer reused for every frame, to a graph that does the normalization itself.
 """
@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.checkpoint import CheckpointError, load_checkpoint
-from models.preprocess import (FrameToModelImage, PreprocessSpec, check_jpeg_header, crop_resize, decode_jpeg,
+from models.core.checkpoint import CheckpointError, load_checkpoint
+from models.core.preprocess import (FrameToModelImage, PreprocessSpec, check_jpeg_header, crop_resize, decode_jpeg,
                                to_input_tensor)
-from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH, clamp_steering
+from models.core.vehicle import FRAME_HEIGHT, FRAME_WIDTH, clamp_steering
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ class Pilot:
         return ort.InferenceSession(onnx_bytes, sess_options=opts, providers=providers)
 
     def _build_onnx(self) -> None:
-        from models.export import OUTPUT_NAME, UINT8_INPUT_NAME, add_uint8_input, export_checkpoint
+        from models.core.export import OUTPUT_NAME, UINT8_INPUT_NAME, add_uint8_input, export_checkpoint
 
         started = time.perf_counter()
         self._onnx_float = export_checkpoint(self.checkpoint)
@@ -163,7 +163,7 @@ class Pilot:
 
     def predict_frame(self, rgb: np.ndarray) -> float:
         """Clamped steering for one decoded 160x320x3 uint8 RGB camera frame: the same
-        preprocessing and inference as predict_jpeg, after the decode (models.closedloop feeds
+        preprocessing and inference as predict_jpeg, after the decode (models.evaluation.closedloop feeds
         it synthesized views)."""
         raw = self._infer_model_image(crop_resize(rgb, self.spec)[None])
         if not math.isfinite(raw):
@@ -173,7 +173,7 @@ class Pilot:
     def predict_jpeg(self, jpeg: bytes) -> Prediction:
         """Decode, preprocess and predict one frame, with the time of each stage.
 
-        Raises models.preprocess.ImageDecodeError for bytes that are not a 320x160 JPEG; the
+        Raises models.core.preprocess.ImageDecodeError for bytes that are not a 320x160 JPEG; the
         header is checked before anything is decoded (check_jpeg_header).
         """
         t0 = time.perf_counter()
@@ -240,7 +240,7 @@ def check_drives(checkpoint, steer) -> None:
 
 
 def load_checkpoint_clearly(path: str | Path, device: str = "cpu"):
-    """models.checkpoint.load_checkpoint, with any failure reported as one CheckpointError
+    """models.core.checkpoint.load_checkpoint, with any failure reported as one CheckpointError
     (torch.load raises struct.error, for instance, on a tiny junk file)."""
     try:
         return load_checkpoint(path, device=device)

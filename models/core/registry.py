@@ -13,17 +13,17 @@ from typing import TYPE_CHECKING, Callable
 if TYPE_CHECKING:
     import torch.nn as nn
 
-    from models.preprocess import PreprocessSpec
+    from models.core.preprocess import PreprocessSpec
 
 # Every module that registers architectures, with the names it registers (a name's module is
 # imported on first use; list_models imports them all). tests/test_models_registry.py checks that
 # this table and the registrations agree.
 ARCH_MODULES: dict[str, tuple[str, ...]] = {
-    "models.laksnet": ("laksnet",),
-    "models.nvidia": ("nvidia",),
-    "models.ablations": ("ablation_7conv_3x3", "ablation_5conv_5x5", "ablation_5conv_3x7x7_2x5x5",
+    "models.core.laksnet": ("laksnet",),
+    "models.core.nvidia": ("nvidia",),
+    "models.core.ablations": ("ablation_7conv_3x3", "ablation_5conv_5x5", "ablation_5conv_3x7x7_2x5x5",
                          "ablation_3conv_7x7", "ablation_3conv_3x3"),
-    "models.backbones": ("alexnet", "googlenet", "mobilenet_v2", "resnet50", "resnext50", "resnet101",
+    "models.core.backbones": ("alexnet", "googlenet", "mobilenet_v2", "resnet50", "resnext50", "resnet101",
                          "squeezenet", "densenet201", "xception", "nasnetlarge"),
 }
 

@@ -20,8 +20,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from models.laksnet import LAKSNET_PREPROCESS
-from models.registry import register_model
+from models.core.laksnet import LAKSNET_PREPROCESS
+from models.core.registry import register_model
 
 WIDTHS = (16, 32, 64, 64)
 POOLED_LAYERS = 4

@@ -1,6 +1,6 @@
 """NVIDIA's DAVE-2 autonomy score and its intervention rule: the one home of both, shared by
 the built-in simulator's run metrics (drive_server.sim.metrics) and the real-frame closed loop
-(models.closedloop). Torch-free.
+(models.evaluation.closedloop). Torch-free.
 
 An intervention happens when the car is more than INTERVENTION_OFFSET_M from the path it should
 follow; each one costs INTERVENTION_PENALTY_S of human driving (the paper's 6 s), so

@@ -4,8 +4,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from models.preprocess import ROAD_CROP_ROWS, PreprocessSpec
-from models.registry import register_model
+from models.core.preprocess import ROAD_CROP_ROWS, PreprocessSpec
+from models.core.registry import register_model
 
 NVIDIA_PREPROCESS = PreprocessSpec(*ROAD_CROP_ROWS, color_space="rgb")
 

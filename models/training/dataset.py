@@ -1,21 +1,21 @@
 """Training samples from recordings: camera choice, split by time, decode-once cache, augmentation.
 
-- Each JPEG is decoded ONCE with models.preprocess.read_image and cropped/resized with
+- Each JPEG is decoded ONCE with models.core.preprocess.read_image and cropped/resized with
   crop_resize into one uint8 array (N, h, w, 3) (about 40 KB per LaksNet image); batches become
   float only at the end, through to_input_tensor. `cache=False` decodes per sample instead
   (benchmarks/bench_train_cache.py compares the two). With `cache_dir`, the decoded images are
-  kept on disk instead (models.cache: memory-mapped, keyed by preprocessing spec and image hash),
+  kept on disk instead (models.training.cache: memory-mapped, keyed by preprocessing spec and image hash),
   so they need not fit in RAM and the next run decodes nothing.
 - Side cameras: the left image is labelled steering + correction, the right one steering -
   correction (seen from the left camera, the car must steer right to get back to the center).
 - Labels anchored on the road (`road=` in make_samples, `--label-anchor road` in training): where
   a frame's road-relative pose is known (REC/road.json, written by the built-in simulator's
-  recorder as exact truth and by the road estimator models.road for Unity recordings: one object
+  recorder as exact truth and by the road estimator models.evaluation.road for Unity recordings: one object
   per CSV row with `image`, `offset_m`, `heading_rad`, `road_width_m`, `confidence`), the center
   image is labelled with the steering that brings the car back to the road's centre line,
   corrective_steering(feed-forward, offset, heading), the side cameras with their offset added
   (geometric, whatever --side-labels says), and each synthesized view with its own shift added
-  (models.augment.Anchor). The feed-forward is the driver's (smoothed) steering. Frames without
+  (models.training.augment.Anchor). The feed-forward is the driver's (smoothed) steering. Frames without
   truth keep the driver-anchored labels (`road_unknown="driver"`) or are left out ("drop").
 - Split by time: neighbouring frames at 15 Hz are near-duplicates, so a random split leaks.
   split_by_time cuts each recording into contiguous blocks of `block_rows` rows, sends every
@@ -35,11 +35,11 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from models.augment import Anchor, AugmentConfig, anchored_steering, augment
-from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
-from models.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
-from models.recordings import RecordingRow
-from models.vehicle import corrective_steering
+from models.training.augment import Anchor, AugmentConfig, anchored_steering, augment
+from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
+from models.core.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
+from models.recordings.drivelog import RecordingRow
+from models.core.vehicle import corrective_steering
 
 log = logging.getLogger(__name__)
 
@@ -131,7 +131,7 @@ def read_road_json(path: str | Path, rows: list[RecordingRow] | None = None,
 
 
 def road_truth(recordings, road_json: list[str] | None = None) -> dict[tuple[str, int], RoadPose | None]:
-    """{(recording name, row index): RoadPose or None} for recordings (models.recordings.Recording).
+    """{(recording name, row index): RoadPose or None} for recordings (models.recordings.drivelog.Recording).
     road_json: one path per recording, in order; by default each recording's own REC/road.json.
     A recording without one contributes unknown rows (with a warning)."""
     road_json = list(road_json or [])
@@ -194,7 +194,7 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
     With side_offset_m and return_distance_m the side labels are geometric instead: the
     left/right cameras are the center one moved side_offset_m sideways, so their label is the
     steering that brings a car standing there back to the path within return_distance_m
-    (models.vehicle.corrective_steering, the viewpoint augmentation's rule).
+    (models.core.vehicle.corrective_steering, the viewpoint augmentation's rule).
 
     With `road` (road_truth()), rows whose road pose is known are labelled toward the road's
     centre line (see the module docstring; side cameras at side_offset_m, default the calibrated
@@ -277,7 +277,7 @@ class SteeringDataset(Dataset):
         self.cached = cache
         self.frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
         if cache and cache_dir is not None:
-            from models.cache import FrameCache
+            from models.training.cache import FrameCache
             store, ok = FrameCache(cache_dir, spec, verify=cache_verify).load([s.path for s in samples], progress)
             self.images = store.take(np.flatnonzero(ok))
             samples = [s for s, good in zip(samples, ok) if good]

@@ -8,10 +8,10 @@ new uint8 image plus the adjusted steering. Geometric amounts are given in pixel
 - viewpoint (the default geometric augmentation, NVIDIA DAVE-2's): with probability
   `view_prob`, the view from a pose shifted sideways by up to +-`view_lateral_m` and yawed by
   up to +-`view_yaw_rad`, synthesized with the calibrated ground-plane homography of the
-  Unity camera (models.camera.warp_model_image, the same geometry the real-frame closed loop
+  Unity camera (models.evaluation.camera.warp_model_image, the same geometry the real-frame closed loop
   drives on), labelled with the steering that returns the car to the path within
-  `return_distance_m` (models.vehicle.corrective_steering). With an `Anchor` (labels anchored
-  on the road, models.dataset), the view's pose is added to the frame's own pose relative to
+  `return_distance_m` (models.core.vehicle.corrective_steering). With an `Anchor` (labels anchored
+  on the road, models.training.dataset), the view's pose is added to the frame's own pose relative to
   the road centre and the label brings the car back to the road's centre line instead:
   corrective_steering(feedforward, view lateral + frame lateral, view yaw + frame yaw).
 - flip: mirror left/right, steering -> -steering (probability `flip_prob`).
@@ -33,8 +33,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from models.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, warp_model_image
-from models.vehicle import corrective_steering
+from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, warp_model_image
+from models.core.vehicle import corrective_steering
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """One place for image decoding and model-input preprocessing.
 
-Training (models.dataset) and serving (models.pilot, used by drive_server and models.closedloop) both call these functions, and the
+Training (models.training.dataset) and serving (models.core.pilot, used by drive_server and models.evaluation.closedloop) both call these functions, and the
 PreprocessSpec travels inside every checkpoint, so the crop, resize, color order and
 normalization a model was trained with are exactly the ones it drives with.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from models.vehicle import FRAME_HEIGHT, FRAME_WIDTH  # noqa: F401  (re-exported: the frame size lives in models.vehicle)
+from models.core.vehicle import FRAME_HEIGHT, FRAME_WIDTH  # noqa: F401  (re-exported: the frame size lives in models.core.vehicle)
 #: The road in a 160x320 simulator frame: rows [65, 135), below the horizon and above the hood
 #: (LaksNet, NVIDIA and the backbones all crop these rows).
 ROAD_CROP_ROWS = (65, 135)
@@ -95,7 +95,7 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     evaluation) and frames received over the socket both go through here (or through
     FrameToModelImage, tested to give the same pixels), so they give identical arrays. Two other
     places call cv2.imdecode themselves: the reports' frame views (drive_server.reporting,
-    pictures for people) and the JPEG-artefact augmentation (models.augment), which decodes the
+    pictures for people) and the JPEG-artefact augmentation (models.training.augment), which decodes the
     training image it has just re-encoded.
     """
     if not data:

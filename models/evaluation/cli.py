@@ -1,4 +1,4 @@
-"""What the report commands (models.closedloop, models.feedback) share: check the inputs, run,
+"""What the report commands (models.evaluation.closedloop, models.evaluation.feedback) share: check the inputs, run,
 print a Markdown table, optionally write the results as JSON; one-line errors with exit status 2."""
 from __future__ import annotations
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from models.preprocess import ROAD_CROP_ROWS, PreprocessSpec
-from models.registry import register_model
+from models.core.preprocess import ROAD_CROP_ROWS, PreprocessSpec
+from models.core.registry import register_model
 
 IMAGENET_MEAN_255 = (0.485 * 255, 0.456 * 255, 0.406 * 255)
 IMAGENET_STD_255 = (0.229 * 255, 0.224 * 255, 0.225 * 255)

@@ -1,7 +1,7 @@
 """Disk-backed decode-once cache of preprocessed model images (memory-mapped uint8 arrays).
 
 Every camera JPEG goes once through the project's one decoder and crop/resize
-(`models.preprocess.decode_jpeg` + `crop_resize`), and the uint8 (h, w, 3) result is kept on disk,
+(`models.core.preprocess.decode_jpeg` + `crop_resize`), and the uint8 (h, w, 3) result is kept on disk,
 keyed by the preprocessing spec and the SHA-1 of the JPEG's bytes. The second epoch, and the
 second run, read no JPEG at all: a small database remembers each file's hash by (path, size,
 modification time), and the frames are read back from memory-mapped arrays (the operating
@@ -60,8 +60,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from models import preprocess
-from models.preprocess import ImageDecodeError, PreprocessSpec
+from models.core import preprocess
+from models.core.preprocess import ImageDecodeError, PreprocessSpec
 
 try:  # POSIX; elsewhere the atomic renames still keep the cache whole, but builds are not serialized
     import fcntl

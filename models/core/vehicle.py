@@ -2,7 +2,7 @@
 of the 25 degree wheel, the 30 mph top speed, the 320x160 frame, the steering clamp and the
 steering actuator (torch-free: the drive server's wire path imports it). Shared by the wire
 format (drive_server.protocol), the built-in simulator (drive_server.sim), the reports, the
-preprocessing (models.preprocess re-exports the frame size) and the real-frame closed loop.
+preprocessing (models.core.preprocess re-exports the frame size) and the real-frame closed loop.
 
 Steering on the wire and in recordings is normalized: +-1 = +-25 degrees of wheel angle,
 + = right. The wheel follows the command with a first-order lag and a rate limit, integrated

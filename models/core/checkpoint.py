@@ -13,8 +13,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from models.preprocess import PreprocessSpec
-from models.registry import create_model
+from models.core.preprocess import PreprocessSpec
+from models.core.registry import create_model
 
 CHECKPOINT_FORMAT = "laksnet-drive-checkpoint"
 CHECKPOINT_VERSION = 1

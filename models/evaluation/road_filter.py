@@ -1,0 +1,151 @@
+"""The road estimator's time filter: per-frame readings of the camera's offset from the road's
+centre and its heading, smoothed over a recording with the car's own motion (a Kalman filter
+forward in time, then a Rauch-Tung-Striebel pass backward; models.evaluation.road.smooth).
+
+State: offset d (m, + right of the centre) and heading psi (rad, + yawed right of the road).
+Motion between rows: d += v dt sin(psi), psi += v dt tan(steering angle) / wheelbase; what the
+road's own curvature and the driver do besides is process noise.
+
+What a frame reads, and how wrong it can be: the painted lines are seen 3-12 m ahead, so a
+frame knows where the road's centre passes a few metres ahead (`reference_m`) much better than
+the direction it runs in; extrapolating to the camera multiplies a heading error by that
+distance. On the training recordings' side cameras (left and right minus centre, which must read
+the cameras' known spacing) the error of a reading's offset grew by 2.4 m per radian of its
+heading error, and its heading errors were about 0.08 rad: a reading is therefore taken as two
+independent measurements, the centre's position at `reference_m` ahead (`position_sd_m`) and the
+heading (`heading_sd_rad`, set wider than measured so that it comes mostly from how the position
+moves as the car drives, v sin psi). The settings were chosen on the train-role recordings' side
+cameras (03, 05, 06, 08-11, 13, 14), not on the held-out ones.
+
+Frames of a car that stands still or crawls repeat the same view and the same misreading: a
+reading after the first of a run counts for at most as much as `independent_m` of travel (its
+variance is multiplied by independent_m / distance since the previous row), so a parked car's
+frames do not average their common error away and stay uncertain.
+
+Readings far from the prediction (Mahalanobis distance > `gate_sigma`) are rejected, and where
+many are (a share r of the readings within `ambiguity_rows` rows), the frames see two roads (a
+lake road's yellow line or the outer line of the pale shoulder beyond it, a jungle lane or the
+whole road): the offset's deviation is multiplied by 1 + `ambiguity_gain` r. After
+`max_coast_s` without an accepted reading the filter stops (unknown) and restarts on the next
+reading. The result per row is the smoothed (offset, heading) and the offset's standard deviation;
+models.evaluation.road turns that deviation into the confidence and the unknown rows.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RoadFilter:
+    wheelbase_m: float = 2.87           # Unity's car (wheel positions, Car.prefab)
+    reference_m: float = 3.0            # a reading's position is taken this far ahead of the camera
+    position_sd_m: float = 0.10         # a reading's centre position there
+    heading_sd_rad: float = 0.15        # a reading's heading (mostly left to the motion)
+    drift_m_per_s: float = 0.3          # unmodelled lateral motion
+    turn_rad_per_s: float = 0.05        # unmodelled heading change (the road's own curvature)
+    independent_m: float = 1.0          # travel after which a frame's misreading is a new one
+    gate_sigma: float = 3.0
+    max_coast_s: float = 0.4
+    ambiguity_rows: int = 10            # rows each side over which rejected readings are counted
+    ambiguity_gain: float = 4.0         # sd *= 1 + gain * (share of readings there the filter rejected)
+
+    def _Q(self, dt: float) -> np.ndarray:
+        return np.diag([(self.drift_m_per_s * dt) ** 2, (self.turn_rad_per_s * dt) ** 2])
+
+    def _step(self, x: np.ndarray, v: float, dt: float, steer: float) -> tuple[np.ndarray, np.ndarray]:
+        """(the state after one row, the Jacobian of that motion)."""
+        F = np.array([[1.0, v * dt * math.cos(x[1])], [0.0, 1.0]])
+        return np.array([x[0] + v * dt * math.sin(x[1]), x[1] + v * dt * math.tan(steer) / self.wheelbase_m]), F
+
+    def smooth(self, offsets_m: np.ndarray, headings_rad: np.ndarray, weights: np.ndarray,
+               speeds_mps: np.ndarray, steer_rad: np.ndarray, dts_s: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(offset, heading, offset sd) per row, NaN where unknown. Readings: offsets_m NaN where
+        the frame was unknown; weights (0..1, the reading's own confidence) divide its variance;
+        dts_s[i] is the time from row i-1 to row i."""
+        n = len(offsets_m)
+        zr = self.reference_m
+        H = np.array([[1.0, zr], [0.0, 1.0]])           # state -> (position ahead, heading)
+        H_inv = np.linalg.inv(H)
+        R0 = np.diag([self.position_sd_m ** 2, self.heading_sd_rad ** 2])
+        xf: list = [None] * n
+        Pf: list = [None] * n
+        xp: list = [None] * n
+        Pp: list = [None] * n
+        Fs: list = [None] * n
+        seg = np.full(n, -1)
+        accepted = np.zeros(n, bool)
+        x = P = None
+        since = math.inf
+        segment = -1
+        for i in range(n):
+            v, dt = float(speeds_mps[i]), float(dts_s[i])
+            if x is not None:
+                since += dt
+                if since > self.max_coast_s:
+                    x = P = None
+                else:
+                    x, Fs[i] = self._step(x, v, dt, float(steer_rad[i]))
+                    P = Fs[i] @ P @ Fs[i].T + self._Q(dt)
+                    xp[i], Pp[i] = x, P
+            if math.isfinite(offsets_m[i]):
+                y = np.array([offsets_m[i] + zr * headings_rad[i], headings_rad[i]])
+                Rm = R0 / max(float(weights[i]), 0.1)
+                if x is None:
+                    x, P = H_inv @ y, H_inv @ Rm @ H_inv.T
+                    since, segment, accepted[i] = 0.0, segment + 1, True
+                    xp[i] = None
+                else:
+                    Rm = Rm * max(1.0, self.independent_m / max(v * dt, 1e-3))
+                    r = y - H @ x
+                    S = H @ P @ H.T + Rm
+                    if float(r @ np.linalg.solve(S, r)) <= self.gate_sigma ** 2:
+                        K = P @ H.T @ np.linalg.inv(S)
+                        x, P = x + K @ r, (np.eye(2) - K @ H) @ P
+                        since, accepted[i] = 0.0, True
+            if x is not None:
+                xf[i], Pf[i], seg[i] = x, P, segment
+        xs, Ps = list(xf), list(Pf)
+        for i in range(n - 2, -1, -1):           # Rauch-Tung-Striebel, within each run
+            if xf[i] is None or xp[i + 1] is None or seg[i] != seg[i + 1]:
+                continue
+            C = Pf[i] @ Fs[i + 1].T @ np.linalg.inv(Pp[i + 1])
+            xs[i] = xf[i] + C @ (xs[i + 1] - xp[i + 1])
+            Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i + 1]) @ C.T
+        self._coast_back(xs, Ps, accepted, speeds_mps, steer_rad, dts_s)
+        read = np.isfinite(offsets_m)
+        if self.ambiguity_rows > 0 and self.ambiguity_gain > 0:
+            k = np.ones(2 * self.ambiguity_rows + 1)
+            n_read = np.convolve(read.astype(float), k, mode="same")
+            n_rej = np.convolve((read & ~accepted).astype(float), k, mode="same")
+            inflate = 1.0 + self.ambiguity_gain * n_rej / np.maximum(n_read, 1.0)
+        else:
+            inflate = np.ones(n)
+        off = np.full(n, np.nan)
+        hdg = np.full(n, np.nan)
+        sd = np.full(n, np.nan)
+        for i in range(n):
+            if xs[i] is not None:
+                off[i], hdg[i], sd[i] = xs[i][0], xs[i][1], inflate[i] * math.sqrt(max(Ps[i][0, 0], 0.0))
+        return off, hdg, sd
+
+    def _coast_back(self, xs, Ps, accepted, speeds_mps, steer_rad, dts_s) -> None:
+        """Rows just before a run's first reading (up to max_coast_s) get its pose driven back."""
+        n = len(xs)
+        for i in range(n - 2, -1, -1):
+            if xs[i] is not None or xs[i + 1] is None:
+                continue
+            j, t = i + 1, float(dts_s[i + 1])
+            while j < n and not accepted[j]:
+                j += 1
+                t += float(dts_s[j]) if j < n else 0.0
+            if j >= n or t > self.max_coast_s:
+                continue
+            v, dt = float(speeds_mps[i + 1]), float(dts_s[i + 1])
+            x1 = xs[i + 1]
+            xs[i] = np.array([x1[0] - v * dt * math.sin(x1[1]),
+                              x1[1] - v * dt * math.tan(float(steer_rad[i + 1])) / self.wheelbase_m])
+            Ps[i] = Ps[i + 1] + self._Q(dt)

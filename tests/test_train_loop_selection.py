@@ -1,0 +1,72 @@
+"""Epoch selection by the real-frame closed loop at the server's speed, judged by the road
+(models.training.train --loop-data --loop-speed-mph --loop-road-json --loop-judge): each epoch's
+score is in the checkpoint's history and the curve, the best epoch by that judge is the one kept,
+and options that cannot work are refused before any data is read."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import pytest
+
+from models.core.checkpoint import read_checkpoint_dict
+from models.evaluation.road import estimate_recording, write_json
+from models.recordings.drivelog import read_recording
+from models.training.augment import AugmentConfig
+from models.training.learning_curve import curve_path, read_curve
+from models.training.train import TrainConfig, main, run_training
+
+FIX = Path(__file__).parent / "fixtures"
+LOOP = [FIX / "lake_w_10", FIX / "jungle_a_20"]
+
+
+def _road_json(tmp: Path) -> list[str]:
+    out = []
+    for rec in LOOP:
+        path = tmp / f"{rec.name}.road.json"
+        write_json(estimate_recording(rec), read_recording(rec).rows, path)
+        out.append(str(path))
+    return out
+
+
+def test_epochs_are_scored_at_10_mph_by_the_road_judge_and_the_best_is_kept(tmp_path):
+    road = _road_json(tmp_path)
+    out = tmp_path / "sel.pt"
+    config = TrainConfig(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=2, batch_size=16, out=str(out),
+                         seed=1, val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig(view_prob=0.5),
+                         threads=1, progress=False, plot=False, loop_data=[str(p) for p in LOOP],
+                         loop_speed_mph=10.0, loop_road_json=road, loop_judge="road_centre")
+    assert run_training(config).finished
+    prov = read_checkpoint_dict(out)["provenance"]
+    assert "road_centre judge" in prov["selected_by"] and "10 mph" in prov["selected_by"]
+    scores = [h["closed_loop"] for h in prov["history"]]
+    assert len(scores) == 2
+    for s in scores:
+        assert s["judge"] == "road_centre" and s["speed_mph"] == 10.0 and s["km"] > 0
+        # km is stored rounded to 1 m; the rate uses the unrounded distance
+        assert s["interventions_per_km"] == pytest.approx(s["interventions"] / s["km"], rel=0.0006 / s["km"])
+        assert set(s["per_recording"]) == {p.name for p in LOOP}
+        for rec in s["per_recording"].values():     # every judge's rate, side by side
+            assert set(rec["per_km"]) == {"driver_path", "road_centre", "road_departure"}
+        # the selecting count is the road-centre judge's, summed over the recordings
+        assert s["interventions"] == sum(r["interventions"] for r in s["per_recording"].values())
+    rates = [s["interventions_per_min"] for s in scores]
+    assert prov["best_epoch"] == 1 + rates.index(min(rates))
+    curve = read_curve(curve_path(out))
+    assert [c["closed_loop"]["judge"] for c in curve] == ["road_centre", "road_centre"]
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--loop-judge", "road_centre"], "needs --loop-road-json"),
+    (["--loop-judge", "lane"], "--loop-judge 'lane'"),
+    (["--loop-road-json", "a.json"], "1 files for 2 --loop-data recordings"),
+    (["--loop-speed-mph", "45"], "--loop-speed-mph 45: must be in (0, 30]"),
+])
+def test_loop_options_that_cannot_work_are_one_line_errors(tmp_path, caplog, extra, message):
+    argv = ["--data", str(FIX / "lake_a_40"), "--epochs", "1", "--out", str(tmp_path / "x.pt"), "--no-progress",
+            "--loop-data", *map(str, LOOP), *extra]
+    with caplog.at_level(logging.ERROR):
+        assert main(argv) == 2
+    assert message in caplog.text
+    assert not (tmp_path / "x.pt").exists()
+    assert "Traceback" not in caplog.text
