@@ -220,4 +220,23 @@ def test_tiny_training_run_with_road_anchored_labels(tmp_path):
     assert train_main(common + ["--road-unknown", "drop", "--out", str(out2)]) == 0
     p2 = load_checkpoint(out2).provenance
     assert p2["train_samples"] == p2["road_truth_samples"] == 3 * known
+    # poses below --road-min-confidence (the fixture's are all 0.9) count as unknown: driver labels
+    out3 = tmp_path / "confident.pt"
+    assert train_main(common + ["--road-min-confidence", "0.95", "--out", str(out3)]) == 0
+    p3 = load_checkpoint(out3).provenance
+    assert p3["road_min_confidence"] == 0.95 and p3["road_truth_samples"] == 0 and p3["train_samples"] == 3 * 40
     assert UNITY_CAMERA.side_offset_m > 0
+
+
+def test_road_truth_below_the_minimum_confidence_is_unknown(tmp_path):
+    rec = read_recording(FIX / "lake_w_10")
+    confidences = [0.3, 0.5, 0.79, 0.8, 0.95] * (len(rec.rows) // 5 + 1)
+    entries = [{"image": r.center.name, "offset_m": 0.2, "heading_rad": 0.0, "road_width_m": 8.0,
+                "confidence": confidences[i]} for i, r in enumerate(rec.rows)]
+    (tmp_path / "road.json").write_text(json.dumps(entries))
+    everything = road_truth([rec], [str(tmp_path / "road.json")])
+    confident = road_truth([rec], [str(tmp_path / "road.json")], min_confidence=0.8)
+    assert all(pose is not None for pose in everything.values())
+    known = {k[1] for k, pose in confident.items() if pose is not None}
+    assert known == {r.row_index for r in rec.rows if confidences[r.row_index] >= 0.8}
+    assert all(pose.confidence >= 0.8 for pose in confident.values() if pose is not None)

@@ -130,9 +130,11 @@ def read_road_json(path: str | Path, rows: list[RecordingRow] | None = None,
     return poses
 
 
-def road_truth(recordings, road_json: list[str] | None = None) -> dict[tuple[str, int], RoadPose | None]:
+def road_truth(recordings, road_json: list[str] | None = None,
+               min_confidence: float = 0.0) -> dict[tuple[str, int], RoadPose | None]:
     """{(recording name, row index): RoadPose or None} for recordings (models.recordings.drivelog.Recording).
     road_json: one path per recording, in order; by default each recording's own REC/road.json.
+    Poses less confident than min_confidence are unknown (None).
     A recording without one contributes unknown rows (with a warning)."""
     road_json = list(road_json or [])
     if road_json and len(road_json) != len(recordings):
@@ -148,7 +150,7 @@ def road_truth(recordings, road_json: list[str] | None = None) -> dict[tuple[str
                 raise ValueError(f"{path}: no such road truth file")
             log.warning("%s has no %s: its frames have no road truth", rec.root, ROAD_JSON_NAME)
             continue
-        poses = read_road_json(path, rec.rows)
+        poses = read_road_json(path, rec.rows, min_confidence)
         known = 0
         for r in rec.rows:
             out[(rec.name, r.row_index)] = poses.get(r.row_index)

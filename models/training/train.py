@@ -109,6 +109,7 @@ class TrainConfig:
     label_anchor: str = "driver"             # "road": corrective labels toward the road centre (REC/road.json)
     road_json: list[str] = field(default_factory=list)   # one road truth file per --data (default REC/road.json)
     road_unknown: str = "driver"             # frames without road truth: "driver" labels, or "drop"
+    road_min_confidence: float = 0.0         # road poses less confident than this count as unknown
     loop_data: list[str] = field(default_factory=list)   # held-out recordings: select the epoch by the
                                              # real-frame closed loop's interventions per minute
     loop_speed_mph: float | None = None      # the loop's speed (the server's 10 mph); None: the recorded speed
@@ -339,7 +340,8 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
         raise ValueError(f"side_labels must be 'constant' or 'geometric', got {config.side_labels!r}")
     if config.label_anchor not in LABEL_ANCHORS:
         raise ValueError(f"label_anchor must be one of {LABEL_ANCHORS}, got {config.label_anchor!r}")
-    road = road_truth(read_recordings(config.data), config.road_json) if config.label_anchor == "road" else None
+    road = road_truth(read_recordings(config.data), config.road_json,
+                      config.road_min_confidence) if config.label_anchor == "road" else None
     train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
                                  config.keep_zero_fraction, config.seed, side_offset_m=side_offset,
                                  return_distance_m=config.augment.return_distance_m if road is not None
@@ -1083,6 +1085,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="road truth per --data recording, in order (default: REC/road.json)")
     p.add_argument("--road-unknown", choices=("driver", "drop"), default=d.road_unknown,
                    help="with --label-anchor road: frames without road truth keep driver labels, or are left out")
+    p.add_argument("--road-min-confidence", type=float, default=d.road_min_confidence,
+                   help="with --label-anchor road: road poses below this confidence (0..1) count as unknown")
     p.add_argument("--loop-data", nargs="+", default=[], metavar="REC",
                    help="held-out recordings: select the epoch by the real-frame closed loop on them")
     p.add_argument("--loop-speed-mph", type=float, default=None,
@@ -1162,6 +1166,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
+        road_min_confidence=args.road_min_confidence,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
         loop_judge=args.loop_judge, augment=aug,
         workers=args.workers, threads=args.threads, procs=args.procs, cache=not args.no_cache,
