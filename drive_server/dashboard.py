@@ -54,11 +54,11 @@ from models.core.vehicle import MAX_STEER_ANGLE_DEG
 log = logging.getLogger("drive_server")
 
 #: How often the page asks for the numbers (ms); it asks again only once an answer came back.
-POLL_MS = 500
+POLL_MS = 1000
 #: Pictures change at most this often (ms), for every page together: a new model input is
 #: rendered at most once per PICTURE_MS, and a page asks for pictures at most once per PICTURE_MS
 #: (the numbers keep their POLL_MS). docs/server.md, "Dashboard": the measured cost.
-PICTURE_MS = 500
+PICTURE_MS = 1000
 #: /dashboard.json answers (the numbers) are reused for this long (s): many pages, or a client
 #: polling in a loop, cost one answer per STATE_CACHE_S.
 STATE_CACHE_S = 0.05

@@ -7,8 +7,9 @@ page is hidden (another tab, a minimised window: the Page Visibility API) it sen
 it polls again at once when it is shown.
 Each update writes only the values that differ from what the page shows (setText, setAttr,
 setStyle, setClass), so an update that changes nothing makes the browser render nothing: every
-rendered update costs the browser ~15 ms of CPU on the machine the server shares
-(benchmarks/results/dashboard_roundtrip.md, run 4). It counts its writes in body[data-dom-writes].
+rendered update costs the browser ~35 ms of CPU on the machine the server shares, the request
+~10 ms more (benchmarks/bench_dashboard_update.py), hence one update a second
+(benchmarks/results/dashboard_roundtrip.md, run 5). It counts its writes in body[data-dom-writes].
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
 The car's 25 degrees and 30 mph come from models.core.vehicle (filled in below, not repeated here).
@@ -184,7 +185,7 @@ PAGE_JS = r"""
 "use strict";
 (function () {
   const $ = (id) => document.getElementById(id);
-  let pollMs = 500, pictureMs = 500;
+  let pollMs = 1000, pictureMs = 1000;
   const MAX_STEER_DEG = @STEER@, MAX_SPEED_MPH = @SPEED@;
   let shownSeq = null;        // frame whose pictures are on the page
   let lastPictureAsk = -1e9;  // performance.now() when pictures were last asked for
