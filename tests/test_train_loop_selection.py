@@ -70,3 +70,20 @@ def test_loop_options_that_cannot_work_are_one_line_errors(tmp_path, caplog, ext
     assert message in caplog.text
     assert not (tmp_path / "x.pt").exists()
     assert "Traceback" not in caplog.text
+
+
+def test_two_processes_select_by_the_closed_loop_like_one(tmp_path):
+    """--procs 2 with --loop-data: the main process drives the loop and every process gets its score,
+    so all agree on the kept epoch (the other process once failed on a missing score)."""
+    road = _road_json(tmp_path)
+    out = tmp_path / "sel2.pt"
+    config = TrainConfig(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=2, batch_size=16, out=str(out),
+                         seed=1, val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig(view_prob=0.5),
+                         threads=1, procs=2, progress=False, plot=False, loop_data=[str(p) for p in LOOP],
+                         loop_speed_mph=10.0, loop_road_json=road, loop_judge="road_centre")
+    assert run_training(config).finished
+    prov = read_checkpoint_dict(out)["provenance"]
+    scores = [h["closed_loop"] for h in prov["history"]]
+    assert len(scores) == 2 and all(s["judge"] == "road_centre" and s["km"] > 0 for s in scores)
+    rates = [s["interventions_per_min"] for s in scores]
+    assert prov["best_epoch"] == 1 + rates.index(min(rates))

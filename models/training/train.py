@@ -966,7 +966,7 @@ def _check_loop_options(config: TrainConfig) -> None:
 
 def _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx) -> dict:
     """This epoch's model through the real-frame closed loop on config.loop_data (main process;
-    the others wait): the selecting judge's interventions per minute (and per km) and autonomy over
+    the others wait and receive its result): the selecting judge's interventions per minute (and per km) and autonomy over
     all those recordings, and every judge's interventions per km per recording."""
     result = {}
     if ctx.is_main:
@@ -995,8 +995,8 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
                       "first_intervention_s": r["judges"][config.loop_judge]["first_intervention_s"],
                       "per_km": {j: v["interventions_per_km"] for j, v in r["judges"].items()}}
                       for r in rows}}
-    barrier(ctx)
-    return result
+    # every process gets the main one's score: they must agree on the best epoch (and on saving it)
+    return all_gather_objects(result, ctx)[0]
 
 
 def _save(out, model, state, config, spec, arch_args, provenance, history, best_epoch, best_val,
