@@ -45,7 +45,8 @@ from typing import Callable
 import cv2
 
 from drive_server import protocol
-from drive_server.dashboard_page import PAGE_CSS, PAGE_HTML, PAGE_JS
+# POLL_MS and PICTURE_MS are defined beside the page that polls at those rates
+from drive_server.dashboard_page import PAGE_CSS, PAGE_HTML, PAGE_JS, PICTURE_MS, POLL_MS
 from drive_server.snapshot import ServerSnapshot
 from drive_server.stats import STAGES
 from models.core.preprocess import FRAME_HEIGHT, FRAME_WIDTH, crop_resize, decode_jpeg
@@ -53,12 +54,6 @@ from models.core.vehicle import MAX_STEER_ANGLE_DEG
 
 log = logging.getLogger("drive_server")
 
-#: How often the page asks for the numbers (ms); it asks again only once an answer came back.
-POLL_MS = 1000
-#: Pictures change at most this often (ms), for every page together: a new model input is
-#: rendered at most once per PICTURE_MS, and a page asks for pictures at most once per PICTURE_MS
-#: (the numbers keep their POLL_MS). docs/server.md, "Dashboard": the measured cost.
-PICTURE_MS = 1000
 #: /dashboard.json answers (the numbers) are reused for this long (s): many pages, or a client
 #: polling in a loop, cost one answer per STATE_CACHE_S.
 STATE_CACHE_S = 0.05

@@ -12,9 +12,17 @@ rendered update costs the browser ~35 ms of CPU on the machine the server shares
 (benchmarks/results/dashboard_roundtrip.md, run 5). It counts its writes in body[data-dom-writes].
 Every value goes into the page with textContent or setAttribute on numbers: text from a client
 (error messages, addresses, paths) never becomes markup. No innerHTML anywhere (a test checks).
-The car's 25 degrees and 30 mph come from models.core.vehicle (filled in below, not repeated here).
+The car's 25 degrees and 30 mph come from models.core.vehicle, the page's rates from POLL_MS and
+PICTURE_MS below (filled in at the end, not repeated in the JS).
 """
 from models.core.vehicle import MAX_SPEED_MPH, MAX_STEER_ANGLE_DEG
+
+#: How often the page asks for the numbers (ms); it asks again only once an answer came back.
+POLL_MS = 1000
+#: Pictures change at most this often (ms), for every page together: a new model input is
+#: rendered at most once per PICTURE_MS, and a page asks for pictures at most once per PICTURE_MS
+#: (the numbers keep their POLL_MS). docs/server.md, "Dashboard": the measured cost.
+PICTURE_MS = 1000
 
 PAGE_HTML = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
@@ -185,7 +193,7 @@ PAGE_JS = r"""
 "use strict";
 (function () {
   const $ = (id) => document.getElementById(id);
-  let pollMs = 1000, pictureMs = 1000;
+  let pollMs = @POLL_MS@, pictureMs = @PICTURE_MS@;
   const MAX_STEER_DEG = @STEER@, MAX_SPEED_MPH = @SPEED@;
   let shownSeq = null;        // frame whose pictures are on the page
   let lastPictureAsk = -1e9;  // performance.now() when pictures were last asked for
@@ -418,6 +426,7 @@ PAGE_JS = r"""
 })();
 """
 
-_CAR = {"@STEER@": f"{MAX_STEER_ANGLE_DEG:g}", "@SPEED@": f"{MAX_SPEED_MPH:g}", "@HALF_SPEED@": f"{MAX_SPEED_MPH / 2:g}"}
-for _key, _value in _CAR.items():
+_FILLED = {"@STEER@": f"{MAX_STEER_ANGLE_DEG:g}", "@SPEED@": f"{MAX_SPEED_MPH:g}", "@HALF_SPEED@": f"{MAX_SPEED_MPH / 2:g}",
+           "@POLL_MS@": f"{POLL_MS:d}", "@PICTURE_MS@": f"{PICTURE_MS:d}"}
+for _key, _value in _FILLED.items():
     PAGE_HTML, PAGE_JS = PAGE_HTML.replace(_key, _value), PAGE_JS.replace(_key, _value)
