@@ -71,8 +71,11 @@ def side_rows(rec: str, every: int):
     return [r for r in read_recording(rec).rows[::every] if r.left is not None and r.right is not None]
 
 
+ESTIMATOR = {"estimator": "lines", "road_net": None}    # set by --estimator / --road-net
+
+
 def estimate_blocks(runs: list[list], camera: str, filtered: bool) -> list:
-    return [p for run in runs for p in road.estimate_rows(run, camera, filtered=filtered)]
+    return [p for run in runs for p in road.estimate_rows(run, camera, filtered=filtered, **ESTIMATOR)]
 
 
 def side_check(rows, est: dict) -> dict:
@@ -134,14 +137,21 @@ def synth_check(recs: list[str], frames_per_rec: int) -> dict:
         rows = read_recording(rec).rows
         for r in rows[:: max(1, len(rows) // frames_per_rec)][:frames_per_rec]:
             rgb = read_image(r.center)
-            for d, moved in road.read_shifted_views(rgb, SHIFTS_M, vs).items():
+            if ESTIMATOR["estimator"] == "lines":
+                shifted = road.read_shifted_views(rgb, SHIFTS_M, vs)
+            else:
+                base, *moved = road.read_frames_by([rgb] + [vs.warp(rgb, lateral_m=d).copy() for d in SHIFTS_M],
+                                                   **ESTIMATOR)
+                shifted = {d: m.offset_m - base.offset_m if base.known and m.known else None
+                           for d, m in zip(SHIFTS_M, moved)}
+            for d, moved in shifted.items():
                 if moved is not None:
                     errs.append(moved - d)
         run = rows[len(rows) // 2:len(rows) // 2 + frames_per_rec]     # mid-recording: the car is moving
         frames = [read_image(r.center) for r in run]
-        base = road.smooth(road.read_frames(frames), run)
+        base = road.smooth(road.read_frames_by(frames, **ESTIMATOR), run)
         for d in SHIFTS_M:
-            moved = road.smooth(road.read_frames([vs.warp(f, lateral_m=d).copy() for f in frames]), run)
+            moved = road.smooth(road.read_frames_by([vs.warp(f, lateral_m=d).copy() for f in frames], **ESTIMATOR), run)
             errs_f += [m.offset_m - b.offset_m - d for m, b in zip(moved, base) if m.known and b.known]
     return {**_stats(errs), "filtered": _stats(errs_f)}
 
@@ -197,7 +207,13 @@ def main() -> int:
     ap.add_argument("--synth-frames", type=int, default=20, help="frames per recording for the synthesized check")
     ap.add_argument("--out", default="benchmarks/results/road_validation")
     ap.add_argument("--readings", metavar="JSON", help="also write every raw per-frame reading here (to study the filter)")
+    ap.add_argument("--estimator", choices=road.ESTIMATORS, default="lines",
+                    help="lines (default) or net: the learned RoadNet (models.road_net)")
+    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint (default checkpoints/road_net.pt)")
     args = ap.parse_args()
+    if args.estimator == "net":
+        from models.evaluation.road_net import load_road_net
+        ESTIMATOR.update(estimator="net", road_net=load_road_net(args.road_net))
     recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
     if not recs:
         print("road_validation: no recordings (give REC or put the held-out ones under data/)", file=sys.stderr)
@@ -205,7 +221,8 @@ def main() -> int:
     t0 = time.perf_counter()
     if args.blocks <= 0:
         args.blocks, args.block = 1, 10 ** 9
-    res = {"every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
+    res = {"estimator": args.estimator, "road_net": args.road_net if args.estimator == "net" else None,
+           "every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}
     readings: dict = {}
     for rec in recs:

@@ -442,22 +442,28 @@ def smooth(readings: list[RoadPose], rows, filt: RoadFilter | None = None) -> li
     return out
 
 
+ESTIMATORS = ("lines", "net")
+
+
 def estimate_recording(path, camera: str = "center", calibration: CameraModel | None = None,
-                       filtered: bool = True) -> list[RoadPose]:
+                       filtered: bool = True, estimator: str = "lines", road_net=None) -> list[RoadPose]:
     """One RoadPose per row of models.recordings.drivelog.read_recording(path), in that order (see
     estimate_rows)."""
-    return estimate_rows(read_recording(path).rows, camera, calibration, filtered)
+    return estimate_rows(read_recording(path).rows, camera, calibration, filtered, estimator, road_net)
 
 
 def estimate_rows(rows, camera: str = "center", calibration: CameraModel | None = None,
-                  filtered: bool = True) -> list[RoadPose]:
-    """One RoadPose per row, in order: every frame of the named camera read (`find_lines`),
-    one-edge frames placed with these rows' own median width, then filtered over time
-    (`smooth`; filtered=False: the raw readings). Rows without that camera's image, or whose
-    image cannot be read, are unknown. The side cameras use the same camera model: their
-    offset is what the validation checks."""
+                  filtered: bool = True, estimator: str = "lines", road_net=None) -> list[RoadPose]:
+    """One RoadPose per row, in order: every frame of the named camera read (`find_lines`,
+    estimator="lines"; or the learned reader models.evaluation.road_net, estimator="net", with
+    `road_net` a loaded RoadNet, by default checkpoints/road_net.pt), one-edge frames placed with
+    these rows' own median width, then filtered over time (`smooth`; filtered=False: the raw
+    readings). Rows without that camera's image, or whose image cannot be read, are unknown. The
+    side cameras use the same camera model: their offset is what the validation checks."""
     if camera not in CAMERAS:
         raise ValueError(f"camera must be one of {CAMERAS}, got {camera!r}")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     frames = []
     for r in rows:
         p = r.camera(camera)
@@ -469,8 +475,19 @@ def estimate_rows(rows, camera: str = "center", calibration: CameraModel | None 
         except (OSError, ValueError) as e:
             log.warning("%s: %s", p, e)
             frames.append(None)
-    readings = read_frames(frames, calibration)
+    readings = read_frames_by(frames, estimator, road_net, calibration)
     return smooth(readings, rows) if filtered else readings
+
+
+def read_frames_by(frames, estimator: str = "lines", road_net=None,
+                   calibration: CameraModel | None = None) -> list[RoadPose]:
+    """The per-frame readings of consecutive frames by the named estimator (see estimate_rows)."""
+    if estimator == "net":
+        from models.evaluation.road_net import load_road_net, read_frames_net
+        return read_frames_net(frames, road_net if road_net is not None else load_road_net())
+    if estimator != "lines":
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    return read_frames(frames, calibration)
 
 
 def read_frames(frames, calibration: CameraModel | None = None) -> list[RoadPose]:
@@ -533,13 +550,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", required=True, metavar="OUT",
                     help="one REC: a list with one object per CSV row; several: a dict keyed by REC as given")
     ap.add_argument("--raw", action="store_true", help="per-frame readings, no time filter")
+    ap.add_argument("--estimator", choices=ESTIMATORS, default="lines",
+                    help="lines: painted lines and curbs (default); net: the learned RoadNet (models.road_net)")
+    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint for --estimator net "
+                    "(default checkpoints/road_net.pt)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     result = {}
+    net = None
+    if args.estimator == "net":
+        from models.evaluation.road_net import load_road_net
+        try:
+            net = load_road_net(args.road_net)
+        except (OSError, ValueError) as e:
+            print(f"models.evaluation.road: {e}", file=sys.stderr)
+            return 2
     for rec in args.recordings:
         try:
             rows = read_recording(rec).rows
-            poses = estimate_rows(rows, args.camera, filtered=not args.raw)
+            poses = estimate_rows(rows, args.camera, filtered=not args.raw, estimator=args.estimator, road_net=net)
         except (OSError, ValueError) as e:
             print(f"models.evaluation.road: {rec}: {e}", file=sys.stderr)
             return 2

@@ -1,0 +1,321 @@
+"""A learned road reader: the camera's offset from the road's centre line and its heading, read
+from one camera frame by a small CNN (RoadNet), with how sure it is.
+
+    python -m models.road_net train --data REC ... --road-json JSON ... --out checkpoints/road_net.pt
+    python -m models.road REC --estimator net [--road-net checkpoints/road_net.pt] --json OUT
+
+Why: the line estimator (models.evaluation.road) reads most frames to a few centimetres but
+misreads some stretches the same way frame after frame (a pale shoulder's outer line taken for the
+edge, curbs, bends), which its time filter cannot average away. RoadNet sees the whole picture.
+
+Its training truth, and why it is honest:
+- the line estimator's smoothed readings where they are confident (`--min-confidence`, default
+  0.8) on the training recordings only (never the held-out ones the validation reads);
+- the left and right cameras of the same rows, labelled with the centre's reading plus the
+  cameras' known offsets (-0.806 m / +0.825 m, the simulator's prefab): real views at exactly
+  known relative positions;
+- views synthesized sideways and in yaw (models.evaluation.camera.warp_model_image, the same
+  ground-plane geometry the closed loop drives on) with the shift added to the label exactly;
+- mirrored views: offset -> -offset, heading -> -heading - 2 x the camera's own yaw (a mirrored
+  frame is a view from a camera yawed the other way).
+The mean is fitted with a Huber loss (robust to the teacher's own misreads); two more outputs,
+fitted with a Gaussian negative log-likelihood on the detached mean, say how far off the reading
+is likely to be (its standard deviation in m and rad). `read_frames_net` turns that into the
+reading's weight in the same time filter as the line readings (models.evaluation.road.smooth),
+and frames it is unsure of (sd > NET_UNKNOWN_SD_M) into unknown readings.
+
+The input is the LaksNet model image (rows 65-135 of the frame, 66x200, RGB: 2.4 to ~25 m of road
+ahead), so training reads the same decoded-frame cache as models.train.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader, Dataset
+
+from models.core.laksnet import LAKSNET_PREPROCESS
+from models.core.preprocess import PreprocessSpec, crop_resize, to_input_tensor
+from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+
+log = logging.getLogger(__name__)
+
+ROAD_NET_PREPROCESS = LAKSNET_PREPROCESS
+HEADING_SCALE = 10.0        # heading (rad) x this in the loss: 0.1 rad weighs like 1 m
+NET_UNKNOWN_SD_M = 0.5      # a frame whose predicted offset sd is larger is an unknown reading
+NET_REFERENCE_SD_M = 0.10   # a reading this sure gets the time filter's full weight (its position_sd_m)
+MIN_LOG_SD, MAX_LOG_SD = -6.0, 2.0
+
+
+class RoadNet(nn.Module):
+    """66x200 RGB model image -> (offset_m, heading_rad, log sd offset, log sd heading x HEADING_SCALE)."""
+
+    def __init__(self, input_hw: tuple[int, int] = ROAD_NET_PREPROCESS.input_hw):
+        super().__init__()
+        layers: list[nn.Module] = []
+        in_ch = 3
+        for out_ch, k, s in ((24, 5, 2), (36, 5, 2), (48, 5, 2), (64, 3, 1), (64, 3, 1)):
+            layers += [nn.Conv2d(in_ch, out_ch, k, s, bias=False), nn.BatchNorm2d(out_ch), nn.ReLU(inplace=True)]
+            in_ch = out_ch
+        self.features = nn.Sequential(*layers)
+        with torch.no_grad():
+            n_flat = self.features(torch.zeros(1, 3, *input_hw)).numel()
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, 100), nn.ReLU(inplace=True), nn.Linear(100, 4))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
+
+
+# --- training data --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PoseAugment:
+    view_prob: float = 0.7          # synthesized view (sideways and yaw), label shifted exactly
+    view_lateral_m: float = 1.5
+    view_yaw_rad: float = 0.12
+    flip_prob: float = 0.5
+    brightness: float = 0.4         # photometric, as models.training.augment
+    contrast: float = 0.3
+    saturation: float = 0.3
+    shadow_prob: float = 0.3
+    blur_prob: float = 0.2
+    jpeg_prob: float = 0.3
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def augment_pose(img: np.ndarray, offset_m: float, heading_rad: float, cfg: PoseAugment,
+                 rng: np.random.Generator, spec: PreprocessSpec, camera=UNITY_CAMERA
+                 ) -> tuple[np.ndarray, float, float]:
+    """A random view of a model image and its exact road-relative pose (see the module docstring)."""
+    from models.training.augment import AugmentConfig, augment
+    if cfg.view_prob > 0 and rng.random() < cfg.view_prob:
+        lat = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
+        yaw = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
+        img = warp_model_image(img, spec, camera, lat, yaw)
+        offset_m, heading_rad = offset_m + lat, heading_rad + yaw
+    photometric = AugmentConfig(flip_prob=0.0, view_prob=0.0, brightness=cfg.brightness, contrast=cfg.contrast,
+                                saturation=cfg.saturation, shadow_prob=cfg.shadow_prob, blur_prob=cfg.blur_prob,
+                                jpeg_prob=cfg.jpeg_prob)
+    frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
+    img, _ = augment(img, 0.0, photometric, rng, frame_to_model_x, spec.color_space, None)
+    if cfg.flip_prob > 0 and rng.random() < cfg.flip_prob:
+        img = np.ascontiguousarray(img[:, ::-1])
+        offset_m, heading_rad = -offset_m, -heading_rad - 2.0 * camera.yaw_rad
+    return img, offset_m, heading_rad
+
+
+class RoadPoseDataset(Dataset):
+    """(uint8 image, float32 [offset_m, heading_rad]) from road-anchored training samples
+    (models.training.dataset.make_samples with road truth: each sample's Anchor is its pose)."""
+
+    def __init__(self, samples, spec: PreprocessSpec, augment_cfg: PoseAugment | None, seed: int = 0,
+                 cache_dir: str | Path | None = None, progress: bool = False):
+        from models.training.cache import FrameCache, default_cache_dir
+        samples = [s for s in samples if s.anchor is not None]
+        store, ok = FrameCache(cache_dir or default_cache_dir(), spec).load([s.path for s in samples], progress)
+        self.images = store.take(np.flatnonzero(ok))
+        self.samples = [s for s, good in zip(samples, ok) if good]
+        self.targets = np.array([[s.anchor.lateral_m, s.anchor.yaw_rad] for s in self.samples], np.float32)
+        self.spec, self.augment_cfg, self.seed, self.epoch = spec, augment_cfg, seed, 0
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int):
+        img = np.asarray(self.images[i])
+        off, hdg = (float(v) for v in self.targets[i])
+        if self.augment_cfg is not None:
+            rng = np.random.default_rng((self.seed, self.epoch, i))
+            img, off, hdg = augment_pose(img, off, hdg, self.augment_cfg, rng, self.spec)
+        return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor([off, hdg], dtype=torch.float32)
+
+
+def pose_loss(out: torch.Tensor, target: torch.Tensor, huber_delta: float = 0.3) -> torch.Tensor:
+    """Huber on the mean (offset m, heading x HEADING_SCALE) + Gaussian NLL of the detached mean's
+    error under the predicted sd (so the sd learns how wrong the mean is, without pulling it)."""
+    scale = torch.tensor([1.0, HEADING_SCALE], device=out.device)
+    mu, y = out[:, :2] * scale, target * scale
+    log_sd = out[:, 2:].clamp(MIN_LOG_SD, MAX_LOG_SD)
+    huber = nn.functional.huber_loss(mu, y, delta=huber_delta)
+    nll = (0.5 * ((mu.detach() - y) / log_sd.exp()) ** 2 + log_sd).mean()
+    return huber + 0.1 * nll
+
+
+# --- the checkpoint -------------------------------------------------------------------------------
+
+DEFAULT_ROAD_NET = Path(__file__).resolve().parents[2] / "checkpoints" / "road_net.pt"
+
+
+def save_road_net(model: RoadNet, path: str | Path, provenance: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"kind": "road_net", "state_dict": model.state_dict(),
+                "preprocess": dataclasses.asdict(ROAD_NET_PREPROCESS), "provenance": provenance}, tmp)
+    tmp.replace(path)
+
+
+def load_road_net(path: str | Path | None = None, device: str = "cpu") -> RoadNet:
+    path = Path(path) if path is not None else DEFAULT_ROAD_NET
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no RoadNet checkpoint (train one: python -m models.road_net train ...)")
+    ck = torch.load(path, map_location=device, weights_only=False)
+    if not isinstance(ck, dict) or ck.get("kind") != "road_net":
+        raise ValueError(f"{path} is not a RoadNet checkpoint (models.road_net)")
+    if PreprocessSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["preprocess"].items()}) != ROAD_NET_PREPROCESS:
+        raise ValueError(f"{path} was trained on another input preprocessing than this RoadNet reads")
+    model = RoadNet()
+    model.load_state_dict(ck["state_dict"])
+    model.provenance = ck.get("provenance", {})
+    return model.to(device).eval()
+
+
+# --- reading frames -------------------------------------------------------------------------------
+
+@torch.no_grad()
+def predict_model_images(model: RoadNet, images_u8: np.ndarray, batch: int = 256) -> np.ndarray:
+    """uint8 (N, 66, 200, 3) model images -> (N, 4): offset_m, heading_rad, offset sd m, heading sd rad."""
+    out = []
+    for s in range(0, len(images_u8), batch):
+        y = model(to_input_tensor(images_u8[s:s + batch], ROAD_NET_PREPROCESS)).double().numpy()
+        sd = np.exp(np.clip(y[:, 2:], MIN_LOG_SD, MAX_LOG_SD)) / np.array([1.0, HEADING_SCALE])
+        out.append(np.concatenate([y[:, :2], sd], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 4))
+
+
+def read_frames_net(frames, model: RoadNet) -> list:
+    """Per-frame RoadPose readings of 320x160 RGB frames (None: unknown) by RoadNet. A reading's
+    confidence is its weight in the time filter: (NET_REFERENCE_SD_M / predicted sd)^2, at most 1;
+    a frame whose predicted offset sd exceeds NET_UNKNOWN_SD_M is unknown. No road width."""
+    from models.evaluation.road import UNKNOWN, RoadPose
+    idx = [i for i, f in enumerate(frames) if f is not None]
+    out = [UNKNOWN] * len(frames)
+    if not idx:
+        return out
+    pred = predict_model_images(model, np.stack([crop_resize(frames[i], ROAD_NET_PREPROCESS) for i in idx]))
+    for i, (off, hdg, sd_off, _sd_hdg) in zip(idx, pred):
+        if sd_off > NET_UNKNOWN_SD_M:
+            continue
+        out[i] = RoadPose(offset_m=float(off), heading_rad=float(hdg), road_width_m=None,
+                          confidence=float(min(1.0, (NET_REFERENCE_SD_M / max(sd_off, 1e-3)) ** 2)))
+    return out
+
+
+# --- training -------------------------------------------------------------------------------------
+
+def _epoch(model, loader, optimizer=None, scheduler=None) -> dict:
+    training = optimizer is not None
+    model.train(training)
+    n, loss_sum, abs_err = 0, 0.0, np.zeros(2)
+    with torch.set_grad_enabled(training):
+        for images, target in loader:
+            out = model(to_input_tensor(images, ROAD_NET_PREPROCESS))
+            loss = pose_loss(out, target)
+            if training:
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                if scheduler is not None:
+                    scheduler.step()
+            k = target.shape[0]
+            n += k
+            loss_sum += float(loss.detach()) * k
+            abs_err += (out[:, :2].detach() - target).abs().sum(0).double().numpy()
+    return {"loss": loss_sum / max(n, 1), "mae_offset_m": abs_err[0] / max(n, 1),
+            "mae_heading_rad": abs_err[1] / max(n, 1), "samples": n}
+
+
+def train_road_net(data: list[str], road_json: list[str], out: str | Path, epochs: int = 4,
+                   min_confidence: float = 0.8, rows_every: int = 2, batch_size: int = 128, lr: float = 1e-3,
+                   seed: int = 0, val_fraction: float = 0.05, threads: int | None = None,
+                   time_limit_min: float | None = None, augment_cfg: PoseAugment | None = None) -> dict:
+    """Train RoadNet on the confident road truth of `data` (one road.json per recording) and write
+    the checkpoint; returns the per-epoch history. Validation: time blocks of the same recordings
+    (models.training.dataset.split_by_time), without augmentation, against the teacher's readings."""
+    from models.recordings.drivelog import read_recordings
+    from models.training.dataset import make_samples, road_truth, split_by_time
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    recs = read_recordings(data)
+    road = road_truth(recs, road_json, min_confidence)
+    train_rows, val_rows = [], []
+    for r in recs:
+        tr, va = split_by_time(r.rows, val_fraction)
+        train_rows += tr[::rows_every]
+        val_rows += va
+    kw = dict(road=road, road_unknown="drop", side_cameras=True)
+    train_ds = RoadPoseDataset(make_samples(train_rows, **kw), ROAD_NET_PREPROCESS, augment_cfg or PoseAugment(), seed)
+    val_ds = RoadPoseDataset(make_samples(val_rows, **kw), ROAD_NET_PREPROCESS, None, seed)
+    log.info("RoadNet: %d training samples, %d validation samples (confidence >= %.2f)",
+             len(train_ds), len(val_ds), min_confidence)
+    model = RoadNet()
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    steps = epochs * math.ceil(len(train_ds) / batch_size)
+    warmup = max(1, steps // 20)     # linear warm-up over 5 % of the steps, then cosine to 0
+    sched = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: min(1.0, (k + 1) / warmup)
+                                              * 0.5 * (1.0 + math.cos(math.pi * min(k, steps) / max(steps, 1))))
+    history = []
+    for epoch in range(epochs):
+        train_ds.epoch = epoch
+        g = torch.Generator().manual_seed(seed * 1000 + epoch)
+        loader = DataLoader(train_ds, batch_size=batch_size, shuffle=True, generator=g, drop_last=True)
+        tr = _epoch(model, loader, optimizer, sched)
+        va = _epoch(model, DataLoader(val_ds, batch_size=256)) if len(val_ds) else {}
+        history.append({"epoch": epoch + 1, "train": tr, "val": va, "minutes": (time.perf_counter() - t0) / 60})
+        log.info("epoch %d: train loss %.4f | val MAE offset %.3f m heading %.4f rad | %.1f min", epoch + 1,
+                 tr["loss"], va.get("mae_offset_m", float("nan")), va.get("mae_heading_rad", float("nan")),
+                 history[-1]["minutes"])
+        if time_limit_min is not None and (time.perf_counter() - t0) / 60 > time_limit_min:
+            log.info("time limit reached after epoch %d", epoch + 1)
+            break
+    prov = {"data": [str(d) for d in data], "road_json": [str(p) for p in road_json],
+            "min_confidence": min_confidence, "rows_every": rows_every, "epochs": len(history),
+            "batch_size": batch_size, "lr": lr, "seed": seed, "augment": (augment_cfg or PoseAugment()).to_dict(),
+            "train_samples": len(train_ds), "val_samples": len(val_ds), "history": history}
+    save_road_net(model, out, prov)
+    return prov
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m models.road_net", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("train", help="train RoadNet on recordings and their road.json")
+    t.add_argument("--data", nargs="+", required=True, metavar="REC")
+    t.add_argument("--road-json", nargs="+", required=True, metavar="JSON", help="one per --data, in order")
+    t.add_argument("--out", default=str(DEFAULT_ROAD_NET))
+    t.add_argument("--epochs", type=int, default=4)
+    t.add_argument("--min-confidence", type=float, default=0.8)
+    t.add_argument("--rows-every", type=int, default=2)
+    t.add_argument("--batch-size", type=int, default=128)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int)
+    t.add_argument("--time-limit-min", type=float)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        prov = train_road_net(args.data, args.road_json, args.out, args.epochs, args.min_confidence,
+                              args.rows_every, args.batch_size, args.lr, args.seed, threads=args.threads,
+                              time_limit_min=args.time_limit_min)
+    except (OSError, ValueError) as e:
+        print(f"models.road_net: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: {prov['train_samples']} samples, {prov['epochs']} epochs")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""models.evaluation.road_net, the learned road reader: its labels follow the views exactly, it
+trains end to end from a recording and its road.json, and models.road reads recordings with it."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.core.preprocess import crop_resize, read_image
+from models.evaluation import road, road_net
+from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+from models.recordings.drivelog import read_recording
+
+FIX = Path(__file__).parent / "fixtures"
+
+
+def test_a_synthesized_view_and_a_mirror_carry_their_exact_pose():
+    img = crop_resize(read_image(read_recording(FIX / "lake_w_10").rows[0].center), road_net.ROAD_NET_PREPROCESS)
+    spec = road_net.ROAD_NET_PREPROCESS
+    only_view = road_net.PoseAugment(view_prob=1.0, flip_prob=0.0, brightness=0, contrast=0, saturation=0,
+                                     shadow_prob=0, blur_prob=0, jpeg_prob=0)
+    rng = np.random.default_rng(3)
+    out, off, hdg = road_net.augment_pose(img, 0.2, 0.01, only_view, rng, spec)
+    rng = np.random.default_rng(3)
+    rng.random()
+    lat, yaw = rng.uniform(-1.5, 1.5), rng.uniform(-0.12, 0.12)
+    assert off == pytest.approx(0.2 + lat) and hdg == pytest.approx(0.01 + yaw)
+    assert np.array_equal(out, warp_model_image(img, spec, UNITY_CAMERA, lat, yaw))
+    only_flip = road_net.PoseAugment(view_prob=0.0, flip_prob=1.0, brightness=0, contrast=0, saturation=0,
+                                     shadow_prob=0, blur_prob=0, jpeg_prob=0)
+    out, off, hdg = road_net.augment_pose(img, 0.2, 0.01, only_flip, np.random.default_rng(0), spec)
+    assert np.array_equal(out, img[:, ::-1])
+    # a mirrored frame is seen by a camera yawed the other way: the car's heading flips about -yaw
+    assert off == pytest.approx(-0.2) and hdg == pytest.approx(-0.01 - 2 * UNITY_CAMERA.yaw_rad)
+
+
+def test_the_loss_fits_the_mean_robustly_and_the_sd_to_the_error():
+    target = torch.tensor([[0.5, 0.02]])
+    right = torch.tensor([[0.5, 0.02, -3.0, -3.0]])
+    wrong = torch.tensor([[1.5, 0.02, -3.0, -3.0]])
+    unsure = torch.tensor([[1.5, 0.02, 0.0, -3.0]])
+    assert road_net.pose_loss(right, target) < road_net.pose_loss(wrong, target)
+    assert road_net.pose_loss(unsure, target) < road_net.pose_loss(wrong, target)   # a wrong reading should say so
+    # the sd's gradient does not move the mean
+    out = wrong.clone().requires_grad_(True)
+    road_net.pose_loss(out, target).backward()
+    huber_only = wrong.clone().requires_grad_(True)
+    torch.nn.functional.huber_loss(huber_only[:, :2] * torch.tensor([1.0, road_net.HEADING_SCALE]),
+                                   target * torch.tensor([1.0, road_net.HEADING_SCALE]), delta=0.3).backward()
+    assert torch.allclose(out.grad[:, :2], huber_only.grad[:, :2])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """RoadNet trained for two epochs on a real fixture recording and the line estimator's road.json."""
+    tmp = tmp_path_factory.mktemp("road_net")
+    rec = FIX / "lake_a_40"
+    truth = tmp / "road.json"
+    road.write_json(road.estimate_recording(rec), read_recording(rec).rows, truth)
+    ckpt = tmp / "road_net.pt"
+    env = {**__import__("os").environ, "LAKSNET_CACHE_DIR": str(tmp / "cache")}
+    proc = subprocess.run([sys.executable, "-m", "models.road_net", "train", "--data", str(rec),
+                           "--road-json", str(truth), "--out", str(ckpt), "--epochs", "2", "--rows-every", "1",
+                           "--min-confidence", "0.5", "--batch-size", "8", "--threads", "1"],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return ckpt, truth
+
+
+def test_training_writes_a_checkpoint_that_models_road_reads_recordings_with(trained, tmp_path):
+    ckpt, truth = trained
+    net = road_net.load_road_net(ckpt)
+    prov = net.provenance
+    known_rows = sum(e["offset_m"] is not None and e["confidence"] >= 0.5 for e in json.loads(truth.read_text()))
+    assert prov["epochs"] == 2 and prov["train_samples"] > known_rows     # centre plus side cameras
+    assert len(prov["history"]) == 2 and prov["history"][1]["train"]["loss"] < prov["history"][0]["train"]["loss"] * 1.5
+    out = tmp_path / "net.json"
+    proc = subprocess.run([sys.executable, "-m", "models.road", str(FIX / "lake_w_10"), "--estimator", "net",
+                           "--road-net", str(ckpt), "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    data = road.read_json(out)
+    rows = read_recording(FIX / "lake_w_10").rows
+    assert [d["image"] for d in data] == [r.center.name for r in rows]
+    for d in data:
+        assert set(d) == {"image", "offset_m", "heading_rad", "road_width_m", "confidence"}
+        assert (d["offset_m"] is None) == (d["heading_rad"] is None)
+
+
+def test_a_file_that_is_not_a_road_net_is_refused_in_one_line(tmp_path):
+    bad = tmp_path / "x.pt"
+    torch.save({"state_dict": {}}, bad)
+    with pytest.raises(ValueError, match="not a RoadNet checkpoint"):
+        road_net.load_road_net(bad)
+    with pytest.raises(FileNotFoundError, match="python -m models.road_net train"):
+        road_net.load_road_net(tmp_path / "missing.pt")
+    proc = subprocess.run([sys.executable, "-m", "models.road", str(FIX / "lake_w_10"), "--estimator", "net",
+                           "--road-net", str(bad), "--json", str(tmp_path / "o.json")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "not a RoadNet checkpoint" in proc.stderr and "Traceback" not in proc.stderr
