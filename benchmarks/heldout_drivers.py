@@ -53,9 +53,13 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+ROAD_ESTIMATOR = {"estimator": "lines", "road_net": None}    # set by --road-estimator / --road-net
+
+
 def road_truth(rec: str, road_dir: Path, max_rows: int | None = None) -> tuple[list, float]:
-    """models.evaluation.road's estimate for one recording's first max_rows rows (all: None), cached as
-    ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache)."""
+    """models.evaluation.road's estimate (--road-estimator) for one recording's first max_rows rows
+    (all: None), cached as ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when
+    read from the cache)."""
     from models.recordings.drivelog import read_recording
     from models.evaluation.road import estimate_rows, read_json, write_json
 
@@ -64,7 +68,7 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None = None) -> tuple[l
         return read_json(path), 0.0
     rows = read_recording(rec).rows[:max_rows] if max_rows else read_recording(rec).rows
     t0 = time.perf_counter()
-    poses = estimate_rows(rows)
+    poses = estimate_rows(rows, **ROAD_ESTIMATOR)
     seconds = time.perf_counter() - t0
     road_dir.mkdir(parents=True, exist_ok=True)
     write_json(poses, rows, path)
@@ -230,6 +234,9 @@ def main() -> int:
                     help="the closed loop at --speed-mph with the road judges and baselines (see above)")
     ap.add_argument("--speed-mph", type=float, default=10.0)
     ap.add_argument("--road-dir", default="data/road_truth", help="models.evaluation.road estimates per recording (cache)")
+    ap.add_argument("--road-estimator", choices=("lines", "net"), default="lines",
+                    help="how ROAD_DIR's missing estimates are made: the line estimator or RoadNet (models.road_net)")
+    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint (default checkpoints/road_net.pt)")
     ap.add_argument("--old", default="benchmarks/results/heldout_drivers.json",
                     help="recorded-speed results to show beside (--road-judges)")
     ap.add_argument("--threads", type=int, default=1)
@@ -240,6 +247,9 @@ def main() -> int:
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     args = ap.parse_args()
+    if args.road_estimator == "net":
+        from models.evaluation.road_net import load_road_net
+        ROAD_ESTIMATOR.update(estimator="net", road_net=load_road_net(args.road_net))
     if args.diagnose_servo:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road_servo"

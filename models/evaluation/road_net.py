@@ -57,10 +57,12 @@ MIN_LOG_SD, MAX_LOG_SD = -6.0, 2.0
 
 
 class RoadNet(nn.Module):
-    """66x200 RGB model image -> (offset_m, heading_rad, log sd offset, log sd heading x HEADING_SCALE)."""
+    """66x200 RGB model image -> (offset_m, heading_rad, log sd offset, log sd heading x HEADING_SCALE,
+    road_width_m)."""
 
-    def __init__(self, input_hw: tuple[int, int] = ROAD_NET_PREPROCESS.input_hw):
+    def __init__(self, input_hw: tuple[int, int] = ROAD_NET_PREPROCESS.input_hw, outputs: int = 5):
         super().__init__()
+        self.outputs = outputs
         layers: list[nn.Module] = []
         in_ch = 3
         for out_ch, k, s in ((24, 5, 2), (36, 5, 2), (48, 5, 2), (64, 3, 1), (64, 3, 1)):
@@ -69,7 +71,7 @@ class RoadNet(nn.Module):
         self.features = nn.Sequential(*layers)
         with torch.no_grad():
             n_flat = self.features(torch.zeros(1, 3, *input_hw)).numel()
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, 100), nn.ReLU(inplace=True), nn.Linear(100, 4))
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(n_flat, 100), nn.ReLU(inplace=True), nn.Linear(100, outputs))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(x))
@@ -116,17 +118,22 @@ def augment_pose(img: np.ndarray, offset_m: float, heading_rad: float, cfg: Pose
 
 
 class RoadPoseDataset(Dataset):
-    """(uint8 image, float32 [offset_m, heading_rad]) from road-anchored training samples
-    (models.training.dataset.make_samples with road truth: each sample's Anchor is its pose)."""
+    """(uint8 image, float32 [offset_m, heading_rad, road_width_m or NaN]) of training samples
+    (models.training.dataset.make_samples) whose row has a road pose in `road`
+    (models.training.dataset.road_truth): a side camera's offset is the row's plus that camera's
+    known offset (UNITY_CAMERA.camera_offset_m)."""
 
-    def __init__(self, samples, spec: PreprocessSpec, augment_cfg: PoseAugment | None, seed: int = 0,
+    def __init__(self, samples, road: dict, spec: PreprocessSpec, augment_cfg: PoseAugment | None, seed: int = 0,
                  cache_dir: str | Path | None = None, progress: bool = False):
         from models.training.cache import FrameCache, default_cache_dir
-        samples = [s for s in samples if s.anchor is not None]
+        samples = [s for s in samples if road.get((s.recording, s.row_index)) is not None]
         store, ok = FrameCache(cache_dir or default_cache_dir(), spec).load([s.path for s in samples], progress)
         self.images = store.take(np.flatnonzero(ok))
         self.samples = [s for s, good in zip(samples, ok) if good]
-        self.targets = np.array([[s.anchor.lateral_m, s.anchor.yaw_rad] for s in self.samples], np.float32)
+        poses = [road[(s.recording, s.row_index)] for s in self.samples]
+        self.targets = np.array([[p.offset_m + UNITY_CAMERA.camera_offset_m(s.camera), p.heading_rad,
+                                  np.nan if p.road_width_m is None else p.road_width_m]
+                                 for s, p in zip(self.samples, poses)], np.float32).reshape(-1, 3)
         self.spec, self.augment_cfg, self.seed, self.epoch = spec, augment_cfg, seed, 0
 
     def __len__(self) -> int:
@@ -134,22 +141,28 @@ class RoadPoseDataset(Dataset):
 
     def __getitem__(self, i: int):
         img = np.asarray(self.images[i])
-        off, hdg = (float(v) for v in self.targets[i])
+        off, hdg, width = (float(v) for v in self.targets[i])
         if self.augment_cfg is not None:
             rng = np.random.default_rng((self.seed, self.epoch, i))
             img, off, hdg = augment_pose(img, off, hdg, self.augment_cfg, rng, self.spec)
-        return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor([off, hdg], dtype=torch.float32)
+        return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor([off, hdg, width], dtype=torch.float32)
 
 
 def pose_loss(out: torch.Tensor, target: torch.Tensor, huber_delta: float = 0.3) -> torch.Tensor:
     """Huber on the mean (offset m, heading x HEADING_SCALE) + Gaussian NLL of the detached mean's
-    error under the predicted sd (so the sd learns how wrong the mean is, without pulling it)."""
+    error under the predicted sd (so the sd learns how wrong the mean is, without pulling it), +
+    Huber on the road width where the target has one (target column 2, NaN: unknown)."""
     scale = torch.tensor([1.0, HEADING_SCALE], device=out.device)
-    mu, y = out[:, :2] * scale, target * scale
-    log_sd = out[:, 2:].clamp(MIN_LOG_SD, MAX_LOG_SD)
+    mu, y = out[:, :2] * scale, target[:, :2] * scale
+    log_sd = out[:, 2:4].clamp(MIN_LOG_SD, MAX_LOG_SD)
     huber = nn.functional.huber_loss(mu, y, delta=huber_delta)
     nll = (0.5 * ((mu.detach() - y) / log_sd.exp()) ** 2 + log_sd).mean()
-    return huber + 0.1 * nll
+    loss = huber + 0.1 * nll
+    if out.shape[1] > 4 and target.shape[1] > 2:
+        has_width = torch.isfinite(target[:, 2])
+        if bool(has_width.any()):
+            loss = loss + 0.1 * nn.functional.huber_loss(out[has_width, 4], target[has_width, 2], delta=1.0)
+    return loss
 
 
 # --- the checkpoint -------------------------------------------------------------------------------
@@ -161,7 +174,7 @@ def save_road_net(model: RoadNet, path: str | Path, provenance: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"kind": "road_net", "state_dict": model.state_dict(),
+    torch.save({"kind": "road_net", "outputs": model.outputs, "state_dict": model.state_dict(),
                 "preprocess": dataclasses.asdict(ROAD_NET_PREPROCESS), "provenance": provenance}, tmp)
     tmp.replace(path)
 
@@ -175,7 +188,7 @@ def load_road_net(path: str | Path | None = None, device: str = "cpu") -> RoadNe
         raise ValueError(f"{path} is not a RoadNet checkpoint (models.road_net)")
     if PreprocessSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["preprocess"].items()}) != ROAD_NET_PREPROCESS:
         raise ValueError(f"{path} was trained on another input preprocessing than this RoadNet reads")
-    model = RoadNet()
+    model = RoadNet(outputs=int(ck.get("outputs", 4)))
     model.load_state_dict(ck["state_dict"])
     model.provenance = ck.get("provenance", {})
     return model.to(device).eval()
@@ -185,29 +198,32 @@ def load_road_net(path: str | Path | None = None, device: str = "cpu") -> RoadNe
 
 @torch.no_grad()
 def predict_model_images(model: RoadNet, images_u8: np.ndarray, batch: int = 256) -> np.ndarray:
-    """uint8 (N, 66, 200, 3) model images -> (N, 4): offset_m, heading_rad, offset sd m, heading sd rad."""
+    """uint8 (N, 66, 200, 3) model images -> (N, 5): offset_m, heading_rad, offset sd m, heading sd
+    rad, road_width_m (NaN from a checkpoint without the width output)."""
     out = []
     for s in range(0, len(images_u8), batch):
         y = model(to_input_tensor(images_u8[s:s + batch], ROAD_NET_PREPROCESS)).double().numpy()
-        sd = np.exp(np.clip(y[:, 2:], MIN_LOG_SD, MAX_LOG_SD)) / np.array([1.0, HEADING_SCALE])
-        out.append(np.concatenate([y[:, :2], sd], axis=1))
-    return np.concatenate(out) if out else np.zeros((0, 4))
+        sd = np.exp(np.clip(y[:, 2:4], MIN_LOG_SD, MAX_LOG_SD)) / np.array([1.0, HEADING_SCALE])
+        width = y[:, 4:5] if y.shape[1] > 4 else np.full((len(y), 1), np.nan)
+        out.append(np.concatenate([y[:, :2], sd, width], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 5))
 
 
 def read_frames_net(frames, model: RoadNet) -> list:
     """Per-frame RoadPose readings of 320x160 RGB frames (None: unknown) by RoadNet. A reading's
     confidence is its weight in the time filter: (NET_REFERENCE_SD_M / predicted sd)^2, at most 1;
-    a frame whose predicted offset sd exceeds NET_UNKNOWN_SD_M is unknown. No road width."""
+    a frame whose predicted offset sd exceeds NET_UNKNOWN_SD_M is unknown."""
     from models.evaluation.road import UNKNOWN, RoadPose
     idx = [i for i, f in enumerate(frames) if f is not None]
     out = [UNKNOWN] * len(frames)
     if not idx:
         return out
     pred = predict_model_images(model, np.stack([crop_resize(frames[i], ROAD_NET_PREPROCESS) for i in idx]))
-    for i, (off, hdg, sd_off, _sd_hdg) in zip(idx, pred):
+    for i, (off, hdg, sd_off, _sd_hdg, width) in zip(idx, pred):
         if sd_off > NET_UNKNOWN_SD_M:
             continue
-        out[i] = RoadPose(offset_m=float(off), heading_rad=float(hdg), road_width_m=None,
+        out[i] = RoadPose(offset_m=float(off), heading_rad=float(hdg),
+                          road_width_m=round(float(width), 2) if math.isfinite(width) else None,
                           confidence=float(min(1.0, (NET_REFERENCE_SD_M / max(sd_off, 1e-3)) ** 2)))
     return out
 
@@ -231,7 +247,7 @@ def _epoch(model, loader, optimizer=None, scheduler=None) -> dict:
             k = target.shape[0]
             n += k
             loss_sum += float(loss.detach()) * k
-            abs_err += (out[:, :2].detach() - target).abs().sum(0).double().numpy()
+            abs_err += (out[:, :2].detach() - target[:, :2]).abs().sum(0).double().numpy()
     return {"loss": loss_sum / max(n, 1), "mae_offset_m": abs_err[0] / max(n, 1),
             "mae_heading_rad": abs_err[1] / max(n, 1), "samples": n}
 
@@ -239,10 +255,13 @@ def _epoch(model, loader, optimizer=None, scheduler=None) -> dict:
 def train_road_net(data: list[str], road_json: list[str], out: str | Path, epochs: int = 4,
                    min_confidence: float = 0.8, rows_every: int = 2, batch_size: int = 128, lr: float = 1e-3,
                    seed: int = 0, val_fraction: float = 0.05, threads: int | None = None,
-                   time_limit_min: float | None = None, augment_cfg: PoseAugment | None = None) -> dict:
+                   time_limit_min: float | None = None, augment_cfg: PoseAugment | None = None,
+                   side_cameras: bool = True) -> dict:
     """Train RoadNet on the confident road truth of `data` (one road.json per recording) and write
     the checkpoint; returns the per-epoch history. Validation: time blocks of the same recordings
-    (models.training.dataset.split_by_time), without augmentation, against the teacher's readings."""
+    (models.training.dataset.split_by_time), without augmentation, against the teacher's readings.
+    side_cameras=False trains on the centre frames only, so that the side cameras' known offsets
+    stay a check the net never saw (benchmarks/road_validation.py)."""
     from models.recordings.drivelog import read_recordings
     from models.training.dataset import make_samples, road_truth, split_by_time
     if threads:
@@ -256,9 +275,10 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
         tr, va = split_by_time(r.rows, val_fraction)
         train_rows += tr[::rows_every]
         val_rows += va
-    kw = dict(road=road, road_unknown="drop", side_cameras=True)
-    train_ds = RoadPoseDataset(make_samples(train_rows, **kw), ROAD_NET_PREPROCESS, augment_cfg or PoseAugment(), seed)
-    val_ds = RoadPoseDataset(make_samples(val_rows, **kw), ROAD_NET_PREPROCESS, None, seed)
+    kw = dict(road=road, road_unknown="drop", side_cameras=side_cameras)
+    train_ds = RoadPoseDataset(make_samples(train_rows, **kw), road, ROAD_NET_PREPROCESS,
+                               augment_cfg or PoseAugment(), seed)
+    val_ds = RoadPoseDataset(make_samples(val_rows, **kw), road, ROAD_NET_PREPROCESS, None, seed)
     log.info("RoadNet: %d training samples, %d validation samples (confidence >= %.2f)",
              len(train_ds), len(val_ds), min_confidence)
     model = RoadNet()
@@ -282,7 +302,7 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
             log.info("time limit reached after epoch %d", epoch + 1)
             break
     prov = {"data": [str(d) for d in data], "road_json": [str(p) for p in road_json],
-            "min_confidence": min_confidence, "rows_every": rows_every, "epochs": len(history),
+            "min_confidence": min_confidence, "rows_every": rows_every, "side_cameras": side_cameras, "epochs": len(history),
             "batch_size": batch_size, "lr": lr, "seed": seed, "augment": (augment_cfg or PoseAugment()).to_dict(),
             "train_samples": len(train_ds), "val_samples": len(val_ds), "history": history}
     save_road_net(model, out, prov)
@@ -304,12 +324,14 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int)
     t.add_argument("--time-limit-min", type=float)
+    t.add_argument("--no-side-cameras", action="store_true",
+                   help="centre frames only: the side cameras stay an unseen check of the net")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         prov = train_road_net(args.data, args.road_json, args.out, args.epochs, args.min_confidence,
                               args.rows_every, args.batch_size, args.lr, args.seed, threads=args.threads,
-                              time_limit_min=args.time_limit_min)
+                              time_limit_min=args.time_limit_min, side_cameras=not args.no_side_cameras)
     except (OSError, ValueError) as e:
         print(f"models.road_net: {e}", file=sys.stderr)
         return 2
