@@ -102,3 +102,51 @@ def test_a_file_that_is_not_a_road_net_is_refused_in_one_line(tmp_path):
                            "--road-net", str(bad), "--json", str(tmp_path / "o.json")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "not a RoadNet checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# --- the shipped RoadNet (checkpoints/road_net.pt, trained on centre frames of other recordings) ---
+
+@pytest.fixture(scope="module")
+def shipped():
+    return road_net.load_road_net()
+
+
+def test_the_shipped_net_reads_the_side_cameras_it_never_saw_at_their_known_offsets(shipped):
+    """Trained on centre frames only (and none of these recordings): the left and right frames of
+    the fixtures, each camera read and time-filtered on its own, differ from the centre by the
+    cameras' known spacing (-0.806 / +0.825 m)."""
+    assert shipped.provenance["side_cameras"] is False
+    assert not {"lake_a", "lake_w_150"} & {Path(d).name for d in shipped.provenance["data"]}
+    errs, left, right = [], [], []
+    for rec in (FIX / "lake_a_40", FIX / "lake_w_10"):
+        rows = read_recording(rec).rows
+        est = {c: road.estimate_rows(rows, c, estimator="net", road_net=shipped) for c in ("center", "left", "right")}
+        for i in range(len(rows)):
+            for side, bucket in (("left", left), ("right", right)):
+                if est["center"][i].known and est[side][i].known:
+                    d = est[side][i].offset_m - est["center"][i].offset_m
+                    bucket.append(d)
+                    errs.append(abs(d - UNITY_CAMERA.camera_offset_m(side)))
+    assert len(left) >= 20 and len(right) >= 20
+    assert np.median(errs) < 0.15 and np.percentile(errs, 90) < 0.4
+    assert -1.0 < np.median(left) < -0.6 and 0.6 < np.median(right) < 1.0
+
+
+def test_the_shipped_net_reads_a_synthesized_view_at_its_offset(shipped):
+    rows = read_recording(FIX / "lake_w_10").rows
+    spec = road_net.ROAD_NET_PREPROCESS
+    imgs = np.stack([crop_resize(read_image(r.center), spec) for r in rows])
+    base = road_net.predict_model_images(shipped, imgs)
+    for shift in (-0.8, 0.8):
+        moved = road_net.predict_model_images(
+            shipped, np.stack([warp_model_image(im, spec, UNITY_CAMERA, shift, 0.0) for im in imgs]))
+        change = moved[:, 0] - base[:, 0]
+        assert np.median(np.abs(change - shift)) < 0.2, (shift, change)
+
+
+def test_the_shipped_net_is_unsure_of_a_frame_without_a_road(shipped):
+    grey = np.full((160, 320, 3), 128, np.uint8)
+    bridge_and_road = [read_image(r.center) for r in read_recording(FIX / "lake_w_10").rows]
+    sd = road_net.predict_model_images(shipped, np.stack([crop_resize(f, road_net.ROAD_NET_PREPROCESS)
+                                                          for f in [grey] + bridge_and_road]))[:, 2]
+    assert sd[0] > 2 * np.median(sd[1:])

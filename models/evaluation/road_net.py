@@ -26,6 +26,12 @@ and frames it is unsure of (sd > NET_UNKNOWN_SD_M) into unknown readings.
 
 The input is the LaksNet model image (rows 65-135 of the frame, 66x200, RGB: 2.4 to ~25 m of road
 ahead), so training reads the same decoded-frame cache as models.train.
+
+Accuracy (benchmarks/road_validation.py --estimator net, docs/closedloop.md): checkpoints/road_net.pt,
+trained on centre frames only, reads the held-out lake recordings' side cameras to a median of
+0.053 m and a 90th percentile of 0.30 m at 88 % coverage (0.048 / 0.19 m at 74 % with confidence
+>= 0.7); the line estimator reads 0.099 / 0.71 m at 75 %. The jungle is weaker than the line
+estimator's (0.18 / 0.44 m at 42 %): few confident jungle frames to learn from.
 """
 from __future__ import annotations
 
