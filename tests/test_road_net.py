@@ -150,3 +150,15 @@ def test_the_shipped_net_is_unsure_of_a_frame_without_a_road(shipped):
     sd = road_net.predict_model_images(shipped, np.stack([crop_resize(f, road_net.ROAD_NET_PREPROCESS)
                                                           for f in [grey] + bridge_and_road]))[:, 2]
     assert sd[0] > 2 * np.median(sd[1:])
+
+
+def test_balancing_repeats_the_smaller_tracks_samples():
+    from types import SimpleNamespace
+    lake = [SimpleNamespace(recording="03-rmunoz78-Track_1", row_index=i) for i in range(30)]
+    jungle = [SimpleNamespace(recording="13-nicholas-necyk-track2", row_index=i) for i in range(10)]
+    unknown = [SimpleNamespace(recording="13-nicholas-necyk-track2", row_index=99)]
+    road_truth = {(s.recording, s.row_index): object() for s in lake + jungle}
+    out = road_net.balanced_by_track(lake + jungle + unknown, road_truth)
+    assert sum(s.recording.startswith("13") for s in out) == 30 and sum(s.recording.startswith("03") for s in out) == 30
+    assert unknown[0] not in out
+    assert road_net.balanced_by_track(lake, road_truth) == lake

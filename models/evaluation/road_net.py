@@ -262,12 +262,14 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
                    min_confidence: float = 0.8, rows_every: int = 2, batch_size: int = 128, lr: float = 1e-3,
                    seed: int = 0, val_fraction: float = 0.05, threads: int | None = None,
                    time_limit_min: float | None = None, augment_cfg: PoseAugment | None = None,
-                   side_cameras: bool = True) -> dict:
+                   side_cameras: bool = True, balance_tracks: bool = False) -> dict:
     """Train RoadNet on the confident road truth of `data` (one road.json per recording) and write
     the checkpoint; returns the per-epoch history. Validation: time blocks of the same recordings
     (models.training.dataset.split_by_time), without augmentation, against the teacher's readings.
     side_cameras=False trains on the centre frames only, so that the side cameras' known offsets
-    stay a check the net never saw (benchmarks/road_validation.py)."""
+    stay a check the net never saw (benchmarks/road_validation.py). balance_tracks repeats the
+    samples of the track with fewer of them (lake or jungle, models.recordings.data) until both
+    weigh about the same in an epoch (each repeat gets its own augmentation)."""
     from models.recordings.drivelog import read_recordings
     from models.training.dataset import make_samples, road_truth, split_by_time
     if threads:
@@ -282,7 +284,10 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
         train_rows += tr[::rows_every]
         val_rows += va
     kw = dict(road=road, road_unknown="drop", side_cameras=side_cameras)
-    train_ds = RoadPoseDataset(make_samples(train_rows, **kw), road, ROAD_NET_PREPROCESS,
+    train_samples = make_samples(train_rows, **kw)
+    if balance_tracks:
+        train_samples = balanced_by_track(train_samples, road)
+    train_ds = RoadPoseDataset(train_samples, road, ROAD_NET_PREPROCESS,
                                augment_cfg or PoseAugment(), seed)
     val_ds = RoadPoseDataset(make_samples(val_rows, **kw), road, ROAD_NET_PREPROCESS, None, seed)
     log.info("RoadNet: %d training samples, %d validation samples (confidence >= %.2f)",
@@ -308,11 +313,37 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
             log.info("time limit reached after epoch %d", epoch + 1)
             break
     prov = {"data": [str(d) for d in data], "road_json": [str(p) for p in road_json],
-            "min_confidence": min_confidence, "rows_every": rows_every, "side_cameras": side_cameras, "epochs": len(history),
+            "min_confidence": min_confidence, "rows_every": rows_every, "side_cameras": side_cameras,
+            "balance_tracks": balance_tracks, "epochs": len(history),
             "batch_size": batch_size, "lr": lr, "seed": seed, "augment": (augment_cfg or PoseAugment()).to_dict(),
             "train_samples": len(train_ds), "val_samples": len(val_ds), "history": history}
     save_road_net(model, out, prov)
     return prov
+
+
+def track_of_recording(name: str) -> str:
+    """'lake' or 'jungle': the public recording's track (models.recordings.data), else by its name."""
+    from models.recordings.data import PUBLIC_SOURCES
+    for src in PUBLIC_SOURCES:
+        if src.name == name:
+            return src.track
+    return "jungle" if "jungle" in name else "lake"
+
+
+def balanced_by_track(samples, road: dict) -> list:
+    """samples (those with road truth), the smaller track's repeated round(larger / smaller) times."""
+    samples = [s for s in samples if road.get((s.recording, s.row_index)) is not None]
+    by: dict[str, list] = {}
+    for s in samples:
+        by.setdefault(track_of_recording(s.recording), []).append(s)
+    if len(by) < 2:
+        return samples
+    most = max(len(v) for v in by.values())
+    out = []
+    for v in by.values():
+        out += v * max(1, round(most / len(v)))
+    log.info("balanced tracks: %s", ", ".join(f"{t} {len(v)} x {max(1, round(most / len(v)))}" for t, v in by.items()))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -332,12 +363,15 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--time-limit-min", type=float)
     t.add_argument("--no-side-cameras", action="store_true",
                    help="centre frames only: the side cameras stay an unseen check of the net")
+    t.add_argument("--balance-tracks", action="store_true",
+                   help="repeat the smaller track's samples so that lake and jungle weigh the same")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         prov = train_road_net(args.data, args.road_json, args.out, args.epochs, args.min_confidence,
                               args.rows_every, args.batch_size, args.lr, args.seed, threads=args.threads,
-                              time_limit_min=args.time_limit_min, side_cameras=not args.no_side_cameras)
+                              time_limit_min=args.time_limit_min, side_cameras=not args.no_side_cameras,
+                              balance_tracks=args.balance_tracks)
     except (OSError, ValueError) as e:
         print(f"models.road_net: {e}", file=sys.stderr)
         return 2
