@@ -22,8 +22,8 @@ FIX = Path(__file__).parent / "fixtures"
 def test_a_synthesized_view_and_a_mirror_carry_their_exact_pose():
     img = crop_resize(read_image(read_recording(FIX / "lake_w_10").rows[0].center), road_net.ROAD_NET_PREPROCESS)
     spec = road_net.ROAD_NET_PREPROCESS
-    only_view = road_net.PoseAugment(view_prob=1.0, flip_prob=0.0, brightness=0, contrast=0, saturation=0,
-                                     shadow_prob=0, blur_prob=0, jpeg_prob=0)
+    from models.training.augment import AugmentConfig
+    only_view = road_net.PoseAugment(view_prob=1.0, flip_prob=0.0, photometric=AugmentConfig.none())
     rng = np.random.default_rng(3)
     out, off, hdg = road_net.augment_pose(img, 0.2, 0.01, only_view, rng, spec)
     rng = np.random.default_rng(3)
@@ -31,8 +31,7 @@ def test_a_synthesized_view_and_a_mirror_carry_their_exact_pose():
     lat, yaw = rng.uniform(-1.5, 1.5), rng.uniform(-0.12, 0.12)
     assert off == pytest.approx(0.2 + lat) and hdg == pytest.approx(0.01 + yaw)
     assert np.array_equal(out, warp_model_image(img, spec, UNITY_CAMERA, lat, yaw))
-    only_flip = road_net.PoseAugment(view_prob=0.0, flip_prob=1.0, brightness=0, contrast=0, saturation=0,
-                                     shadow_prob=0, blur_prob=0, jpeg_prob=0)
+    only_flip = road_net.PoseAugment(view_prob=0.0, flip_prob=1.0, photometric=AugmentConfig.none())
     out, off, hdg = road_net.augment_pose(img, 0.2, 0.01, only_flip, np.random.default_rng(0), spec)
     assert np.array_equal(out, img[:, ::-1])
     # a mirrored frame is seen by a camera yawed the other way: the car's heading flips about -yaw

@@ -52,6 +52,7 @@ from torch.utils.data import DataLoader, Dataset
 from models.core.laksnet import LAKSNET_PREPROCESS
 from models.core.preprocess import PreprocessSpec, crop_resize, to_input_tensor
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+from models.training.augment import AugmentConfig, augment
 
 log = logging.getLogger(__name__)
 
@@ -91,12 +92,8 @@ class PoseAugment:
     view_lateral_m: float = 1.5
     view_yaw_rad: float = 0.12
     flip_prob: float = 0.5
-    brightness: float = 0.4         # photometric, as models.training.augment
-    contrast: float = 0.3
-    saturation: float = 0.3
-    shadow_prob: float = 0.3
-    blur_prob: float = 0.2
-    jpeg_prob: float = 0.3
+    # training's photometric defaults (models.training.augment); its geometric ones are not used
+    photometric: AugmentConfig = dataclasses.field(default_factory=lambda: AugmentConfig(flip_prob=0.0, view_prob=0.0))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -106,15 +103,12 @@ def augment_pose(img: np.ndarray, offset_m: float, heading_rad: float, cfg: Pose
                  rng: np.random.Generator, spec: PreprocessSpec, camera=UNITY_CAMERA
                  ) -> tuple[np.ndarray, float, float]:
     """A random view of a model image and its exact road-relative pose (see the module docstring)."""
-    from models.training.augment import AugmentConfig, augment
     if cfg.view_prob > 0 and rng.random() < cfg.view_prob:
         lat = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
         yaw = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
         img = warp_model_image(img, spec, camera, lat, yaw)
         offset_m, heading_rad = offset_m + lat, heading_rad + yaw
-    photometric = AugmentConfig(flip_prob=0.0, view_prob=0.0, brightness=cfg.brightness, contrast=cfg.contrast,
-                                saturation=cfg.saturation, shadow_prob=cfg.shadow_prob, blur_prob=cfg.blur_prob,
-                                jpeg_prob=cfg.jpeg_prob)
+    photometric = dataclasses.replace(cfg.photometric, flip_prob=0.0, view_prob=0.0)
     frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
     img, _ = augment(img, 0.0, photometric, rng, frame_to_model_x, spec.color_space, None)
     if cfg.flip_prob > 0 and rng.random() < cfg.flip_prob:
