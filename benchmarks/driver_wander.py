@@ -28,13 +28,16 @@ from models.recordings.data import PUBLIC_SOURCES  # noqa: E402
 from models.recordings.drivelog import read_recording  # noqa: E402
 
 
+ESTIMATOR = {"estimator": "lines", "road_net": None}    # set by --estimator / --road-net
+
+
 def wander(rec: str, block: int, count: int) -> dict:
     runs = blocks(read_recording(rec).rows, block, count)
     offs = []
     rows = 0
     for run in runs:
         rows += len(run)
-        offs += [p.offset_m for p in road.estimate_rows(run, "center") if p.known]
+        offs += [p.offset_m for p in road.estimate_rows(run, "center", **ESTIMATOR) if p.known]
     o = np.asarray(offs)
     src = {s.name: s for s in PUBLIC_SOURCES}.get(Path(rec).name)
     out = {"recording": Path(rec).name, "track": track_of(rec), "input": src.input if src else "",
@@ -68,7 +71,13 @@ def main() -> int:
     ap.add_argument("--block", type=int, default=30)
     ap.add_argument("--blocks", type=int, default=10)
     ap.add_argument("--out", default="benchmarks/results/driver_wander")
+    ap.add_argument("--estimator", choices=road.ESTIMATORS, default="lines",
+                    help="lines (default) or net: the learned RoadNet (models.road_net)")
+    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint (default checkpoints/road_net.pt)")
     args = ap.parse_args()
+    if args.estimator == "net":
+        from models.evaluation.road_net import load_road_net
+        ESTIMATOR.update(estimator="net", road_net=load_road_net(args.road_net))
     recs = args.recordings or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "public").glob("[0-9]*") if p.is_dir())
     if not args.recordings:
         recs += [f"data/udacity/{n}" for n in ("lake_a", "jungle_a_1200", "lake_w_150") if (ROOT / "data/udacity" / n).is_dir()]
@@ -76,7 +85,7 @@ def main() -> int:
         print("driver_wander: no recordings (give REC or put them under data/)", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    res = {"block": args.block, "blocks": args.blocks,
+    res = {"estimator": args.estimator, "block": args.block, "blocks": args.blocks,
            "command": "benchmarks/driver_wander.py " + " ".join(sys.argv[1:]), "recordings": []}
     for rec in recs:
         res["recordings"].append(wander(rec, args.block, args.blocks))
