@@ -71,13 +71,9 @@ def main() -> int:
     ap.add_argument("--block", type=int, default=30)
     ap.add_argument("--blocks", type=int, default=10)
     ap.add_argument("--out", default="benchmarks/results/driver_wander")
-    ap.add_argument("--estimator", choices=road.ESTIMATORS, default="lines",
-                    help="lines (default) or net: the learned RoadNet (models.road_net)")
-    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint (default checkpoints/road_net.pt)")
+    road.add_estimator_args(ap)
     args = ap.parse_args()
-    if args.estimator == "net":
-        from models.evaluation.road_net import load_road_net
-        ESTIMATOR.update(estimator="net", road_net=load_road_net(args.road_net))
+    ESTIMATOR.update(road.estimator_from_args(args))
     recs = args.recordings or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "public").glob("[0-9]*") if p.is_dir())
     if not args.recordings:
         recs += [f"data/udacity/{n}" for n in ("lake_a", "jungle_a_1200", "lake_w_150") if (ROOT / "data/udacity" / n).is_dir()]

@@ -234,9 +234,8 @@ def main() -> int:
                     help="the closed loop at --speed-mph with the road judges and baselines (see above)")
     ap.add_argument("--speed-mph", type=float, default=10.0)
     ap.add_argument("--road-dir", default="data/road_truth", help="models.evaluation.road estimates per recording (cache)")
-    ap.add_argument("--road-estimator", choices=("lines", "net"), default="lines",
-                    help="how ROAD_DIR's missing estimates are made: the line estimator or RoadNet (models.road_net)")
-    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint (default checkpoints/road_net.pt)")
+    from models.evaluation.road import add_estimator_args, estimator_from_args
+    add_estimator_args(ap, "--road-estimator")    # how ROAD_DIR's missing estimates are made
     ap.add_argument("--old", default="benchmarks/results/heldout_drivers.json",
                     help="recorded-speed results to show beside (--road-judges)")
     ap.add_argument("--threads", type=int, default=1)
@@ -247,9 +246,7 @@ def main() -> int:
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     args = ap.parse_args()
-    if args.road_estimator == "net":
-        from models.evaluation.road_net import load_road_net
-        ROAD_ESTIMATOR.update(estimator="net", road_net=load_road_net(args.road_net))
+    ROAD_ESTIMATOR.update(estimator_from_args(args))
     if args.diagnose_servo:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road_servo"

@@ -207,13 +207,9 @@ def main() -> int:
     ap.add_argument("--synth-frames", type=int, default=20, help="frames per recording for the synthesized check")
     ap.add_argument("--out", default="benchmarks/results/road_validation")
     ap.add_argument("--readings", metavar="JSON", help="also write every raw per-frame reading here (to study the filter)")
-    ap.add_argument("--estimator", choices=road.ESTIMATORS, default="lines",
-                    help="lines (default) or net: the learned RoadNet (models.road_net)")
-    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint (default checkpoints/road_net.pt)")
+    road.add_estimator_args(ap)
     args = ap.parse_args()
-    if args.estimator == "net":
-        from models.evaluation.road_net import load_road_net
-        ESTIMATOR.update(estimator="net", road_net=load_road_net(args.road_net))
+    ESTIMATOR.update(road.estimator_from_args(args))
     recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
     if not recs:
         print("road_validation: no recordings (give REC or put the held-out ones under data/)", file=sys.stderr)

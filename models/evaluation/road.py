@@ -479,6 +479,23 @@ def estimate_rows(rows, camera: str = "center", calibration: CameraModel | None 
     return smooth(readings, rows) if filtered else readings
 
 
+def add_estimator_args(ap: argparse.ArgumentParser, flag: str = "--estimator") -> None:
+    """The command-line choice of estimator (`flag`, dest "estimator") and --road-net CKPT."""
+    ap.add_argument(flag, dest="estimator", choices=ESTIMATORS, default="lines",
+                    help="lines: painted lines and curbs (default); net: the learned RoadNet (models.road_net)")
+    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint for the net estimator "
+                    "(default checkpoints/road_net.pt)")
+
+
+def estimator_from_args(args) -> dict:
+    """estimate_rows / read_frames_by keywords from add_estimator_args' options, RoadNet loaded once
+    (OSError / ValueError for a missing or wrong checkpoint)."""
+    if args.estimator != "net":
+        return {"estimator": "lines", "road_net": None}
+    from models.evaluation.road_net import load_road_net
+    return {"estimator": "net", "road_net": load_road_net(args.road_net)}
+
+
 def read_frames_by(frames, estimator: str = "lines", road_net=None,
                    calibration: CameraModel | None = None) -> list[RoadPose]:
     """The per-frame readings of consecutive frames by the named estimator (see estimate_rows)."""
@@ -550,25 +567,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", required=True, metavar="OUT",
                     help="one REC: a list with one object per CSV row; several: a dict keyed by REC as given")
     ap.add_argument("--raw", action="store_true", help="per-frame readings, no time filter")
-    ap.add_argument("--estimator", choices=ESTIMATORS, default="lines",
-                    help="lines: painted lines and curbs (default); net: the learned RoadNet (models.road_net)")
-    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint for --estimator net "
-                    "(default checkpoints/road_net.pt)")
+    add_estimator_args(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     result = {}
-    net = None
-    if args.estimator == "net":
-        from models.evaluation.road_net import load_road_net
-        try:
-            net = load_road_net(args.road_net)
-        except (OSError, ValueError) as e:
-            print(f"models.evaluation.road: {e}", file=sys.stderr)
-            return 2
+    try:
+        how = estimator_from_args(args)
+    except (OSError, ValueError) as e:
+        print(f"models.evaluation.road: {e}", file=sys.stderr)
+        return 2
     for rec in args.recordings:
         try:
             rows = read_recording(rec).rows
-            poses = estimate_rows(rows, args.camera, filtered=not args.raw, estimator=args.estimator, road_net=net)
+            poses = estimate_rows(rows, args.camera, filtered=not args.raw, **how)
         except (OSError, ValueError) as e:
             print(f"models.evaluation.road: {rec}: {e}", file=sys.stderr)
             return 2
