@@ -501,7 +501,8 @@ def read_frames_by(frames, estimator: str = "lines", road_net=None,
     """The per-frame readings of consecutive frames by the named estimator (see estimate_rows)."""
     if estimator == "net":
         from models.evaluation.road_net import load_road_net, read_frames_net
-        return read_frames_net(frames, road_net if road_net is not None else load_road_net())
+        readings = read_frames_net(frames, road_net if road_net is not None else load_road_net())
+        return [UNKNOWN if z is None else RoadPose(*z) for z in readings]
     if estimator != "lines":
         raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     return read_frames(frames, calibration)

@@ -209,22 +209,22 @@ def predict_model_images(model: RoadNet, images_u8: np.ndarray, batch: int = 256
     return np.concatenate(out) if out else np.zeros((0, 5))
 
 
-def read_frames_net(frames, model: RoadNet) -> list:
-    """Per-frame RoadPose readings of 320x160 RGB frames (None: unknown) by RoadNet. A reading's
-    confidence is its weight in the time filter: (NET_REFERENCE_SD_M / predicted sd)^2, at most 1;
-    a frame whose predicted offset sd exceeds NET_UNKNOWN_SD_M is unknown."""
-    from models.evaluation.road import UNKNOWN, RoadPose
+def read_frames_net(frames, model: RoadNet) -> list[tuple[float, float, float | None, float] | None]:
+    """Per-frame readings of 320x160 RGB frames (None: no frame) by RoadNet: (offset_m, heading_rad,
+    road_width_m or None, confidence), or None where it is unsure (predicted offset sd over
+    NET_UNKNOWN_SD_M). The confidence is the reading's weight in the time filter:
+    (NET_REFERENCE_SD_M / predicted sd)^2, at most 1. models.evaluation.road.read_frames_by makes
+    RoadPose readings of them."""
     idx = [i for i, f in enumerate(frames) if f is not None]
-    out = [UNKNOWN] * len(frames)
+    out: list = [None] * len(frames)
     if not idx:
         return out
     pred = predict_model_images(model, np.stack([crop_resize(frames[i], ROAD_NET_PREPROCESS) for i in idx]))
     for i, (off, hdg, sd_off, _sd_hdg, width) in zip(idx, pred):
         if sd_off > NET_UNKNOWN_SD_M:
             continue
-        out[i] = RoadPose(offset_m=float(off), heading_rad=float(hdg),
-                          road_width_m=round(float(width), 2) if math.isfinite(width) else None,
-                          confidence=float(min(1.0, (NET_REFERENCE_SD_M / max(sd_off, 1e-3)) ** 2)))
+        out[i] = (float(off), float(hdg), round(float(width), 2) if math.isfinite(width) else None,
+                  float(min(1.0, (NET_REFERENCE_SD_M / max(sd_off, 1e-3)) ** 2)))
     return out
 
 
