@@ -83,17 +83,20 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
     labels = list(dict.fromkeys(r["label"] for r in rows))
     out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges); "
            "interventions per km over all recordings:", "",
-           "| policy | km | driver's path per km | road centre per km | road departures per km | mean abs offset from the road centre m |",
-           "| --- | --- | --- | --- | --- | --- |"]
+           "| policy | km | driver's path per km | road centre per km | road departures per km | "
+           "of the departures: a wheel over the edge / the view ran out, per km | mean abs offset from the road centre m |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
     for label in labels:
         mine = [r for r in rows if r["label"] == label]
         km = sum(r["distance_km"] for r in mine)
-        per = lambda j: sum(r["judges"][j]["interventions"] for r in mine) / km if km else 0.0  # noqa: E731
+        per = lambda j, key="interventions": sum(r["judges"][j].get(key, 0) for r in mine) / km if km else 0.0  # noqa: E731
         road = [r["judges"]["road_centre"]["mean_abs_road_offset_m"] for r in mine
                 if r["judges"]["road_centre"]["mean_abs_road_offset_m"] is not None]
         mean_road = f"{sum(road) / len(road):.2f}" if road else "n/a"
         out.append(f"| {label} | {km:.2f} | {per('driver_path'):.2f} | {per('road_centre'):.2f} | "
-                   f"{per('road_departure'):.2f} | {mean_road} |")
+                   f"{per('road_departure'):.2f} | "
+                   f"{per('road_departure') - per('road_departure', 'view_limit_resets'):.2f} / "
+                   f"{per('road_departure', 'view_limit_resets'):.2f} | {mean_road} |")
     out += ["", "| recording | policy | road truth % of frames | recorded speed, all frames, earlier loop: per min | "
             "recorded speed, these frames: earlier loop / Unity car per min | "
             f"{speed_mph:g} mph: km | driver's path: per km / per min / autonomy % | road centre: per km / per min / autonomy % | "
@@ -136,11 +139,12 @@ def diagnose_servo(args) -> int:
     from models.evaluation.closedloop import ClosedLoop, RoadTruth, prepare_reference, road_servo_policy
     from models.core.vehicle import MPS_PER_MPH
 
-    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
+    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views)
     loop = ClosedLoop(config=cfg)
     out = ["| recording | road truth % | offset-change residual m: median / p90 | corr(d offset, ds sin h) | "
            "frames near a jump % | "
-           "servo road centre: interventions (view limit) / near a jump | servo departures (view limit) / near a jump | "
+           "servo road centre: interventions (view limit, of them by heading) / near a jump | "
+           "servo departures (view limit, of them by heading) / near a jump | "
            "servo on the estimate smoothed over 5 frames: road centre / departures | "
            "servo on the estimated offset only (heading 0): road centre / departures |",
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -162,7 +166,7 @@ def diagnose_servo(args) -> int:
         for judge in ("road_centre", "road_departure"):
             r = loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=judge, road=truth)
             n_near = sum(bool(near[k]) for k in r.intervention_frames)
-            cells.append(f"{r.interventions} ({r.view_limit_resets}) / {n_near}")
+            cells.append(f"{r.interventions} ({r.view_limit_resets}, heading {r.view_heading_resets}) / {n_near}")
         smooth = RoadTruth(_median5(o), _median5(h), _median5(truth.width_m))
         sm = [loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=j, road=smooth).interventions
               for j in ("road_centre", "road_departure")]
@@ -186,7 +190,7 @@ def road_judges(args) -> int:
     out = Path(args.out)
     old = json.loads(Path(args.old).read_text()) if args.old and Path(args.old).exists() else []
     rows: list[dict] = json.loads(out.with_suffix(".json").read_text())["rows"] if args.add else []
-    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows)
+    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views)
     items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
     timing: dict[str, float] = {}
     from models.core.pilot import Pilot
@@ -206,7 +210,8 @@ def road_judges(args) -> int:
         # the same frames at the recorded speed, with the Unity car and with the earlier loop's car
         recorded = {car: {r["checkpoint"]: r for r in evaluate_closed_loop(
                         ckpts, [rec], baselines=ROAD_BASELINES[:2], threads=args.threads, judges=("driver_path",),
-                        config=LoopConfig(car=car, max_rows=args.max_rows), pilots=pilots)}
+                        config=LoopConfig(car=car, max_rows=args.max_rows, side_views=args.side_views),
+                        pilots=pilots)}
                     for car in ("builtin", "unity")}
         for r in results:
             rec_speed = {f"recorded_{car}_per_min": (recorded[car][r["checkpoint"]]["interventions_per_min"]
@@ -243,6 +248,8 @@ def main() -> int:
                     help="--road-judges: only the first rows of each recording (a subset, to save CPU)")
     ap.add_argument("--car", default="builtin", choices=("builtin", "unity"),
                     help="the recorded-speed table's car (builtin: the earlier loop, as in the README's table)")
+    ap.add_argument("--side-views", action="store_true",
+                    help="the loop warps the nearest recorded camera (left, center, right), not always the center one")
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     args = ap.parse_args()

@@ -202,7 +202,8 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
 # --- the Unity car, the server's speed, the road judges ------------------------------------------
 
 from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
-                               RoadTruth, reference_policy, road_servo_policy)
+                               RoadTruth, _LoopCar, reference_policy, road_servo_policy)
+from models.core.vehicle import SteeringActuator  # noqa: E402
 
 JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames"}
 
@@ -399,3 +400,48 @@ def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):
     truth.offset_m[20:] = np.nan
     r = loop10.drive(road_servo_policy(loop10), ref, "servo", views=False, judge="road_centre", road=truth)
     assert r.interventions == 0 and r.held_steps > 0 and r.fallback_frames >= 15
+
+
+# --- views from the nearest recorded camera (--side-views) ---------------------------------------
+
+def test_with_side_views_a_car_at_the_left_camera_sees_the_recorded_left_frame():
+    """The side cameras are the center camera moved sideways: a car whose camera sits where the left
+    camera was sees that camera's own frame, not the center frame warped 0.8 m."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    side = ClosedLoop(config=LoopConfig(speed_mph=10.0, side_views=True))
+    plain = ClosedLoop(config=LoopConfig(speed_mph=10.0))
+    left_m = side.camera.camera_offset_m("left")
+    assert left_m == pytest.approx(-0.806)                 # the simulator source's left camera
+    seen = {}
+    for name, loop in (("side", side), ("plain", plain)):
+        loop.drive(constant_policy(0.0), ref, "warm-up", views=False)      # sets the per-frame side flags
+        car = _LoopCar(SteeringActuator(), e=left_m)       # the car's camera where the left camera was
+        seen[name] = loop._view(None, 0, ref.rows[0], car, 0.0)
+    left = read_image(ref.rows[0].left)
+    assert side.view_source(0, left_m) == ("left", left_m)
+    assert (seen["side"] == left).all()
+    assert (seen["plain"] != left).mean() > 0.3            # the warped center frame is only an approximation
+    assert side.view_source(0, 0.3) == ("center", 0.0) and side.view_source(0, 0.6)[0] == "right"
+
+
+def test_with_side_views_the_servo_follows_a_road_centre_2_6_m_from_the_driver():
+    """The driver drifts to 2.6 m right of the road centre. The road-centre servo drives the centre:
+    from the center camera alone that view is 2.6 m away, beyond the 2 m a frame can be warped, so
+    the road judges reset the car there; from the left camera it is 1.8 m, and nothing intervenes."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    drift = np.clip((np.arange(len(ref.rows)) - 5) / 20.0, 0.0, 1.0) * 2.6
+    truth = _truth(ref, 0.0)
+    truth.offset_m[:] = drift
+    for side_views, resets in ((False, True), (True, False)):
+        loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, side_views=side_views))
+        r = loop.drive(road_servo_policy(loop), ref, "servo", views=False, judge="road_departure", road=truth)
+        assert (r.view_limit_resets > 0) == resets, (side_views, r.view_limit_resets)
+        assert (r.interventions > 0) == resets
+        if not resets:                                   # it lags the drift a little (10 m pure pursuit)
+            assert r.mean_abs_road_offset_m < 0.5
+    # and a judge puts the car back as far as the side cameras let the view follow: 0.8 m beyond them
+    far = _truth(ref, 2.5)
+    loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, side_views=True))
+    r = loop.drive(reference_policy(loop), ref, "human", views=False, judge="road_centre", road=far)
+    assert r.interventions == 0 and r.held_steps == 0
+    assert r.mean_abs_road_offset_m == pytest.approx(2.5 - 0.806 - 0.8, abs=0.05)

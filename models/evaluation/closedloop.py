@@ -23,6 +23,13 @@ and the camera sees the road from e + 2.6 sin(psi). `--car builtin` is the loop 
 Unity car: the built-in simulator's steering lag and rate limit (models.core.vehicle), a point car,
 the calibration's fitted wheelbase; it reproduces the earlier published numbers.
 
+Views from the nearest camera (`--side-views`): the view is warped from the recorded camera nearest
+to the car's camera, left (0.806 m left of the centre one), centre or right (0.825 m right; the
+side cameras share the centre one's height, pitch and yaw), so a real frame is never farther than
+needed; the view limit below and a road judge's reset are then taken from that camera (the view
+follows the car 2.8 m to either side of the driver's path instead of 2 m). Off by default, so that
+the earlier results stay reproducible; the held-out road judges since 2026-12-21 use it.
+
 Speed: the recorded one (the car keeps pace with the recording, one step per frame), or
 `--speed-mph V` (the car advances V * dt of arc length per control step of the recording's
 own frame interval; the drive server holds 10 mph, so 10 mph is what users get).
@@ -55,6 +62,7 @@ All of these are counted in the result.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import math
@@ -113,6 +121,7 @@ class LoopConfig:
     half_track_m: float = UNITY_HALF_TRACK_M
     max_rows: int | None = None           # drive only the first rows of each recording
     road_min_confidence: float = ROAD_MIN_CONFIDENCE   # road truth below it counts as unknown
+    side_views: bool = False              # warp the nearest recorded camera (left, center, right), not always the center
 
 
 @dataclass
@@ -272,6 +281,7 @@ class LoopResult:
     interventions_per_km: float = 0.0
     fallback_frames: int = 0              # road judges: driven frames without road truth
     view_limit_resets: int = 0            # road judges: interventions where the view could not follow
+    view_heading_resets: int = 0          # of those, the ones where the heading (not the offset) was too far off
     held_steps: int = 0                   # steps after a reset that could not bring the car inside the rule
     mean_abs_road_offset_m: float | None = None   # the car's centre from the road centre, where known
 
@@ -286,7 +296,8 @@ class LoopResult:
     def judge_summary(self) -> dict:
         d = self.to_dict()
         return {k: d[k] for k in ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
-                                  "first_intervention_s", "fallback_frames", "view_limit_resets", "held_steps",
+                                  "first_intervention_s", "fallback_frames", "view_limit_resets", "view_heading_resets",
+                                  "held_steps",
                                   "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames")}
 
 
@@ -317,6 +328,7 @@ class _Tally:
     road_time: float = 0.0
     fallback: set[int] = field(default_factory=set)
     view_resets: int = 0
+    view_heading_resets: int = 0
     held_steps: int = 0
 
 
@@ -349,6 +361,10 @@ class ClosedLoop:
         self.rear_pose = (0.0, 0.0)       # the same at the rear axle
         self.step_steering = 0.0          # the steering that follows the driver's path over this step exactly
         self.road_pose: tuple[float, float] | None = None   # the rear axle's (offset, heading) from the road centre
+        # the recorded cameras a view may be warped from, lateral m from the center one (+ right);
+        # with side_views, per frame of the drive: whether its row has both side frames
+        self.source_offsets_m = {c: self.camera.camera_offset_m(c) for c in ("left", "center", "right")}
+        self._sides: np.ndarray | None = None
 
     # --- the path ---------------------------------------------------------------------------------
 
@@ -437,6 +453,15 @@ class ClosedLoop:
         forward = z - e * math.sin(phi) + self.camera_m * math.cos(heading) - self.camera_m
         return lateral, forward, heading
 
+    def view_source(self, k: int, lateral_m: float) -> tuple[str, float]:
+        """The recorded camera of frame k the view is warped from and its lateral offset (m, + right)
+        from the center one: the center camera, or with side_views the camera nearest to lateral_m
+        (where the row has both side frames)."""
+        if not self.config.side_views or self._sides is None or not self._sides[k]:
+            return "center", 0.0
+        name = min(self.source_offsets_m, key=lambda c: abs(lateral_m - self.source_offsets_m[c]))
+        return name, self.source_offsets_m[name]
+
     def road_offset_m(self, road: RoadTruth, k: int, delta_m: float, e: float, psi: float, ahead_m: float) -> float:
         """Offset from the road centre of the car's point ahead_m ahead of its rear axle, delta_m of
         arc past frame k: the driver's camera offset there, moved along its heading relative to the
@@ -457,7 +482,8 @@ class ClosedLoop:
         if not self._has_truth(judge, road, k):
             off = e + self.centre_m * math.sin(psi)
             return abs(off) > cfg.offset_limit_m or abs(psi) > cfg.heading_limit_rad, False, judge != "driver_path"
-        view = abs(psi) > cfg.heading_limit_rad or abs(e + self.camera_m * math.sin(psi)) > cfg.view_limit_m
+        cam = e + self.camera_m * math.sin(psi)
+        view = abs(psi) > cfg.heading_limit_rad or abs(cam - self.view_source(k, cam)[1]) > cfg.view_limit_m
         if judge == "road_centre":
             rule = abs(self.road_offset_m(road, k, delta_m, e, psi, self.centre_m)) > cfg.offset_limit_m
         else:
@@ -475,7 +501,10 @@ class ClosedLoop:
         h = road.heading_rad[k]
         psi = max(-0.5 * cfg.heading_limit_rad, min(0.5 * cfg.heading_limit_rad, -h))
         e = -(road.offset_m[k] + (delta_m + self.centre_m - self.camera_m) * math.sin(h)) - self.centre_m * math.sin(psi)
-        cam = max(-RESET_LIMIT_M, min(RESET_LIMIT_M, e + self.camera_m * math.sin(psi)))
+        lo, hi = -RESET_LIMIT_M, RESET_LIMIT_M
+        if self.config.side_views and self._sides is not None and self._sides[k]:
+            lo, hi = lo + self.source_offsets_m["left"], hi + self.source_offsets_m["right"]
+        cam = max(lo, min(hi, e + self.camera_m * math.sin(psi)))
         return cam - self.camera_m * math.sin(psi), psi
 
     def drive(self, policy: Policy, ref: Reference, name: str = "", video: "LoopVideo | None" = None,
@@ -493,6 +522,8 @@ class ClosedLoop:
         if judge not in JUDGES:
             raise ValueError(f"unknown judge {judge!r} ({', '.join(JUDGES)})")
         st = steps if steps is not None else self.steps(ref)
+        self._sides = (np.array([r.left is not None and r.right is not None for r in ref.rows])
+                       if self.config.side_views else None)
         car = _LoopCar(SteeringActuator())
         tally = _Tally()
         started = time.perf_counter()
@@ -546,10 +577,15 @@ class ClosedLoop:
 
     def _view(self, frames: list[np.ndarray] | None, k: int, row: RecordingRow, car: "_LoopCar",
               delta: float) -> np.ndarray:
-        """The recorded frame k warped to where the car's camera is."""
-        rgb = frames[k] if frames is not None else read_image(row.center)
+        """The recorded frame k warped to where the car's camera is (from the nearest recorded
+        camera with side_views: the side cameras share the center one's height, pitch and yaw)."""
         lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
-        return self.synth.warp(rgb, lateral_m=lateral, forward_m=forward, yaw_rad=yaw)
+        source, source_m = self.view_source(k, lateral)
+        if source == "center":
+            rgb = frames[k] if frames is not None else read_image(row.center)
+        else:
+            rgb = _read_side_frame(row.camera(source))
+        return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
 
     def _move(self, car: "_LoopCar", command: float, v: float, dt: float, turn_rad: float) -> None:
         """One control step of dt at speed v under `command`, against the path's turn_rad."""
@@ -591,6 +627,7 @@ class ClosedLoop:
                 tally.times.append(tally.elapsed)
                 tally.where.append(k2)
                 tally.view_resets += int(view_lost and not rule)
+                tally.view_heading_resets += int(view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad)
             car.held = self._put_back(car, judge, road, k2, d2, human_wheel, steering)[0]
         elif car.held:
             tally.held_steps += 1
@@ -610,7 +647,8 @@ class ClosedLoop:
             frames_per_s=len(st.frame) / seconds if seconds > 0 else 0.0,
             judge=judge, speed_mph=cfg.speed_mph, car=cfg.car, steps=len(st.frame), distance_km=distance / 1000.0,
             interventions_per_km=n / (distance / 1000.0) if distance > 0 else 0.0,
-            fallback_frames=len(tally.fallback), view_limit_resets=tally.view_resets, held_steps=tally.held_steps,
+            fallback_frames=len(tally.fallback), view_limit_resets=tally.view_resets,
+            view_heading_resets=tally.view_heading_resets, held_steps=tally.held_steps,
             mean_abs_road_offset_m=tally.road_sum / tally.road_time if tally.road_time > 0 else None)
 
     def drive_judged(self, policy: Policy, ref: Reference, name: str = "", road: RoadTruth | None = None,
@@ -637,6 +675,15 @@ class ClosedLoop:
         out["road_coverage_pct"] = round(100.0 * road.coverage(), 2) if road is not None else 0.0
         out["judges"] = {j: r.judge_summary() for j, r in runs.items()}
         return out
+
+
+@functools.lru_cache(maxsize=1024)
+def _read_side_frame(path: Path) -> np.ndarray:
+    """A side camera's frame for --side-views, decoded once (every judge and policy drives the same
+    frames; 1024 frames are 150 MB)."""
+    rgb = read_image(path)
+    rgb.setflags(write=False)
+    return rgb
 
 
 def constant_policy(value: float) -> Policy:
@@ -830,6 +877,9 @@ def main(argv=None) -> int:
     p.add_argument("--offset-limit-m", type=float, default=OFFSET_LIMIT_M)
     p.add_argument("--heading-limit-rad", type=float, default=HEADING_LIMIT_RAD)
     p.add_argument("--view-limit-m", type=float, default=VIEW_LIMIT_M)
+    p.add_argument("--side-views", action="store_true",
+                   help="warp the view from the nearest recorded camera (left, center or right) instead of always "
+                        "the center one: the view follows the car 0.8 m farther to each side")
     p.add_argument("--calibration", default=str(CALIBRATION_FILE), help="camera and car calibration JSON")
     p.add_argument("--device", default="cpu")
     p.add_argument("--runtime", default="auto", choices=("auto", "torch", "onnx"))
@@ -847,7 +897,7 @@ def main(argv=None) -> int:
     cfg = LoopConfig(offset_limit_m=args.offset_limit_m, heading_limit_rad=args.heading_limit_rad,
                      view_limit_m=args.view_limit_m, car=args.car, speed_mph=args.speed_mph,
                      control_period_s=1.0 / args.control_hz if args.control_hz else None, wheelbase_m=args.wheelbase_m,
-                     max_rows=args.max_rows, road_min_confidence=args.road_min_confidence)
+                     max_rows=args.max_rows, road_min_confidence=args.road_min_confidence, side_views=args.side_views)
 
     def compute():
         road = load_road(args.data, args.road_json, args.road_estimate)
