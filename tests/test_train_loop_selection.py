@@ -87,3 +87,15 @@ def test_two_processes_select_by_the_closed_loop_like_one(tmp_path):
     assert len(scores) == 2 and all(s["judge"] == "road_centre" and s["km"] > 0 for s in scores)
     rates = [s["interventions_per_min"] for s in scores]
     assert prov["best_epoch"] == 1 + rates.index(min(rates))
+
+
+def test_the_selection_loop_can_take_its_views_from_the_nearest_camera():
+    """--loop-side-views drives the selection loop as heldout_drivers.py --side-views does, and the
+    checkpoint's provenance says so."""
+    from models.training.train import _loop_selection, build_parser
+
+    args = build_parser().parse_args(["--data", "x", "--loop-data", "y", "--loop-speed-mph", "10", "--loop-side-views"])
+    assert args.loop_side_views
+    on = TrainConfig(data=["x"], loop_data=["y"], loop_speed_mph=10.0, loop_side_views=True)
+    off = TrainConfig(data=["x"], loop_data=["y"], loop_speed_mph=10.0)
+    assert "nearest camera" in _loop_selection(on) and "nearest camera" not in _loop_selection(off)

@@ -115,6 +115,7 @@ class TrainConfig:
     loop_speed_mph: float | None = None      # the loop's speed (the server's 10 mph); None: the recorded speed
     loop_road_json: list[str] = field(default_factory=list)   # road truth per --loop-data (road judges)
     loop_judge: str = "driver_path"          # the judge whose interventions select the epoch
+    loop_side_views: bool = False            # the selection loop warps the nearest recorded camera (--side-views)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     workers: int = 0
     threads: int | None = None
@@ -498,7 +499,8 @@ def config_from_dict(d: dict) -> TrainConfig:
 def check_resume(state: dict, config: TrainConfig, keys: dict, ctx: DistContext) -> None:
     """Refuse, with the reason, a resume that would not continue the same run."""
     where = f"--resume {config.resume}"
-    saved = state["config"]
+    defaults = _plain_config(TrainConfig(data=[]))  # a setting newer than the state: its default then
+    saved = {**defaults, **state["config"]}
     now = _plain_config(config)
     changed = [k for k in now if k not in RESUME_MAY_CHANGE + _CHECKED_BY_DATA_KEY and saved.get(k) != now[k]]
     if changed:
@@ -946,7 +948,8 @@ def parse_fold(text: str, n_recordings: int) -> tuple[int, int]:
 
 def _loop_selection(config: TrainConfig) -> str:
     speed = "the recorded speed" if config.loop_speed_mph is None else f"{config.loop_speed_mph:g} mph"
-    return f"closed-loop interventions per minute ({config.loop_judge} judge, {speed})"
+    views = ", views from the nearest camera" if config.loop_side_views else ""
+    return f"closed-loop interventions per minute ({config.loop_judge} judge, {speed}{views})"
 
 
 def _check_loop_options(config: TrainConfig) -> None:
@@ -980,7 +983,9 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
         judges = tuple(dict.fromkeys(("driver_path", config.loop_judge) + (("road_centre", "road_departure")
                                                                           if road else ())))
         rows = evaluate_closed_loop([path], config.loop_data, baselines=(), threads=config.threads or 1,
-                                    config=LoopConfig(speed_mph=config.loop_speed_mph), road=road, judges=judges)
+                                    config=LoopConfig(speed_mph=config.loop_speed_mph,
+                                                      side_views=config.loop_side_views),
+                                    road=road, judges=judges)
         path.unlink()
         elapsed = sum(r["elapsed_s"] for r in rows)
         km = sum(r["distance_km"] for r in rows)
@@ -1095,6 +1100,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="road truth per --loop-data recording, in order (python -m models.road): the road judges")
     p.add_argument("--loop-judge", default=d.loop_judge,
                    help="the judge whose interventions select the epoch: driver_path, road_centre or road_departure")
+    p.add_argument("--loop-side-views", action="store_true",
+                   help="the selection loop warps the view from the nearest recorded camera (left, centre, right)")
     p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
     p.add_argument("--view-lateral-m", type=float, default=a.view_lateral_m)
     p.add_argument("--view-yaw-rad", type=float, default=a.view_yaw_rad)
@@ -1168,7 +1175,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
         road_min_confidence=args.road_min_confidence,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
-        loop_judge=args.loop_judge, augment=aug,
+        loop_judge=args.loop_judge, loop_side_views=args.loop_side_views, augment=aug,
         workers=args.workers, threads=args.threads, procs=args.procs, cache=not args.no_cache,
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir, fast_step=not args.plain_step,
         progress=not args.no_progress, time_limit_min=args.time_limit_min, time_budget_min=args.time_budget_min,
