@@ -28,10 +28,12 @@ The input is the LaksNet model image (rows 65-135 of the frame, 66x200, RGB: 2.4
 ahead), so training reads the same decoded-frame cache as models.train.
 
 Accuracy (benchmarks/road_validation.py --estimator net, docs/closedloop.md): checkpoints/road_net.pt,
-trained on centre frames only, reads the held-out lake recordings' side cameras to a median of
-0.053 m and a 90th percentile of 0.30 m at 88 % coverage (0.048 / 0.19 m at 74 % with confidence
->= 0.7); the line estimator reads 0.099 / 0.71 m at 75 %. The jungle is weaker than the line
-estimator's (0.18 / 0.44 m at 42 %): few confident jungle frames to learn from.
+trained on centre frames only with both tracks weighed the same (--balance-tracks), reads the
+held-out lake recordings' side cameras to a median of 0.059 m and a 90th percentile of 0.24 m at
+84 % coverage, the jungle's to 0.12 / 0.45 m at 71 % (0.095 / 0.32 m at 49 % with confidence
+>= 0.7); the line estimator reads 0.099 / 0.71 m at 75 % and 0.14 / 0.47 m at 53 %. The first
+shipped net, checkpoints/road_net_v2c.pt (unbalanced: 0.053 / 0.30 m at 88 % on the lake, 0.18 /
+0.44 m at 42 % on the jungle), is kept for the results made with it.
 """
 from __future__ import annotations
 
