@@ -205,7 +205,8 @@ from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WH
                                RoadTruth, _LoopCar, reference_policy, road_servo_policy)
 from models.core.vehicle import SteeringActuator  # noqa: E402
 
-JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames"}
+JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames",
+              "view_limit_resets", "view_heading_resets"}
 
 
 def _truth(ref, offset_m, heading_rad=0.0, width_m=8.0):
@@ -445,3 +446,19 @@ def test_with_side_views_the_servo_follows_a_road_centre_2_6_m_from_the_driver()
     r = loop.drive(reference_policy(loop), ref, "human", views=False, judge="road_centre", road=far)
     assert r.interventions == 0 and r.held_steps == 0
     assert r.mean_abs_road_offset_m == pytest.approx(2.5 - 0.806 - 0.8, abs=0.05)
+
+
+def test_command_with_side_views_drives_a_checkpoint_on_the_side_frames(tmp_path, trained_on_curve):
+    """`--side-views` on the command line: a checkpoint driven at 10 mph through a recording with side
+    cameras, judged by estimated road truth; every judge reports its view-limit resets by cause."""
+    out = tmp_path / "side.json"
+    proc = subprocess.run([sys.executable, "-m", "models.closedloop", str(trained_on_curve), "--data",
+                           str(FIX / "lake_a_40"), "--speed-mph", "10", "--side-views", "--road-estimate",
+                           "--baselines", "road_servo", "--json", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(out.read_text())
+    assert [Path(r["checkpoint"]).name for r in results] == ["road_servo", Path(trained_on_curve).name]
+    for r in results:
+        for j in r["judges"].values():
+            assert JUDGE_KEYS <= set(j) and 0 <= j["view_heading_resets"] <= j["view_limit_resets"]
