@@ -251,6 +251,24 @@ def test_a_two_process_ddp_run_resumed_matches_the_uninterrupted_one(tmp_path):
     assert [h["train_loss"] for h in got] == [h["train_loss"] for h in ref]
 
 
+def test_a_state_written_before_a_setting_existed_resumes_with_its_default(tmp_path):
+    """A state file from an older version lacks the settings added since (here loop_side_views):
+    they count as their defaults, so the run resumes; a changed setting is still refused."""
+    from models.training.train import write_state_file
+
+    out = tmp_path / "old.pt"
+    result = run_training(_config(out, time_budget_min=1e-9))
+    state = read_state_file(result.state)
+    del state["config"]["loop_side_views"]
+    write_state_file(Path(result.state), state)
+    assert run_training(_config(out, resume=str(result.state))).finished
+    state = read_state_file(result.state)
+    del state["config"]["loop_side_views"]
+    write_state_file(Path(result.state), state)
+    with pytest.raises(ValueError, match="other settings.*loop_side_views"):
+        run_training(_config(out, loop_side_views=True, resume=str(result.state)))
+
+
 def test_a_finished_constant_lr_run_is_extended_by_more_epochs(tmp_path):
     one = _config(tmp_path / "x.pt", epochs=1, lr_schedule="constant", augment=AugmentConfig.none())
     first = run_training(one)
