@@ -453,11 +453,15 @@ class ClosedLoop:
         forward = z - e * math.sin(phi) + self.camera_m * math.cos(heading) - self.camera_m
         return lateral, forward, heading
 
+    def _side_views_at(self, k: int) -> bool:
+        """Whether frame k's view may come from a side camera (side_views, and its row has both)."""
+        return self.config.side_views and self._sides is not None and bool(self._sides[k])
+
     def view_source(self, k: int, lateral_m: float) -> tuple[str, float]:
         """The recorded camera of frame k the view is warped from and its lateral offset (m, + right)
         from the center one: the center camera, or with side_views the camera nearest to lateral_m
         (where the row has both side frames)."""
-        if not self.config.side_views or self._sides is None or not self._sides[k]:
+        if not self._side_views_at(k):
             return "center", 0.0
         name = min(self.source_offsets_m, key=lambda c: abs(lateral_m - self.source_offsets_m[c]))
         return name, self.source_offsets_m[name]
@@ -502,7 +506,7 @@ class ClosedLoop:
         psi = max(-0.5 * cfg.heading_limit_rad, min(0.5 * cfg.heading_limit_rad, -h))
         e = -(road.offset_m[k] + (delta_m + self.centre_m - self.camera_m) * math.sin(h)) - self.centre_m * math.sin(psi)
         lo, hi = -RESET_LIMIT_M, RESET_LIMIT_M
-        if self.config.side_views and self._sides is not None and self._sides[k]:
+        if self._side_views_at(k):
             lo, hi = lo + self.source_offsets_m["left"], hi + self.source_offsets_m["right"]
         cam = max(lo, min(hi, e + self.camera_m * math.sin(psi)))
         return cam - self.camera_m * math.sin(psi), psi
