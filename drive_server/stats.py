@@ -58,14 +58,16 @@ class StuckDetector:
         return False
 
 
-def percentiles(values_ms) -> dict:
-    """p50, p90, p99, max and mean (4 decimals), None for each when there are no values."""
+def percentiles(values_ms, decimals: int | None = 4) -> dict:
+    """p50, p90, p99, max and mean (rounded to `decimals`; None: unrounded, for a caller that rounds
+    them itself: rounding twice can move the last printed digit), None for each when there are no
+    values."""
     if len(values_ms) == 0:
         return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
     arr = np.asarray(values_ms, dtype=np.float64)
     p50, p90, p99 = np.percentile(arr, [50, 90, 99])
-    return {"p50": round(float(p50), 4), "p90": round(float(p90), 4), "p99": round(float(p99), 4),
-            "max": round(float(arr.max()), 4), "mean": round(float(arr.mean()), 4)}
+    out = {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(arr.max()), "mean": float(arr.mean())}
+    return out if decimals is None else {k: round(v, decimals) for k, v in out.items()}
 
 
 class RunStats:

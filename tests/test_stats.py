@@ -117,3 +117,13 @@ def test_server_totals_keep_bounded_memory():
         totals.add(FrameRecord(time_s=float(i), event="steer", speed_mph=1.0, latency_ms=float(i)))
     assert totals.latencies_ms == [] and len(totals.recent_latency_ms) == 1000
     assert totals.snapshot()["latency_ms_p50_recent"] == pytest.approx(2499.5)
+
+
+def test_unrounded_percentiles_print_the_right_last_digit():
+    """The run report prints latencies to 2 decimals: rounding to 4 first would print 2.605049 ms
+    as 2.60 (2.6050 is 2.60499... in binary); the report asks for unrounded values and prints 2.61."""
+    from drive_server.stats import percentiles
+
+    assert f"{percentiles([2.605049], decimals=None)['p50']:.2f}" == "2.61" == f"{2.605049:.2f}"
+    assert f"{percentiles([2.605049])['p50']:.2f}" == "2.60"
+    assert percentiles([1.23456789])["p50"] == 1.2346           # the JSON summaries keep 4 decimals

@@ -110,7 +110,7 @@ class RunData:
             "errors": len(self.error_rows()),
             "error_kinds": self.error_kinds(),
             "duration_s": float(ft[-1] - ft[0]) if ft.size >= 2 and self.has("time_s") else None,
-            "latency_ms": percentiles(lat),
+            "latency_ms": percentiles(lat, decimals=None),     # the page rounds them once
             "stage_ms_p50": {s: _median(self.num[f"{s}_ms"]) for s in STAGES},
             "recorded_frames": sum(1 for f in self.text["frame_file"] if f),
         }
