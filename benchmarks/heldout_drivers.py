@@ -139,15 +139,16 @@ def diagnose_servo(args) -> int:
     from models.evaluation.closedloop import ClosedLoop, RoadTruth, prepare_reference, road_servo_policy
     from models.core.vehicle import MPS_PER_MPH
 
-    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views)
+    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views,
+                     heading_limit_rad=args.heading_limit_rad)
     loop = ClosedLoop(config=cfg)
     out = ["| recording | road truth % | offset-change residual m: median / p90 | corr(d offset, ds sin h) | "
-           "frames near a jump % | "
+           "frames near a jump % | known frames with the driver > 2 m from the centre / > 0.2 rad from the road % | "
            "servo road centre: interventions (view limit, of them by heading) / near a jump | "
            "servo departures (view limit, of them by heading) / near a jump | "
            "servo on the estimate smoothed over 5 frames: road centre / departures | "
            "servo on the estimated offset only (heading 0): road centre / departures |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for rec in args.data:
         poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows)
         ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
@@ -162,6 +163,8 @@ def diagnose_servo(args) -> int:
         with np.errstate(invalid="ignore"):
             jump[1:] = (np.abs(np.diff(o) - ds[:-1] * np.sin(h[:-1])) > 0.3) | (known[1:] != known[:-1])
         near = np.convolve(jump, np.ones(5), mode="same") > 0
+        far = (f"{100 * np.mean(np.abs(o[known]) > 2.0):.0f} / {100 * np.mean(np.abs(h[known]) > 0.2):.0f}"
+               if known.any() else "n/a")
         cells = []
         for judge in ("road_centre", "road_departure"):
             r = loop.drive(road_servo_policy(loop), ref, "road_servo", views=False, judge=judge, road=truth)
@@ -176,7 +179,7 @@ def diagnose_servo(args) -> int:
               for j in ("road_centre", "road_departure")]
         med, p90 = (float(np.median(resid)), float(np.percentile(resid, 90))) if resid.size else (float("nan"),) * 2
         out.append(f"| {ref.name} | {100 * truth.coverage():.0f} | {med:.3f} / {p90:.3f} | {corr:.2f} | "
-                   f"{100 * near.mean():.0f} | {cells[0]} | "
+                   f"{100 * near.mean():.0f} | {far} | {cells[0]} | "
                    f"{cells[1]} | {sm[0]} / {sm[1]} | {nh[0].interventions} / {nh[1].interventions} |")
         print(out[-1], file=sys.stderr, flush=True)
     text = "\n".join(out) + "\n"
@@ -248,6 +251,8 @@ def main() -> int:
                     help="--road-judges: only the first rows of each recording (a subset, to save CPU)")
     ap.add_argument("--car", default="builtin", choices=("builtin", "unity"),
                     help="the recorded-speed table's car (builtin: the earlier loop, as in the README's table)")
+    ap.add_argument("--heading-limit-rad", type=float, default=LoopConfig.heading_limit_rad,
+                    help="--diagnose-servo: the loop's heading limit (the view's), for scale")
     ap.add_argument("--side-views", action="store_true",
                     help="the loop warps the nearest recorded camera (left, center, right), not always the center one")
     ap.add_argument("--diagnose-servo", action="store_true",

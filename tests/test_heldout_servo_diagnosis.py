@@ -23,7 +23,7 @@ def _servo_cells(tmp: Path, extra: list[str]) -> list[tuple[int, int, int]]:
     assert [r[0].strip() for r in rows] == ["lake_a_40", "lake_w_10"]
     cells = []
     for r in rows:
-        for cell in (r[5], r[6]):          # road centre, departures: "N (view V, heading H) / near"
+        for cell in (r[6], r[7]):          # road centre, departures: "N (view V, heading H) / near"
             m = re.match(r"\s*(\d+) \((\d+), heading (\d+)\) / \d+", cell)
             assert m, cell
             n, view, heading = map(int, m.groups())
