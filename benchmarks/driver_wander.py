@@ -28,16 +28,15 @@ from models.recordings.data import PUBLIC_SOURCES  # noqa: E402
 from models.recordings.drivelog import read_recording  # noqa: E402
 
 
-ESTIMATOR = {"estimator": "lines", "road_net": None}    # set by --estimator / --road-net
-
-
-def wander(rec: str, block: int, count: int) -> dict:
+def wander(rec: str, block: int, count: int, estimator: dict) -> dict:
+    """The driver's offset from the road centre over `count` blocks of `block` rows, read by
+    `estimator` (road.estimator_from_args' keywords)."""
     runs = blocks(read_recording(rec).rows, block, count)
     offs = []
     rows = 0
     for run in runs:
         rows += len(run)
-        offs += [p.offset_m for p in road.estimate_rows(run, "center", **ESTIMATOR) if p.known]
+        offs += [p.offset_m for p in road.estimate_rows(run, "center", **estimator) if p.known]
     o = np.asarray(offs)
     src = {s.name: s for s in PUBLIC_SOURCES}.get(Path(rec).name)
     out = {"recording": Path(rec).name, "track": track_of(rec), "input": src.input if src else "",
@@ -73,7 +72,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/driver_wander")
     road.add_estimator_args(ap)
     args = ap.parse_args()
-    ESTIMATOR.update(road.estimator_from_args(args))
+    estimator = road.estimator_from_args(args)
     recs = args.recordings or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "public").glob("[0-9]*") if p.is_dir())
     if not args.recordings:
         recs += [f"data/udacity/{n}" for n in ("lake_a", "jungle_a_1200", "lake_w_150") if (ROOT / "data/udacity" / n).is_dir()]
@@ -84,7 +83,7 @@ def main() -> int:
     res = {"estimator": args.estimator, "block": args.block, "blocks": args.blocks,
            "command": "benchmarks/driver_wander.py " + " ".join(sys.argv[1:]), "recordings": []}
     for rec in recs:
-        res["recordings"].append(wander(rec, args.block, args.blocks))
+        res["recordings"].append(wander(rec, args.block, args.blocks, estimator))
         print(res["recordings"][-1], flush=True)
     res["seconds"] = time.perf_counter() - t0
     write_results(ROOT / args.out, res, markdown(res))

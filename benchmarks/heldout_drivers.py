@@ -53,13 +53,10 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
-ROAD_ESTIMATOR = {"estimator": "lines", "road_net": None}    # set by --road-estimator / --road-net
-
-
-def road_truth(rec: str, road_dir: Path, max_rows: int | None = None) -> tuple[list, float]:
-    """models.evaluation.road's estimate (--road-estimator) for one recording's first max_rows rows
-    (all: None), cached as ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when
-    read from the cache)."""
+def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) -> tuple[list, float]:
+    """models.evaluation.road's estimate by `estimator` (estimator_from_args' keywords: --road-estimator,
+    --road-net) for one recording's first max_rows rows (all: None), cached as
+    ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache)."""
     from models.recordings.drivelog import read_recording
     from models.evaluation.road import estimate_rows, read_json, write_json
 
@@ -68,7 +65,7 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None = None) -> tuple[l
         return read_json(path), 0.0
     rows = read_recording(rec).rows[:max_rows] if max_rows else read_recording(rec).rows
     t0 = time.perf_counter()
-    poses = estimate_rows(rows, **ROAD_ESTIMATOR)
+    poses = estimate_rows(rows, **estimator)
     seconds = time.perf_counter() - t0
     road_dir.mkdir(parents=True, exist_ok=True)
     write_json(poses, rows, path)
@@ -128,7 +125,7 @@ def _median5(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def diagnose_servo(args) -> int:
+def diagnose_servo(args, estimator: dict) -> int:
     """Why the road-centre servo leaves the road on estimated truth: the estimate's consistency
     with the driver's own motion (a driver yawed h from the road moves ds * sin(h) across it per
     ds of arc: the residual of the estimated offset change), the servo's interventions and how
@@ -150,7 +147,7 @@ def diagnose_servo(args) -> int:
            "servo on the estimated offset only (heading 0): road centre / departures |",
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for rec in args.data:
-        poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows)
+        poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows, estimator)
         ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
         truth = RoadTruth.from_poses(poses, ref, min_confidence=cfg.road_min_confidence)
         o, h = truth.offset_m, truth.heading_rad
@@ -188,7 +185,7 @@ def diagnose_servo(args) -> int:
     return 0
 
 
-def road_judges(args) -> int:
+def road_judges(args, estimator: dict) -> int:
     """The --road-judges run: one recording at a time, the results written after each."""
     out = Path(args.out)
     old = json.loads(Path(args.old).read_text()) if args.old and Path(args.old).exists() else []
@@ -199,7 +196,7 @@ def road_judges(args) -> int:
     from models.core.pilot import Pilot
     pilots = {p: Pilot(p, device="cpu", threads=args.threads) for _, p in items}   # loaded (and exported) once
     for rec in args.data:
-        truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows)
+        truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows, estimator)
         timing[Path(rec).name] = round(est_s, 1)
         name = Path(rec).name
         labels = {**{b: b for b in ROAD_BASELINES}, **{p: label for label, p in items}}
@@ -258,17 +255,17 @@ def main() -> int:
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     args = ap.parse_args()
-    ROAD_ESTIMATOR.update(estimator_from_args(args))
+    estimator = estimator_from_args(args)    # RoadNet loaded once
     if args.diagnose_servo:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road_servo"
-        return diagnose_servo(args)
+        return diagnose_servo(args, estimator)
     if not args.checkpoint:
         ap.error("--checkpoint is required (except with --diagnose-servo)")
     if args.road_judges:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road"
-        return road_judges(args)
+        return road_judges(args, estimator)
     out = Path(args.out)
     rows: list[dict] = json.loads(out.with_suffix(".json").read_text()) if args.add else []
     have_zero = any(r["label"] == "zero" for r in rows)

@@ -71,11 +71,9 @@ def side_rows(rec: str, every: int):
     return [r for r in read_recording(rec).rows[::every] if r.left is not None and r.right is not None]
 
 
-ESTIMATOR = {"estimator": "lines", "road_net": None}    # set by --estimator / --road-net
-
-
-def estimate_blocks(runs: list[list], camera: str, filtered: bool) -> list:
-    return [p for run in runs for p in road.estimate_rows(run, camera, filtered=filtered, **ESTIMATOR)]
+def estimate_blocks(runs: list[list], camera: str, filtered: bool, estimator: dict) -> list:
+    """`estimator`: road.estimator_from_args' keywords (which estimator, the RoadNet loaded once)."""
+    return [p for run in runs for p in road.estimate_rows(run, camera, filtered=filtered, **estimator)]
 
 
 def side_check(rows, est: dict) -> dict:
@@ -126,7 +124,7 @@ def write_results(out: Path, res: dict, md: str) -> None:
     print(md)
 
 
-def synth_check(recs: list[str], frames_per_rec: int) -> dict:
+def synth_check(recs: list[str], frames_per_rec: int, estimator: dict) -> dict:
     """Per-frame: `frames_per_rec` centre frames spread over each recording, each warped by every
     shift and read alone. Filtered: `frames_per_rec` consecutive rows from the middle of each
     recording, every frame warped by the same shift (the car driven that far to the side all
@@ -137,11 +135,11 @@ def synth_check(recs: list[str], frames_per_rec: int) -> dict:
         rows = read_recording(rec).rows
         for r in rows[:: max(1, len(rows) // frames_per_rec)][:frames_per_rec]:
             rgb = read_image(r.center)
-            if ESTIMATOR["estimator"] == "lines":
+            if estimator["estimator"] == "lines":
                 shifted = road.read_shifted_views(rgb, SHIFTS_M, vs)
             else:
                 base, *moved = road.read_frames_by([rgb] + [vs.warp(rgb, lateral_m=d).copy() for d in SHIFTS_M],
-                                                   **ESTIMATOR)
+                                                   **estimator)
                 shifted = {d: m.offset_m - base.offset_m if base.known and m.known else None
                            for d, m in zip(SHIFTS_M, moved)}
             for d, moved in shifted.items():
@@ -149,9 +147,9 @@ def synth_check(recs: list[str], frames_per_rec: int) -> dict:
                     errs.append(moved - d)
         run = rows[len(rows) // 2:len(rows) // 2 + frames_per_rec]     # mid-recording: the car is moving
         frames = [read_image(r.center) for r in run]
-        base = road.smooth(road.read_frames_by(frames, **ESTIMATOR), run)
+        base = road.smooth(road.read_frames_by(frames, **estimator), run)
         for d in SHIFTS_M:
-            moved = road.smooth(road.read_frames_by([vs.warp(f, lateral_m=d).copy() for f in frames], **ESTIMATOR), run)
+            moved = road.smooth(road.read_frames_by([vs.warp(f, lateral_m=d).copy() for f in frames], **estimator), run)
             errs_f += [m.offset_m - b.offset_m - d for m, b in zip(moved, base) if m.known and b.known]
     return {**_stats(errs), "filtered": _stats(errs_f)}
 
@@ -209,7 +207,7 @@ def main() -> int:
     ap.add_argument("--readings", metavar="JSON", help="also write every raw per-frame reading here (to study the filter)")
     road.add_estimator_args(ap)
     args = ap.parse_args()
-    ESTIMATOR.update(road.estimator_from_args(args))
+    estimator = road.estimator_from_args(args)
     recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
     if not recs:
         print("road_validation: no recordings (give REC or put the held-out ones under data/)", file=sys.stderr)
@@ -224,7 +222,7 @@ def main() -> int:
     for rec in recs:
         runs = blocks(side_rows(rec, args.every), args.block, args.blocks)
         rows = [r for run in runs for r in run]
-        raw = {c: estimate_blocks(runs, c, False) for c in ("center", "left", "right")}
+        raw = {c: estimate_blocks(runs, c, False, estimator) for c in ("center", "left", "right")}
         filt = {}
         for c in raw:
             filt[c], i = [], 0
@@ -256,7 +254,7 @@ def main() -> int:
             e[k].pop("_centre_confidence")
     if args.readings:
         Path(args.readings).write_text(json.dumps(readings))
-    res["synthesized"] = synth_check(recs, args.synth_frames)
+    res["synthesized"] = synth_check(recs, args.synth_frames, estimator)
     res["seconds"] = time.perf_counter() - t0
     write_results(ROOT / args.out, res, markdown(res))
     return 0
