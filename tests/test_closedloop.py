@@ -415,14 +415,13 @@ def test_with_side_views_a_car_at_the_left_camera_sees_the_recorded_left_frame()
     assert left_m == pytest.approx(-0.806)                 # the simulator source's left camera
     seen = {}
     for name, loop in (("side", side), ("plain", plain)):
-        loop.drive(constant_policy(0.0), ref, "warm-up", views=False)      # sets the per-frame side flags
         car = _LoopCar(SteeringActuator(), e=left_m)       # the car's camera where the left camera was
         seen[name] = loop._view(None, 0, ref.rows[0], car, 0.0)
     left = read_image(ref.rows[0].left)
-    assert side.view_source(0, left_m) == ("left", left_m)
+    assert side.view_source(ref.rows[0], left_m) == ("left", left_m)
     assert (seen["side"] == left).all()
     assert (seen["plain"] != left).mean() > 0.3            # the warped center frame is only an approximation
-    assert side.view_source(0, 0.3) == ("center", 0.0) and side.view_source(0, 0.6)[0] == "right"
+    assert side.view_source(ref.rows[0], 0.3) == ("center", 0.0) and side.view_source(ref.rows[0], 0.6)[0] == "right"
 
 
 def test_with_side_views_the_servo_follows_a_road_centre_2_6_m_from_the_driver():

@@ -361,10 +361,8 @@ class ClosedLoop:
         self.rear_pose = (0.0, 0.0)       # the same at the rear axle
         self.step_steering = 0.0          # the steering that follows the driver's path over this step exactly
         self.road_pose: tuple[float, float] | None = None   # the rear axle's (offset, heading) from the road centre
-        # the recorded cameras a view may be warped from, lateral m from the center one (+ right);
-        # with side_views, per frame of the drive: whether its row has both side frames
+        # the recorded cameras a view may be warped from, lateral m from the center one (+ right)
         self.source_offsets_m = {c: self.camera.camera_offset_m(c) for c in ("left", "center", "right")}
-        self._sides: np.ndarray | None = None
 
     # --- the path ---------------------------------------------------------------------------------
 
@@ -453,15 +451,15 @@ class ClosedLoop:
         forward = z - e * math.sin(phi) + self.camera_m * math.cos(heading) - self.camera_m
         return lateral, forward, heading
 
-    def _side_views_at(self, k: int) -> bool:
-        """Whether frame k's view may come from a side camera (side_views, and its row has both)."""
-        return self.config.side_views and self._sides is not None and bool(self._sides[k])
+    def _side_views_at(self, row: RecordingRow) -> bool:
+        """Whether a row's view may come from a side camera (side_views, and the row has both)."""
+        return self.config.side_views and row.left is not None and row.right is not None
 
-    def view_source(self, k: int, lateral_m: float) -> tuple[str, float]:
-        """The recorded camera of frame k the view is warped from and its lateral offset (m, + right)
+    def view_source(self, row: RecordingRow, lateral_m: float) -> tuple[str, float]:
+        """The recorded camera of `row` the view is warped from and its lateral offset (m, + right)
         from the center one: the center camera, or with side_views the camera nearest to lateral_m
         (where the row has both side frames)."""
-        if not self._side_views_at(k):
+        if not self._side_views_at(row):
             return "center", 0.0
         name = min(self.source_offsets_m, key=lambda c: abs(lateral_m - self.source_offsets_m[c]))
         return name, self.source_offsets_m[name]
@@ -479,15 +477,15 @@ class ClosedLoop:
             return False
         return judge != "road_departure" or bool(np.isfinite(road.width_m[k]))
 
-    def _violations(self, judge: str, road: RoadTruth | None, k: int, delta_m: float, e: float,
-                    psi: float) -> tuple[bool, bool, bool]:
+    def _violations(self, judge: str, road: RoadTruth | None, row: RecordingRow, k: int, delta_m: float,
+                    e: float, psi: float) -> tuple[bool, bool, bool]:
         """(the judge's rule is broken, the view cannot follow, the judge fell back to the driver's path)."""
         cfg = self.config
         if not self._has_truth(judge, road, k):
             off = e + self.centre_m * math.sin(psi)
             return abs(off) > cfg.offset_limit_m or abs(psi) > cfg.heading_limit_rad, False, judge != "driver_path"
         cam = e + self.camera_m * math.sin(psi)
-        view = abs(psi) > cfg.heading_limit_rad or abs(cam - self.view_source(k, cam)[1]) > cfg.view_limit_m
+        view = abs(psi) > cfg.heading_limit_rad or abs(cam - self.view_source(row, cam)[1]) > cfg.view_limit_m
         if judge == "road_centre":
             rule = abs(self.road_offset_m(road, k, delta_m, e, psi, self.centre_m)) > cfg.offset_limit_m
         else:
@@ -495,7 +493,8 @@ class ClosedLoop:
             rule = max(abs(self.road_offset_m(road, k, delta_m, e, psi, a)) for a in self.axles_m) > edge
         return rule, view, False
 
-    def _reset_pose(self, judge: str, road: RoadTruth | None, k: int, delta_m: float) -> tuple[float, float]:
+    def _reset_pose(self, judge: str, road: RoadTruth | None, row: RecordingRow, k: int,
+                    delta_m: float) -> tuple[float, float]:
         """Where an intervention puts the car: on the driver's path, or (road judges, with truth)
         on the road centre along the road, at most RESET_LIMIT_M and half the heading limit from
         the driver's path (well inside what the driver's-path judge accepts: the view must follow)."""
@@ -506,7 +505,7 @@ class ClosedLoop:
         psi = max(-0.5 * cfg.heading_limit_rad, min(0.5 * cfg.heading_limit_rad, -h))
         e = -(road.offset_m[k] + (delta_m + self.centre_m - self.camera_m) * math.sin(h)) - self.centre_m * math.sin(psi)
         lo, hi = -RESET_LIMIT_M, RESET_LIMIT_M
-        if self._side_views_at(k):
+        if self._side_views_at(row):
             lo, hi = lo + self.source_offsets_m["left"], hi + self.source_offsets_m["right"]
         cam = max(lo, min(hi, e + self.camera_m * math.sin(psi)))
         return cam - self.camera_m * math.sin(psi), psi
@@ -526,8 +525,6 @@ class ClosedLoop:
         if judge not in JUDGES:
             raise ValueError(f"unknown judge {judge!r} ({', '.join(JUDGES)})")
         st = steps if steps is not None else self.steps(ref)
-        self._sides = (np.array([r.left is not None and r.right is not None for r in ref.rows])
-                       if self.config.side_views else None)
         car = _LoopCar(SteeringActuator())
         tally = _Tally()
         started = time.perf_counter()
@@ -535,7 +532,7 @@ class ClosedLoop:
             k = int(st.frame[j])
             row = ref.rows[k]
             if st.segment_start[j]:          # the car starts where the judge would put it back
-                car.held, _, car.was_fallback = self._put_back(car, judge, road, k, 0.0, row.steering, row.steering)
+                car.held, _, car.was_fallback = self._put_back(car, judge, road, row, k, 0.0, row.steering, row.steering)
             delta = float(st.delta_m[j])
             self._expose_pose(st, j, row, car, road, k, delta)
             view = self._view(frames, k, row, car, delta) if views else None
@@ -552,19 +549,19 @@ class ClosedLoop:
             self._move(car, command, float(st.v_mps[j]), dt, float(st.turn_rad[j]))
             k2, d2 = int(st.end_frame[j]), float(st.end_delta_m[j])
             self._add_step(tally, car, float(st.v_mps[j]), dt, road, k2, d2)
-            self._judge_step(tally, car, judge, road, k2, d2, st.human_wheel[j], row.steering)
+            self._judge_step(tally, car, judge, road, ref.rows[k2], k2, d2, st.human_wheel[j], row.steering)
         return self._result(tally, name, ref, st, judge, time.perf_counter() - started)
 
     # --- the steps of a drive ---------------------------------------------------------------------
 
-    def _put_back(self, car: "_LoopCar", judge: str, road: RoadTruth | None, k: int, delta_m: float,
-                  wheel: float, steering: float) -> tuple[bool, bool, bool]:
+    def _put_back(self, car: "_LoopCar", judge: str, road: RoadTruth | None, row: RecordingRow, k: int,
+                  delta_m: float, wheel: float, steering: float) -> tuple[bool, bool, bool]:
         """Put the car where the judge wants it (delta_m past frame k), its wheel at `wheel` and the
         delayed commands at `steering`; the judge's _violations() there."""
-        car.e, car.psi = self._reset_pose(judge, road, k, delta_m)
+        car.e, car.psi = self._reset_pose(judge, road, row, k, delta_m)
         car.actuator.reset(wheel)
         car.pending = [steering] * self.delay_frames
-        return self._violations(judge, road, k, delta_m, car.e, car.psi)
+        return self._violations(judge, road, row, k, delta_m, car.e, car.psi)
 
     def _expose_pose(self, st: Steps, j: int, row: RecordingRow, car: "_LoopCar", road: RoadTruth | None,
                      k: int, delta: float) -> None:
@@ -584,7 +581,7 @@ class ClosedLoop:
         """The recorded frame k warped to where the car's camera is (from the nearest recorded
         camera with side_views: the side cameras share the center one's height, pitch and yaw)."""
         lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
-        source, source_m = self.view_source(k, lateral)
+        source, source_m = self.view_source(row, lateral)
         if source == "center":
             rgb = frames[k] if frames is not None else read_image(row.center)
         else:
@@ -614,11 +611,11 @@ class ClosedLoop:
             tally.road_sum += abs(self.road_offset_m(road, k2, d2, car.e, car.psi, self.centre_m)) * dt
             tally.road_time += dt
 
-    def _judge_step(self, tally: "_Tally", car: "_LoopCar", judge: str, road: RoadTruth | None, k2: int,
-                    d2: float, human_wheel: float, steering: float) -> None:
+    def _judge_step(self, tally: "_Tally", car: "_LoopCar", judge: str, road: RoadTruth | None,
+                    row2: RecordingRow, k2: int, d2: float, human_wheel: float, steering: float) -> None:
         """The judge at the step's end (delta d2 past frame k2): an intervention puts the car back
         (counted unless the car was held: a reset that could not bring it inside the rule)."""
-        rule, view_lost, fell_back = self._violations(judge, road, k2, d2, car.e, car.psi)
+        rule, view_lost, fell_back = self._violations(judge, road, row2, k2, d2, car.e, car.psi)
         if fell_back:
             tally.fallback.add(k2)
         if fell_back != car.was_fallback and rule and not view_lost:
@@ -632,7 +629,7 @@ class ClosedLoop:
                 tally.where.append(k2)
                 tally.view_resets += int(view_lost and not rule)
                 tally.view_heading_resets += int(view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad)
-            car.held = self._put_back(car, judge, road, k2, d2, human_wheel, steering)[0]
+            car.held = self._put_back(car, judge, road, row2, k2, d2, human_wheel, steering)[0]
         elif car.held:
             tally.held_steps += 1
 
