@@ -202,7 +202,7 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
 # --- the Unity car, the server's speed, the road judges ------------------------------------------
 
 from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
-                               RoadTruth, _LoopCar, reference_policy, road_servo_policy)
+                               RecordingFrames, RoadTruth, _LoopCar, reference_policy, road_servo_policy)
 from models.core.vehicle import SteeringActuator  # noqa: E402
 
 JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames",
@@ -461,3 +461,20 @@ def test_command_with_side_views_drives_a_checkpoint_on_the_side_frames(tmp_path
     for r in results:
         for j in r["judges"].values():
             assert JUDGE_KEYS <= set(j) and 0 <= j["view_heading_resets"] <= j["view_limit_resets"]
+
+
+def test_a_recordings_frames_are_decoded_once_and_the_views_are_the_same():
+    """RecordingFrames is the loop's one frame cache: the center frames up front, a side frame on
+    first use and then the same array (read-only) for every later policy and judge; the views it
+    gives are the views read straight from the files."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    frames = RecordingFrames(ref)
+    assert len(frames) == len(ref.rows) and (frames[3] == read_image(ref.rows[3].center)).all()
+    left = frames.frame(0, "left")
+    assert left is frames.frame(0, "left") and not left.flags.writeable
+    assert (left == read_image(ref.rows[0].left)).all()
+    loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, side_views=True))
+    car = _LoopCar(SteeringActuator(), e=loop.camera.camera_offset_m("left") + 0.1)
+    assert (loop._view(frames, 0, ref.rows[0], car, 0.0) == loop._view(None, 0, ref.rows[0], car, 0.0)).all()
+    with pytest.raises(ValueError, match="center frames for"):
+        RecordingFrames(ref, frames.center[:-1])

@@ -62,7 +62,6 @@ All of these are counted in the result.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import logging
 import math
@@ -511,13 +510,14 @@ class ClosedLoop:
         return cam - self.camera_m * math.sin(psi), psi
 
     def drive(self, policy: Policy, ref: Reference, name: str = "", video: "LoopVideo | None" = None,
-              frames: list[np.ndarray] | None = None, views: bool = True, judge: str = "driver_path",
+              frames: "RecordingFrames | list[np.ndarray] | None" = None, views: bool = True, judge: str = "driver_path",
               road: RoadTruth | None = None, steps: Steps | None = None) -> LoopResult:
         """Drive `policy` through `ref` under one judge. views=False: no view is synthesized and the
         policy gets None (for policies that do not look: the baselines, and analysis policies that
         read `self.pose`, the camera's (offset m, heading error rad) from the driver's path,
         `self.rear_pose`, the same at the rear axle, or `self.road_pose`, the rear axle's from the
-        road centre, None where the road is unknown).
+        road centre, None where the road is unknown). `frames`: the recording's decoded frames
+        (RecordingFrames, or a list of its center frames); None decodes each view's frame anew.
 
         Each control step: put the car back at a segment's start, show the policy where the car
         is (its view), delay its command, move the car, add the step up, and let the judge decide
@@ -576,16 +576,18 @@ class ClosedLoop:
         if road is not None and road.known(k):
             self.road_pose = (self.road_offset_m(road, k, delta, e, psi, 0.0), float(road.heading_rad[k]) + psi)
 
-    def _view(self, frames: list[np.ndarray] | None, k: int, row: RecordingRow, car: "_LoopCar",
+    def _view(self, frames: "RecordingFrames | list[np.ndarray] | None", k: int, row: RecordingRow, car: "_LoopCar",
               delta: float) -> np.ndarray:
         """The recorded frame k warped to where the car's camera is (from the nearest recorded
         camera with side_views: the side cameras share the center one's height, pitch and yaw)."""
         lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
         source, source_m = self.view_source(row, lateral)
-        if source == "center":
-            rgb = frames[k] if frames is not None else read_image(row.center)
+        if isinstance(frames, RecordingFrames):
+            rgb = frames.frame(k, source)
+        elif source == "center" and frames is not None:
+            rgb = frames[k]
         else:
-            rgb = _read_side_frame(row.camera(source))
+            rgb = read_image(row.camera(source))
         return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
 
     def _move(self, car: "_LoopCar", command: float, v: float, dt: float, turn_rad: float) -> None:
@@ -653,7 +655,7 @@ class ClosedLoop:
             mean_abs_road_offset_m=tally.road_sum / tally.road_time if tally.road_time > 0 else None)
 
     def drive_judged(self, policy: Policy, ref: Reference, name: str = "", road: RoadTruth | None = None,
-                     judges: Sequence[str] = JUDGES, frames: list[np.ndarray] | None = None, views: bool = True,
+                     judges: Sequence[str] = JUDGES, frames: "RecordingFrames | list[np.ndarray] | None" = None, views: bool = True,
                      video: "LoopVideo | None" = None) -> dict:
         """One run per judge; the driver's-path run gives the top-level fields, all of them sit side
         by side under `judges`. Without road truth every road judge falls back to the driver's
@@ -678,13 +680,35 @@ class ClosedLoop:
         return out
 
 
-@functools.lru_cache(maxsize=1024)
-def _read_side_frame(path: Path) -> np.ndarray:
-    """A side camera's frame for --side-views, decoded once (every judge and policy drives the same
-    frames; 1024 frames are 150 MB)."""
-    rgb = read_image(path)
-    rgb.setflags(write=False)
-    return rgb
+class RecordingFrames:
+    """The decoded frames of one reference, the one frame cache of a drive: every center frame,
+    decoded up front (a policy that looks reads them all), and the side frames the views come from
+    with side_views, decoded on first use and kept for the other policies and judges of the same
+    recording (freed with it)."""
+
+    def __init__(self, ref: Reference, center: Sequence[np.ndarray] | None = None):
+        self.rows = ref.rows
+        self.center = list(center) if center is not None else [read_image(r.center) for r in ref.rows]
+        if len(self.center) != len(self.rows):
+            raise ValueError(f"{ref.name}: {len(self.center)} center frames for {len(self.rows)} rows")
+        self._side: dict[tuple[int, str], np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.center)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        return self.center[k]
+
+    def frame(self, k: int, camera: str) -> np.ndarray:
+        """Row k's frame from `camera` (center, left, right)."""
+        if camera == "center":
+            return self.center[k]
+        key = (k, camera)
+        if key not in self._side:
+            rgb = read_image(self.rows[k].camera(camera))
+            rgb.setflags(write=False)
+            self._side[key] = rgb
+        return self._side[key]
 
 
 def constant_policy(value: float) -> Policy:
@@ -796,7 +820,7 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
     results = []
     video = None
     for ref, truth in zip(refs, truths):
-        frames = [read_image(r.center) for r in ref.rows] if checkpoints else None   # decoded once per recording
+        frames = RecordingFrames(ref) if checkpoints else None   # decoded once per recording
         for name, policy in policies:
             looks = name not in baseline_policies
             if video_path and video is None and looks:
