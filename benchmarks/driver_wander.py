@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import blocks, track_of, write_results  # noqa: E402
+from benchmarks.road_validation import blocks, run_recordings, track_of  # noqa: E402
 from models.evaluation import road  # noqa: E402
 from models.recordings.data import PUBLIC_SOURCES  # noqa: E402
 from models.recordings.drivelog import read_recording  # noqa: E402
@@ -79,14 +78,9 @@ def main() -> int:
     if not recs:
         print("driver_wander: no recordings (give REC or put them under data/)", file=sys.stderr)
         return 2
-    t0 = time.perf_counter()
     res = {"estimator": args.estimator, "block": args.block, "blocks": args.blocks,
-           "command": "benchmarks/driver_wander.py " + " ".join(sys.argv[1:]), "recordings": []}
-    for rec in recs:
-        res["recordings"].append(wander(rec, args.block, args.blocks, estimator))
-        print(res["recordings"][-1], flush=True)
-    res["seconds"] = time.perf_counter() - t0
-    write_results(ROOT / args.out, res, markdown(res))
+           "command": "benchmarks/driver_wander.py " + " ".join(sys.argv[1:])}
+    run_recordings(res, recs, lambda rec: wander(rec, args.block, args.blocks, estimator), ROOT / args.out, markdown)
     return 0
 
 

@@ -124,6 +124,18 @@ def write_results(out: Path, res: dict, md: str) -> None:
     print(md)
 
 
+def run_recordings(res: dict, recs: list[str], measure, out: Path, markdown) -> None:
+    """The per-recording benchmarks' loop: res["recordings"] gains measure(rec) for each recording
+    (printed as it comes), res["seconds"] the time taken; then OUT.json and OUT.md (markdown(res))."""
+    t0 = time.perf_counter()
+    res.setdefault("recordings", [])
+    for rec in recs:
+        res["recordings"].append(measure(rec))
+        print(res["recordings"][-1], flush=True)
+    res["seconds"] = time.perf_counter() - t0
+    write_results(out, res, markdown(res))
+
+
 def synth_check(recs: list[str], frames_per_rec: int, estimator: dict) -> dict:
     """Per-frame: `frames_per_rec` centre frames spread over each recording, each warped by every
     shift and read alone. Filtered: `frames_per_rec` consecutive rows from the middle of each

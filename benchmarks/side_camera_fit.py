@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import track_of, write_results  # noqa: E402
+from benchmarks.road_validation import run_recordings, track_of  # noqa: E402
 from benchmarks.unity_camera_check import offset_alone  # noqa: E402
 from models.evaluation import road  # noqa: E402
 from models.evaluation.camera import UNITY_CAMERA  # noqa: E402
@@ -76,14 +75,9 @@ def main() -> int:
     road.add_estimator_args(ap)
     args = ap.parse_args()
     estimator = road.estimator_from_args(args)
-    t0 = time.perf_counter()
-    res = {"estimator": args.estimator, "command": "benchmarks/side_camera_fit.py " + " ".join(sys.argv[1:]),
-           "recordings": []}
-    for rec in args.recordings:
-        res["recordings"].append(fit_recording(rec, args.every, args.max_triplets, estimator))
-        print(res["recordings"][-1], flush=True)
-    res["seconds"] = time.perf_counter() - t0
-    write_results(ROOT / args.out, res, markdown(res))
+    res = {"estimator": args.estimator, "command": "benchmarks/side_camera_fit.py " + " ".join(sys.argv[1:])}
+    run_recordings(res, args.recordings, lambda rec: fit_recording(rec, args.every, args.max_triplets, estimator),
+                   ROOT / args.out, markdown)
     return 0
 
 
