@@ -76,7 +76,7 @@ def plot_curves(runs: list[tuple[str, list[dict]]], path: str | Path, title: str
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     ax2 = None
     handles, labels = [], []
     for k, (name, history) in enumerate(runs):
@@ -112,10 +112,10 @@ def plot_curves(runs: list[tuple[str, list[dict]]], path: str | Path, title: str
     ax.set_ylabel("MSE (steering units^2)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(handles, labels, fontsize=8)
-    fig.tight_layout()
+    # below the axes, where it hides no curve (several runs make a long legend)
+    ax.legend(handles, labels, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=1)
     path = Path(path)
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
     return path
 
