@@ -10,7 +10,8 @@ from models.recordings.data import rebuild_script, udacity_script
 
 REPO = Path(__file__).resolve().parents[1]
 TOP_DIRS = ("data", "checkpoints", "tests", "benchmarks", "docs", "models", "drive_server", "runs", "reports")
-OUTPUT_FLAGS = ("--out", "--sim-out", "--json", "--md", "--video", "--log-dir")
+# --road-dir: benchmarks/heldout_drivers.py writes the road estimates it lacks there (a cache it makes)
+OUTPUT_FLAGS = ("--out", "--sim-out", "--json", "--md", "--video", "--log-dir", "--road-dir")
 PATH_RE = re.compile(r"^(?:%s)/" % "|".join(TOP_DIRS))
 
 
