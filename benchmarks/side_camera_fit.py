@@ -15,7 +15,6 @@ the median of (right - left) / (0.806 + 0.825 m), 1 for a reader with the right 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -26,15 +25,13 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.road_validation import run_recordings, track_of  # noqa: E402
 from benchmarks.unity_camera_check import offset_alone  # noqa: E402
+from models.evaluation import calibrate as cal  # noqa: E402
 from models.evaluation import road  # noqa: E402
 from models.evaluation.camera import UNITY_CAMERA  # noqa: E402
-from models.core.preprocess import read_image  # noqa: E402
-from models.recordings.drivelog import read_recording  # noqa: E402
 
 
 def fit_recording(rec: str, every: int, max_triplets: int, estimator: dict) -> dict:
-    rows = [r for r in read_recording(rec).rows[::every] if r.left is not None and r.right is not None][:max_triplets]
-    triplets = [tuple(read_image(p) for p in (r.center, r.left, r.right)) for r in rows]
+    triplets = cal.side_triplets([rec], every, limit=max_triplets)
     out = {"recording": Path(rec).name, "track": track_of(rec), "triplets": len(triplets)}
     if not triplets:
         return out

@@ -469,7 +469,7 @@ def test_a_recordings_frames_are_decoded_once_and_the_views_are_the_same():
     gives are the views read straight from the files."""
     ref = prepare_reference(FIX / "lake_a_40")
     frames = RecordingFrames(ref)
-    assert len(frames) == len(ref.rows) and (frames[3] == read_image(ref.rows[3].center)).all()
+    assert len(frames.center) == len(ref.rows) and (frames.frame(3, "center") == read_image(ref.rows[3].center)).all()
     left = frames.frame(0, "left")
     assert left is frames.frame(0, "left") and not left.flags.writeable
     assert (left == read_image(ref.rows[0].left)).all()

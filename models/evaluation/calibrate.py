@@ -119,12 +119,13 @@ def _minimize(fun, x0: list[float], steps: list[float], sweeps: int = 6) -> tupl
     return x, best
 
 
-def side_triplets(rec_dirs, every: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def side_triplets(rec_dirs, every: int, limit: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(center, left, right) frames of every `every`-th row that has both side frames, at most
+    `limit` per recording (None: all)."""
     out = []
     for d in rec_dirs:
-        for r in read_recording(d).rows[::every]:
-            if r.left is not None and r.right is not None:
-                out.append((read_image(r.center), read_image(r.left), read_image(r.right)))
+        rows = [r for r in read_recording(d).rows[::every] if r.left is not None and r.right is not None]
+        out += [(read_image(r.center), read_image(r.left), read_image(r.right)) for r in rows[:limit]]
     return out
 
 

@@ -525,6 +525,8 @@ class ClosedLoop:
         if judge not in JUDGES:
             raise ValueError(f"unknown judge {judge!r} ({', '.join(JUDGES)})")
         st = steps if steps is not None else self.steps(ref)
+        if frames is not None and not isinstance(frames, RecordingFrames):
+            frames = RecordingFrames(ref, frames)      # a caller's list of center frames
         car = _LoopCar(SteeringActuator())
         tally = _Tally()
         started = time.perf_counter()
@@ -576,18 +578,13 @@ class ClosedLoop:
         if road is not None and road.known(k):
             self.road_pose = (self.road_offset_m(road, k, delta, e, psi, 0.0), float(road.heading_rad[k]) + psi)
 
-    def _view(self, frames: "RecordingFrames | list[np.ndarray] | None", k: int, row: RecordingRow, car: "_LoopCar",
+    def _view(self, frames: "RecordingFrames | None", k: int, row: RecordingRow, car: "_LoopCar",
               delta: float) -> np.ndarray:
         """The recorded frame k warped to where the car's camera is (from the nearest recorded
         camera with side_views: the side cameras share the center one's height, pitch and yaw)."""
         lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
         source, source_m = self.view_source(row, lateral)
-        if isinstance(frames, RecordingFrames):
-            rgb = frames.frame(k, source)
-        elif source == "center" and frames is not None:
-            rgb = frames[k]
-        else:
-            rgb = read_image(row.camera(source))
+        rgb = frames.frame(k, source) if frames is not None else read_image(row.camera(source))
         return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
 
     def _move(self, car: "_LoopCar", command: float, v: float, dt: float, turn_rad: float) -> None:
@@ -692,12 +689,6 @@ class RecordingFrames:
         if len(self.center) != len(self.rows):
             raise ValueError(f"{ref.name}: {len(self.center)} center frames for {len(self.rows)} rows")
         self._side: dict[tuple[int, str], np.ndarray] = {}
-
-    def __len__(self) -> int:
-        return len(self.center)
-
-    def __getitem__(self, k: int) -> np.ndarray:
-        return self.center[k]
 
     def frame(self, k: int, camera: str) -> np.ndarray:
         """Row k's frame from `camera` (center, left, right)."""
