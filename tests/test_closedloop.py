@@ -416,7 +416,7 @@ def test_with_side_views_a_car_at_the_left_camera_sees_the_recorded_left_frame()
     seen = {}
     for name, loop in (("side", side), ("plain", plain)):
         car = _LoopCar(SteeringActuator(), e=left_m)       # the car's camera where the left camera was
-        seen[name] = loop._view(None, 0, ref.rows[0], car, 0.0)
+        seen[name] = loop._view(None, ref.rows[0], 0, car, 0.0)
     left = read_image(ref.rows[0].left)
     assert side.view_source(ref.rows[0], left_m) == ("left", left_m)
     assert (seen["side"] == left).all()
@@ -475,6 +475,52 @@ def test_a_recordings_frames_are_decoded_once_and_the_views_are_the_same():
     assert (left == read_image(ref.rows[0].left)).all()
     loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, side_views=True))
     car = _LoopCar(SteeringActuator(), e=loop.camera.camera_offset_m("left") + 0.1)
-    assert (loop._view(frames, 0, ref.rows[0], car, 0.0) == loop._view(None, 0, ref.rows[0], car, 0.0)).all()
+    assert (loop._view(frames, ref.rows[0], 0, car, 0.0) == loop._view(None, ref.rows[0], 0, car, 0.0)).all()
     with pytest.raises(ValueError, match="center frames for"):
         RecordingFrames(ref, frames.center[:-1])
+
+
+
+# --- the driver's path as geometry (benchmarks/forward_warp_check.py) ------------------------------
+
+def _turning(ref, steering: float):
+    """The reference with every row's steering set to `steering` (a driver on a circle)."""
+    import dataclasses
+    return dataclasses.replace(ref, rows=[dataclasses.replace(r, steering=steering) for r in ref.rows])
+
+
+def test_the_driver_s_path_as_geometry_straight_and_on_a_circle(curve):
+    loop = ClosedLoop(config=LoopConfig(speed_mph=10.0))
+    straight = loop.path_geometry(_turning(curve, 0.0))
+    j, k = 3, 10
+    lat, fwd, yaw = loop.camera_from_frame(straight, j, loop.camera_in_segment(straight, k))
+    assert (lat, yaw) == pytest.approx((0.0, 0.0), abs=1e-9)
+    assert fwd == pytest.approx(straight.arc_m[k] - straight.arc_m[j])
+    circle_ref = _turning(curve, 0.3)
+    circle = loop.path_geometry(circle_ref)
+    kappa = loop._curvature(0.3)
+    assert np.allclose(circle.heading_rad, kappa * circle.arc_m)
+    # frame j's camera sees frame k's camera where the circle puts it: the rear axle moves along
+    # the chord, the camera 2.6 m ahead of it turns with it (view_pose's warp, from farther back)
+    lat, fwd, yaw = loop.camera_from_frame(circle, j, loop.camera_in_segment(circle, k))
+    turn = kappa * (circle.arc_m[k] - circle.arc_m[j])
+    assert yaw == pytest.approx(turn)
+    assert lat == pytest.approx((1 - math.cos(turn)) / kappa + 2.6 * math.sin(turn), rel=1e-6)
+    assert fwd == pytest.approx(math.sin(turn) / kappa + 2.6 * (math.cos(turn) - 1), rel=1e-6)
+    assert (lat, fwd, yaw) == pytest.approx(loop.view_pose(0.0, 0.0, kappa, circle.arc_m[k] - circle.arc_m[j]))
+    # a camera placed by a warp from frame k is found again from frame k
+    pose = loop.camera_in_segment(circle, k, 0.4, 0.3, 0.05)
+    assert loop.camera_from_frame(circle, k, pose) == pytest.approx((0.4, 0.3, 0.05))
+
+
+def test_the_speed_steps_advance_along_the_path_geometry(curve, loop10):
+    """The 10 mph steps and the path geometry are one path: each step's turn is the geometry's
+    heading change between its start and its end."""
+    path = loop10.path_geometry(curve)
+    st = loop10.steps(curve)
+    kappa = np.array([loop10._curvature(r.steering) for r in curve.rows])
+    th0 = path.heading_rad[st.frame] + kappa[st.frame] * st.delta_m
+    th1 = path.heading_rad[st.end_frame] + kappa[st.end_frame] * st.end_delta_m
+    assert np.allclose(st.turn_rad, th1 - th0)
+    assert np.allclose(path.arc_m[st.end_frame] + st.end_delta_m - path.arc_m[st.frame] - st.delta_m,
+                       st.v_mps * st.dt_s)

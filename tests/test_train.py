@@ -124,3 +124,32 @@ def test_a_healthy_model_spreads_its_predictions(tmp_path, caplog):
     _one_nvidia_epoch(tmp_path / "h.pt", caplog)
     assert load_checkpoint(tmp_path / "h.pt").provenance["history"][0]["val_pred_std"] > train_module.CONSTANT_OUTPUT_STD
     assert "predicts the same steering" not in caplog.text
+
+
+def test_balance_tracks_repeats_the_smaller_track_s_samples(tmp_path):
+    """--balance-tracks: the jungle's samples (jungle_a_20, half as many rows as lake_a_40) come
+    twice in an epoch, the lake's once; the checkpoint says so."""
+    from collections import Counter
+    torch.set_num_threads(1)
+    runs = {}
+    for balance in (False, True):
+        out = tmp_path / f"b{int(balance)}.pt"
+        cfg = TrainConfig(data=[str(FIX / "lake_a_40"), str(FIX / "jungle_a_20")], arch="laksnet", epochs=1,
+                          batch_size=16, out=str(out), val_fraction=0.25, block_rows=5, guard_rows=1,
+                          augment=AugmentConfig.none(), progress=False, balance_tracks=balance)
+        train(cfg)
+        runs[balance] = load_checkpoint(out).provenance
+    plain, balanced = runs[False], runs[True]
+    assert balanced["balance_tracks"] is True and plain["balance_tracks"] is False
+    from models.recordings.data import balanced_tracks
+    from models.training.dataset import Sample
+    samples = [Sample(Path(f"{rec}/{i}.jpg"), 0.0, "center", rec, i) for rec, n in (("lake_a_40", 30), ("jungle_a_20", 15))
+               for i in range(n)]
+    counts = Counter(s.recording for s in balanced_tracks(samples))
+    assert counts == {"lake_a_40": 30, "jungle_a_20": 30}
+    # the training runs: each training row gives 3 samples (side cameras); the jungle's come round(L / J) times
+    from models.recordings.drivelog import read_recording
+    from models.training.dataset import split_by_time
+    lake, jungle = (len(split_by_time(read_recording(FIX / name).rows, 0.25, 5, 1)[0]) for name in ("lake_a_40", "jungle_a_20"))
+    assert plain["train_samples"] == 3 * (lake + jungle)
+    assert balanced["train_samples"] == 3 * (lake + jungle * round(lake / jungle)) > plain["train_samples"]

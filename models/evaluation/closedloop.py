@@ -255,6 +255,32 @@ class Steps:
     segment_start: np.ndarray
 
 
+@dataclass(frozen=True)
+class PathGeometry:
+    """The driver's path through one reference, per row: the segment it belongs to, the arc from
+    the segment's start (m), the path's heading (rad, + right) and the rear axle's position
+    (x m right, z m forward) in the segment's first pose; constant-curvature arcs between frames
+    (the Unity car's curvature from the recorded steering)."""
+
+    segment: np.ndarray
+    arc_m: np.ndarray
+    heading_rad: np.ndarray
+    x_m: np.ndarray
+    z_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class ViewPlan:
+    """Where a view comes from: the recorded frame's `camera` (lateral offset `source_m` from the
+    center one), warped by (lateral_m, forward_m, yaw_rad) from the center camera's pose."""
+
+    camera: str
+    source_m: float
+    lateral_m: float
+    forward_m: float
+    yaw_rad: float
+
+
 @dataclass
 class LoopResult:
     checkpoint: str
@@ -407,11 +433,10 @@ class ClosedLoop:
         n = len(ref.rows)
         starts = [k for k in range(n) if ref.segment_start[k]] + [n]
         kappa = np.array([self._curvature(r.steering) for r in ref.rows])
+        path = self.path_geometry(ref)
         parts: dict[str, list] = {k: [] for k in ("frame", "delta", "end_frame", "end_delta", "turn", "dt", "start")}
         for a, b in zip(starts[:-1], starts[1:]):
-            ds_rec = np.array([ref.rows[i].speed_mph * MPS_PER_MPH * ref.dt_s[i] for i in range(a, b - 1)])
-            s_arr = np.concatenate([[0.0], np.cumsum(ds_rec)])                   # arc of each frame
-            theta = np.concatenate([[0.0], np.cumsum(kappa[a:b - 1] * ds_rec)])   # the path's heading there
+            s_arr, theta = path.arc_m[a:b], path.heading_rad[a:b]    # each frame's arc and the path's heading
             total = float(s_arr[-1])
             if total <= 0.0:
                 continue
@@ -433,6 +458,24 @@ class ClosedLoop:
         m = len(c["frame"])
         return Steps(c["frame"].astype(int), c["delta"], c["dt"], np.full(m, v_set), c["turn"],
                      c["end_frame"].astype(int), c["end_delta"], np.zeros(m), c["start"])
+
+    def path_geometry(self, ref: Reference) -> PathGeometry:
+        """The driver's path through `ref` (PathGeometry): the arc and heading the speed steps
+        advance along, and the positions that relate any two frames' cameras (camera_from_frame)."""
+        n = len(ref.rows)
+        ds = np.array([r.speed_mph * MPS_PER_MPH for r in ref.rows]) * ref.dt_s      # to the next frame
+        kappa = np.array([self._curvature(r.steering) for r in ref.rows])
+        arc, heading, x, z = (np.zeros(n) for _ in range(4))
+        for i in range(1, n):
+            if ref.segment_start[i]:
+                continue
+            d, kap = float(ds[i - 1]), float(kappa[i - 1])
+            turn = kap * d
+            chord = d if abs(turn) < 1e-9 else 2.0 * math.sin(0.5 * turn) / kap
+            mid = heading[i - 1] + 0.5 * turn
+            arc[i], heading[i] = arc[i - 1] + d, heading[i - 1] + turn
+            x[i], z[i] = x[i - 1] + chord * math.sin(mid), z[i - 1] + chord * math.cos(mid)
+        return PathGeometry(np.cumsum(ref.segment_start) - 1, arc, heading, x, z)
 
     # --- the car on the path ----------------------------------------------------------------------
 
@@ -463,6 +506,38 @@ class ClosedLoop:
         name = min(self.source_offsets_m, key=lambda c: abs(lateral_m - self.source_offsets_m[c]))
         return name, self.source_offsets_m[name]
 
+    def camera_in_segment(self, path: PathGeometry, k: int, lateral_m: float = 0.0, forward_m: float = 0.0,
+                          yaw_rad: float = 0.0) -> tuple[float, float, float]:
+        """(x m, z m, heading rad) in the segment's coordinates of a camera at (lateral_m, forward_m,
+        yaw_rad) from frame k's recorded center camera (all 0: that camera itself)."""
+        th = float(path.heading_rad[k])
+        ahead = self.camera_m + forward_m
+        return (float(path.x_m[k]) + ahead * math.sin(th) + lateral_m * math.cos(th),
+                float(path.z_m[k]) + ahead * math.cos(th) - lateral_m * math.sin(th), th + yaw_rad)
+
+    def camera_from_frame(self, path: PathGeometry, j: int, pose: tuple[float, float, float]) -> tuple[float, float, float]:
+        """(lateral_m, forward_m, yaw_rad) of a camera at `pose` (camera_in_segment) from frame j's
+        recorded center camera: the warp that shows frame j from there."""
+        x, z, heading = pose
+        th = float(path.heading_rad[j])
+        dx = x - float(path.x_m[j]) - self.camera_m * math.sin(th)
+        dz = z - float(path.z_m[j]) - self.camera_m * math.cos(th)
+        return dx * math.cos(th) - dz * math.sin(th), dx * math.sin(th) + dz * math.cos(th), heading - th
+
+    def view_plan(self, row: RecordingRow, k: int, delta_m: float, e: float, psi: float) -> tuple[ViewPlan, bool]:
+        """Where the view of a car at rear-axle error (e, psi), delta_m past frame k (row), comes
+        from: frame k, from its nearest recorded camera with side_views, warped by view_pose(); and
+        whether that view can follow the car: the heading error within the heading limit and the
+        camera within the view limit of that recorded camera. (Warping an earlier frame farther
+        forward instead was measured and is not faithful: docs/closedloop.md, "How far forward a
+        frame can be warped".)"""
+        cfg = self.config
+        lateral, forward, yaw = self.view_pose(e, psi, self._curvature(row.steering), delta_m)
+        source, source_m = self.view_source(row, lateral)
+        cam = e + self.camera_m * math.sin(psi)
+        ok = abs(psi) <= cfg.heading_limit_rad and abs(cam - self.view_source(row, cam)[1]) <= cfg.view_limit_m
+        return ViewPlan(source, source_m, lateral, forward, yaw), ok
+
     def road_offset_m(self, road: RoadTruth, k: int, delta_m: float, e: float, psi: float, ahead_m: float) -> float:
         """Offset from the road centre of the car's point ahead_m ahead of its rear axle, delta_m of
         arc past frame k: the driver's camera offset there, moved along its heading relative to the
@@ -483,8 +558,7 @@ class ClosedLoop:
         if not self._has_truth(judge, road, k):
             off = e + self.centre_m * math.sin(psi)
             return abs(off) > cfg.offset_limit_m or abs(psi) > cfg.heading_limit_rad, False, judge != "driver_path"
-        cam = e + self.camera_m * math.sin(psi)
-        view = abs(psi) > cfg.heading_limit_rad or abs(cam - self.view_source(row, cam)[1]) > cfg.view_limit_m
+        view = not self.view_plan(row, k, delta_m, e, psi)[1]
         if judge == "road_centre":
             rule = abs(self.road_offset_m(road, k, delta_m, e, psi, self.centre_m)) > cfg.offset_limit_m
         else:
@@ -537,7 +611,7 @@ class ClosedLoop:
                 car.held, _, car.was_fallback = self._put_back(car, judge, road, row, k, 0.0, row.steering, row.steering)
             delta = float(st.delta_m[j])
             self._expose_pose(st, j, row, car, road, k, delta)
-            view = self._view(frames, k, row, car, delta) if views else None
+            view = self._view(frames, row, k, car, delta) if views else None
             steering = float(policy(view, row))
             if not math.isfinite(steering):
                 raise FloatingPointError(f"{name}: steering {steering!r} at frame {k}")
@@ -578,14 +652,14 @@ class ClosedLoop:
         if road is not None and road.known(k):
             self.road_pose = (self.road_offset_m(road, k, delta, e, psi, 0.0), float(road.heading_rad[k]) + psi)
 
-    def _view(self, frames: "RecordingFrames | None", k: int, row: RecordingRow, car: "_LoopCar",
+    def _view(self, frames: "RecordingFrames | None", row: RecordingRow, k: int, car: "_LoopCar",
               delta: float) -> np.ndarray:
-        """The recorded frame k warped to where the car's camera is (from the nearest recorded
-        camera with side_views: the side cameras share the center one's height, pitch and yaw)."""
-        lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
-        source, source_m = self.view_source(row, lateral)
-        rgb = frames.frame(k, source) if frames is not None else read_image(row.camera(source))
-        return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
+        """The view of the car delta m past frame k (row): view_plan()'s recorded frame and camera
+        (the side cameras share the center one's height, pitch and yaw) warped to the car's camera."""
+        plan = self.view_plan(row, k, delta, car.e, car.psi)[0]
+        rgb = frames.frame(k, plan.camera) if frames is not None else read_image(row.camera(plan.camera))
+        return self.synth.warp(rgb, lateral_m=plan.lateral_m - plan.source_m, forward_m=plan.forward_m,
+                               yaw_rad=plan.yaw_rad)
 
     def _move(self, car: "_LoopCar", command: float, v: float, dt: float, turn_rad: float) -> None:
         """One control step of dt at speed v under `command`, against the path's turn_rad."""

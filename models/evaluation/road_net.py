@@ -54,6 +54,7 @@ from torch.utils.data import DataLoader, Dataset
 from models.core.laksnet import LAKSNET_PREPROCESS
 from models.core.preprocess import PreprocessSpec, crop_resize, to_input_tensor
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+from models.recordings.data import balanced_tracks
 from models.training.augment import AugmentConfig, augment
 
 log = logging.getLogger(__name__)
@@ -317,29 +318,9 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
     return prov
 
 
-def track_of_recording(name: str) -> str:
-    """'lake' or 'jungle': the public recording's track (models.recordings.data), else by its name."""
-    from models.recordings.data import PUBLIC_SOURCES
-    for src in PUBLIC_SOURCES:
-        if src.name == name:
-            return src.track
-    return "jungle" if "jungle" in name else "lake"
-
-
 def balanced_by_track(samples, road: dict) -> list:
     """samples (those with road truth), the smaller track's repeated round(larger / smaller) times."""
-    samples = [s for s in samples if road.get((s.recording, s.row_index)) is not None]
-    by: dict[str, list] = {}
-    for s in samples:
-        by.setdefault(track_of_recording(s.recording), []).append(s)
-    if len(by) < 2:
-        return samples
-    most = max(len(v) for v in by.values())
-    out = []
-    for v in by.values():
-        out += v * max(1, round(most / len(v)))
-    log.info("balanced tracks: %s", ", ".join(f"{t} {len(v)} x {max(1, round(most / len(v)))}" for t, v in by.items()))
-    return out
+    return balanced_tracks([s for s in samples if road.get((s.recording, s.row_index)) is not None])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -119,6 +119,31 @@ SOURCES_BY_NAME = {s.name: s for s in PUBLIC_SOURCES}
 HELDOUT_DRIVERS = tuple(sorted({s.driver for s in PUBLIC_SOURCES if s.role == "heldout"}))
 
 
+def track_of_recording(name: str) -> str:
+    """'lake' or 'jungle': a public recording's track (PUBLIC_SOURCES), else by its name."""
+    src = SOURCES_BY_NAME.get(name)
+    if src is not None:
+        return src.track
+    return "jungle" if "jungle" in name else "lake"
+
+
+def balanced_tracks(samples: list) -> list:
+    """Training samples (anything with a `.recording` name) with each smaller track's repeated
+    round(largest / its size) times, so that every track weighs about the same in an epoch; the
+    order within a track is kept. One track: unchanged."""
+    by: dict[str, list] = {}
+    for s in samples:
+        by.setdefault(track_of_recording(s.recording), []).append(s)
+    if len(by) < 2:
+        return list(samples)
+    most = max(len(v) for v in by.values())
+    out = []
+    for v in by.values():
+        out += v * max(1, round(most / len(v)))
+    log.info("balanced tracks: %s", ", ".join(f"{t} {len(v)} x {max(1, round(most / len(v)))}" for t, v in by.items()))
+    return out
+
+
 @dataclass(frozen=True)
 class SubsetSource:
     """A recording under data/udacity/: every `step`-th row of rows [start, stop) of a public

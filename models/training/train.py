@@ -53,6 +53,7 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
+from models.recordings.data import balanced_tracks
 from models.training.augment import AugmentConfig
 from models.training.cache import default_cache_dir, fsync_dir, spec_key
 from models.core.checkpoint import save_checkpoint
@@ -102,6 +103,7 @@ class TrainConfig:
     steering_correction: float = 0.2
     side_cameras: bool = True
     keep_zero_fraction: float = 1.0
+    balance_tracks: bool = False             # repeat the smaller track's samples so both weigh the same
     label_smooth_window: int = 1             # rows; >1: train on the moving average of the steering
     side_labels: str = "constant"            # "constant": +-steering_correction; "geometric": the
                                              # corrective steering for the side cameras' measured offset
@@ -347,6 +349,8 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
                                  config.keep_zero_fraction, config.seed, side_offset_m=side_offset,
                                  return_distance_m=config.augment.return_distance_m if road is not None
                                  else side_distance, road=road, road_unknown=config.road_unknown)
+    if config.balance_tracks:
+        train_samples = balanced_tracks(train_samples)
     val_samples = make_samples(val_rows, side_cameras=False)
     if not train_samples:
         raise ValueError("no training samples (check --data and --val-fraction)")
@@ -1114,6 +1118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steering-correction", type=float, default=d.steering_correction,
                    help="added to the steering of left-camera images, subtracted for right-camera ones")
     p.add_argument("--no-side-cameras", action="store_true", help="train on the center camera only")
+    p.add_argument("--balance-tracks", action="store_true",
+                   help="repeat the smaller track's samples (lake or jungle, by recording) round(larger / smaller) "
+                        "times, so both tracks weigh about the same in an epoch")
     p.add_argument("--keep-zero-fraction", type=float, default=d.keep_zero_fraction,
                    help="share of zero-steering rows kept for training")
     p.add_argument("--label-smooth-window", type=int, default=d.label_smooth_window,
@@ -1170,7 +1177,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         val_data=args.val_data, fold=args.fold,
         val_fraction=0.0 if (args.val_data or args.fold) else args.val_fraction, block_rows=args.block_rows,
         guard_rows=args.guard_rows, device=args.device, steering_correction=args.steering_correction,
-        side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction,
+        side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction, balance_tracks=args.balance_tracks,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
         road_min_confidence=args.road_min_confidence,
