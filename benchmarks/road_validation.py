@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from models.evaluation import road  # noqa: E402
 from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
-from models.recordings.data import PUBLIC_SOURCES  # noqa: E402
+from models.recordings.data import PUBLIC_SOURCES, track_of_recording  # noqa: E402
 from models.core.preprocess import read_image  # noqa: E402
 from models.recordings.drivelog import read_recording  # noqa: E402
 
@@ -41,11 +41,8 @@ SHIFTS_M = (-1.0, -0.5, 0.5, 1.0)
 
 
 def track_of(rec: str) -> str:
-    name = Path(rec).name
-    for s in PUBLIC_SOURCES:
-        if s.name == name:
-            return s.track
-    return "jungle" if "jungle" in name else "lake"
+    """'lake' or 'jungle': the track of a recording folder (models.recordings.data.track_of_recording)."""
+    return track_of_recording(Path(rec).name)
 
 
 def _stats(err: list[float]) -> dict:

@@ -519,6 +519,7 @@ def test_the_speed_steps_advance_along_the_path_geometry(curve, loop10):
     path = loop10.path_geometry(curve)
     st = loop10.steps(curve)
     kappa = np.array([loop10._curvature(r.steering) for r in curve.rows])
+    assert np.array_equal(path.curvature_per_m, kappa)
     th0 = path.heading_rad[st.frame] + kappa[st.frame] * st.delta_m
     th1 = path.heading_rad[st.end_frame] + kappa[st.end_frame] * st.end_delta_m
     assert np.allclose(st.turn_rad, th1 - th0)

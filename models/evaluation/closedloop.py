@@ -260,13 +260,14 @@ class PathGeometry:
     """The driver's path through one reference, per row: the segment it belongs to, the arc from
     the segment's start (m), the path's heading (rad, + right) and the rear axle's position
     (x m right, z m forward) in the segment's first pose; constant-curvature arcs between frames
-    (the Unity car's curvature from the recorded steering)."""
+    (the Unity car's curvature from the recorded steering, curvature_per_m)."""
 
     segment: np.ndarray
     arc_m: np.ndarray
     heading_rad: np.ndarray
     x_m: np.ndarray
     z_m: np.ndarray
+    curvature_per_m: np.ndarray           # of the arc from each frame to the next
 
 
 @dataclass(frozen=True)
@@ -432,8 +433,8 @@ class ClosedLoop:
         step_m = v_set * (cfg.control_period_s or ref.typical_dt_s)
         n = len(ref.rows)
         starts = [k for k in range(n) if ref.segment_start[k]] + [n]
-        kappa = np.array([self._curvature(r.steering) for r in ref.rows])
         path = self.path_geometry(ref)
+        kappa = path.curvature_per_m
         parts: dict[str, list] = {k: [] for k in ("frame", "delta", "end_frame", "end_delta", "turn", "dt", "start")}
         for a, b in zip(starts[:-1], starts[1:]):
             s_arr, theta = path.arc_m[a:b], path.heading_rad[a:b]    # each frame's arc and the path's heading
@@ -475,7 +476,7 @@ class ClosedLoop:
             mid = heading[i - 1] + 0.5 * turn
             arc[i], heading[i] = arc[i - 1] + d, heading[i - 1] + turn
             x[i], z[i] = x[i - 1] + chord * math.sin(mid), z[i - 1] + chord * math.cos(mid)
-        return PathGeometry(np.cumsum(ref.segment_start) - 1, arc, heading, x, z)
+        return PathGeometry(np.cumsum(ref.segment_start) - 1, arc, heading, x, z, kappa)
 
     # --- the car on the path ----------------------------------------------------------------------
 
