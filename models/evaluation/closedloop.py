@@ -270,18 +270,6 @@ class PathGeometry:
     curvature_per_m: np.ndarray           # of the arc from each frame to the next
 
 
-@dataclass(frozen=True)
-class ViewPlan:
-    """Where a view comes from: the recorded frame's `camera` (lateral offset `source_m` from the
-    center one), warped by (lateral_m, forward_m, yaw_rad) from the center camera's pose."""
-
-    camera: str
-    source_m: float
-    lateral_m: float
-    forward_m: float
-    yaw_rad: float
-
-
 @dataclass
 class LoopResult:
     checkpoint: str
@@ -525,19 +513,15 @@ class ClosedLoop:
         dz = z - float(path.z_m[j]) - self.camera_m * math.cos(th)
         return dx * math.cos(th) - dz * math.sin(th), dx * math.sin(th) + dz * math.cos(th), heading - th
 
-    def view_plan(self, row: RecordingRow, k: int, delta_m: float, e: float, psi: float) -> tuple[ViewPlan, bool]:
-        """Where the view of a car at rear-axle error (e, psi), delta_m past frame k (row), comes
-        from: frame k, from its nearest recorded camera with side_views, warped by view_pose(); and
-        whether that view can follow the car: the heading error within the heading limit and the
-        camera within the view limit of that recorded camera. (Warping an earlier frame farther
-        forward instead was measured and is not faithful: docs/closedloop.md, "How far forward a
-        frame can be warped".)"""
+    def view_follows(self, row: RecordingRow, e: float, psi: float) -> bool:
+        """Whether the view of a car at rear-axle error (e, psi) from the driver's path can come from
+        this row's frames: the heading error within the heading limit and the camera within the
+        view limit of the nearest recorded camera (the center one without side_views). Warping an
+        earlier frame farther forward instead was measured and is not faithful (docs/closedloop.md,
+        "How far forward a frame can be warped")."""
         cfg = self.config
-        lateral, forward, yaw = self.view_pose(e, psi, self._curvature(row.steering), delta_m)
-        source, source_m = self.view_source(row, lateral)
         cam = e + self.camera_m * math.sin(psi)
-        ok = abs(psi) <= cfg.heading_limit_rad and abs(cam - self.view_source(row, cam)[1]) <= cfg.view_limit_m
-        return ViewPlan(source, source_m, lateral, forward, yaw), ok
+        return abs(psi) <= cfg.heading_limit_rad and abs(cam - self.view_source(row, cam)[1]) <= cfg.view_limit_m
 
     def road_offset_m(self, road: RoadTruth, k: int, delta_m: float, e: float, psi: float, ahead_m: float) -> float:
         """Offset from the road centre of the car's point ahead_m ahead of its rear axle, delta_m of
@@ -559,7 +543,7 @@ class ClosedLoop:
         if not self._has_truth(judge, road, k):
             off = e + self.centre_m * math.sin(psi)
             return abs(off) > cfg.offset_limit_m or abs(psi) > cfg.heading_limit_rad, False, judge != "driver_path"
-        view = not self.view_plan(row, k, delta_m, e, psi)[1]
+        view = not self.view_follows(row, e, psi)
         if judge == "road_centre":
             rule = abs(self.road_offset_m(road, k, delta_m, e, psi, self.centre_m)) > cfg.offset_limit_m
         else:
@@ -655,12 +639,13 @@ class ClosedLoop:
 
     def _view(self, frames: "RecordingFrames | None", row: RecordingRow, k: int, car: "_LoopCar",
               delta: float) -> np.ndarray:
-        """The view of the car delta m past frame k (row): view_plan()'s recorded frame and camera
-        (the side cameras share the center one's height, pitch and yaw) warped to the car's camera."""
-        plan = self.view_plan(row, k, delta, car.e, car.psi)[0]
-        rgb = frames.frame(k, plan.camera) if frames is not None else read_image(row.camera(plan.camera))
-        return self.synth.warp(rgb, lateral_m=plan.lateral_m - plan.source_m, forward_m=plan.forward_m,
-                               yaw_rad=plan.yaw_rad)
+        """The recorded frame k (row) warped to where the car's camera is, delta m past it (from the
+        nearest recorded camera with side_views: the side cameras share the center one's height,
+        pitch and yaw)."""
+        lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
+        source, source_m = self.view_source(row, lateral)
+        rgb = frames.frame(k, source) if frames is not None else read_image(row.camera(source))
+        return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
 
     def _move(self, car: "_LoopCar", command: float, v: float, dt: float, turn_rad: float) -> None:
         """One control step of dt at speed v under `command`, against the path's turn_rad."""
