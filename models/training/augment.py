@@ -79,6 +79,12 @@ class Anchor(NamedTuple):
     yaw_rad: float            # + = yawed right of the road direction
 
 
+class ViewPose(NamedTuple):
+    """A training image's camera pose relative to the road centre (the auxiliary pose head's target)."""
+    lateral_m: float          # + = right of the centre line
+    yaw_rad: float            # + = yawed right of the road direction
+
+
 def anchored_steering(anchor: Anchor, lateral_m: float = 0.0, yaw_rad: float = 0.0,
                       return_distance_m: float = AugmentConfig.return_distance_m,
                       wheelbase_m: float | None = None) -> float:
@@ -184,10 +190,24 @@ def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random
     """Apply the configured random augmentations. frame_to_model_x = model width / crop width;
     `spec` (the model's PreprocessSpec) is needed by the viewpoint synthesis; `anchor` (the
     image's pose relative to the road centre) labels its views toward the road's centre line."""
+    img, steering, _ = augment_with_pose(img, steering, cfg, rng, frame_to_model_x, color_space, spec, anchor)
+    return img, steering
+
+
+def augment_with_pose(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random.Generator,
+                      frame_to_model_x: float = 1.0, color_space: str = "rgb", spec=None,
+                      anchor: Anchor | None = None) -> tuple[np.ndarray, float, ViewPose | None]:
+    """augment(), and the returned image's pose relative to the road centre (the anchor's pose
+    plus the synthesized view's shift and yaw, mirrored by a flip), or None where it is not known:
+    no anchor, or a pixel shift/rotation, whose pose change the ground geometry does not give.
+    The same random draws as augment(), so the image and label are the same."""
+    pose = ViewPose(anchor.lateral_m, anchor.yaw_rad) if anchor is not None else None
     if cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
-        img, steering = viewpoint(img, steering, spec, rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m),
-                                  rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad), cfg.return_distance_m,
-                                  anchor=anchor)
+        lateral_m = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
+        yaw_rad = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
+        img, steering = viewpoint(img, steering, spec, lateral_m, yaw_rad, cfg.return_distance_m, anchor=anchor)
+        if pose is not None:
+            pose = ViewPose(pose.lateral_m + lateral_m, pose.yaw_rad + yaw_rad)
     dx_frame = rng.uniform(-cfg.shift_px, cfg.shift_px) if cfg.shift_px > 0 else 0.0
     angle_deg = rng.uniform(-cfg.rotation_deg, cfg.rotation_deg) if cfg.rotation_deg > 0 else 0.0
     if dx_frame or angle_deg:
@@ -197,6 +217,7 @@ def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random
         m[0, 2] += dx_frame * frame_to_model_x
         img = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         steering += dx_frame * cfg.steering_per_shift_px
+        pose = None
     if cfg.brightness > 0:
         img = brightness(img, rng.uniform(1.0 - cfg.brightness, 1.0 + cfg.brightness / 2), color_space)
     if cfg.contrast > 0:
@@ -211,4 +232,6 @@ def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random
         img = jpeg_roundtrip(img, int(rng.integers(cfg.jpeg_quality_min, 96)), color_space)
     if cfg.flip_prob > 0 and rng.random() < cfg.flip_prob:
         img, steering = flip(img, steering)
-    return img, float(np.clip(steering, -1.0, 1.0))
+        if pose is not None:
+            pose = ViewPose(-pose.lateral_m, -pose.yaw_rad)
+    return img, float(np.clip(steering, -1.0, 1.0)), pose

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,7 +36,7 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from models.training.augment import Anchor, AugmentConfig, anchored_steering, augment
+from models.training.augment import Anchor, AugmentConfig, ViewPose, anchored_steering, augment_with_pose
 from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
 from models.core.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
 from models.recordings.drivelog import RecordingRow
@@ -271,8 +272,9 @@ class SteeringDataset(Dataset):
 
     def __init__(self, samples: list[Sample], spec: PreprocessSpec, augment_cfg: AugmentConfig | None = None,
                  seed: int = 0, cache: bool = True, progress: bool = False, cache_dir: str | Path | None = None,
-                 cache_verify: str = "full"):
+                 cache_verify: str = "full", with_pose: bool = False):
         self.spec = spec
+        self.with_pose = with_pose
         self.augment_cfg = augment_cfg if augment_cfg is not None else AugmentConfig.none()
         self.seed = seed
         self.epoch = 0
@@ -299,12 +301,18 @@ class SteeringDataset(Dataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
+        """(image, steering), and with `with_pose` the image's pose relative to the road centre,
+        float32 (lateral m, yaw rad), NaN where it is not known (models.training.augment.ViewPose)."""
         img = self.images[i] if self.cached else load_model_image(self.samples[i].path, self.spec)
         steering = float(self.steering[i])
+        anchor = self.anchors[i] if self.anchors is not None else None
+        pose = ViewPose(anchor.lateral_m, anchor.yaw_rad) if anchor is not None else None
         if self.augment_cfg.enabled:
             rng = np.random.default_rng((self.seed, self.epoch, i))
-            img, steering = augment(img, steering, self.augment_cfg, rng, self.frame_to_model_x,
-                                    self.spec.color_space, self.spec,
-                                    self.anchors[i] if self.anchors is not None else None)
-        return torch.from_numpy(np.ascontiguousarray(img)), torch.tensor(steering, dtype=torch.float32)
+            img, steering, pose = augment_with_pose(img, steering, self.augment_cfg, rng, self.frame_to_model_x,
+                                                    self.spec.color_space, self.spec, anchor)
+        out = (torch.from_numpy(np.ascontiguousarray(img)), torch.tensor(steering, dtype=torch.float32))
+        if not self.with_pose:
+            return out
+        return out + (torch.tensor(pose if pose is not None else (math.nan, math.nan), dtype=torch.float32),)

@@ -62,6 +62,7 @@ from models.training.dataset import LABEL_ANCHORS, SteeringDataset, make_samples
 from models.training.distributed import (DistContext, LaunchError, all_gather_objects, all_reduce_sum, barrier,
                                          cleanup, init_distributed, launch_local)
 from models.training.learning_curve import curve_path, plot_curve, write_curve
+from models.training.pose_head import PoseAuxNet, pose_loss
 from models.evaluation.autonomy import autonomy_pct
 from models.core.pilot import PilotError
 from models.core.pilot import resolve_device as resolve_device_name
@@ -112,6 +113,8 @@ class TrainConfig:
     road_json: list[str] = field(default_factory=list)   # one road truth file per --data (default REC/road.json)
     road_unknown: str = "driver"             # frames without road truth: "driver" labels, or "drop"
     road_min_confidence: float = 0.0         # road poses less confident than this count as unknown
+    aux_pose_weight: float = 0.0             # >0: a training-only head also predicts each view's road pose
+                                             # (models.training.pose_head), its loss weighted by this
     loop_data: list[str] = field(default_factory=list)   # held-out recordings: select the epoch by the
                                              # real-frame closed loop's interventions per minute
     loop_speed_mph: float | None = None      # the loop's speed (the server's 10 mph); None: the recorded speed
@@ -343,6 +346,9 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
         raise ValueError(f"side_labels must be 'constant' or 'geometric', got {config.side_labels!r}")
     if config.label_anchor not in LABEL_ANCHORS:
         raise ValueError(f"label_anchor must be one of {LABEL_ANCHORS}, got {config.label_anchor!r}")
+    if config.aux_pose_weight > 0 and config.label_anchor != "road":
+        raise ValueError("--aux-pose-weight needs --label-anchor road: the pose head learns each view's "
+                         "pose relative to the road centre, which only the road truth gives")
     road = road_truth(read_recordings(config.data), config.road_json,
                       config.road_min_confidence) if config.label_anchor == "road" else None
     train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
@@ -360,7 +366,7 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
         log.info("%d training rows -> %d samples (side cameras %s, %s); %d validation frames",
                  len(train_rows), len(train_samples), config.side_cameras, side, len(val_samples))
     train_ds = SteeringDataset(train_samples, spec, config.augment, seed=config.seed, cache=config.cache,
-                               progress=show, cache_dir=config.cache_dir)
+                               progress=show, cache_dir=config.cache_dir, with_pose=config.aux_pose_weight > 0)
     val_ds = SteeringDataset(val_samples, spec, None, cache=config.cache, progress=show,
                              cache_dir=config.cache_dir) if val_samples else None
     val_zero_mse = float(np.mean(val_ds.steering.astype(np.float64) ** 2)) if val_ds is not None else None
@@ -372,8 +378,10 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
                      sum(s.anchor is not None for s in train_samples), val_zero_mse, keys)
 
 
-def build_model(config: TrainConfig, device: torch.device, ctx: DistContext) -> tuple[nn.Module, nn.Module, dict]:
-    """(model, what trains it: the model or its DDP wrapper, arch_args for the checkpoint)."""
+def build_model(config: TrainConfig, device: torch.device,
+                ctx: DistContext) -> tuple[nn.Module, nn.Module, dict, PoseAuxNet | None]:
+    """(model, what trains it: the model, or the model with its pose head, or either's DDP wrapper,
+    arch_args for the checkpoint, the pose head's wrapper with --aux-pose-weight)."""
     arch_args = dict(config.arch_args)
     build_args = dict(arch_args)
     if config.weights_path:
@@ -383,11 +391,12 @@ def build_model(config: TrainConfig, device: torch.device, ctx: DistContext) -> 
         commute_relu_pool(model)
         model = model.to(memory_format=torch.channels_last)
     model = model.to(device)
-    net = model
+    pose_net = PoseAuxNet(model).to(device) if config.aux_pose_weight > 0 else None
+    net = pose_net if pose_net is not None else model
     if ctx.enabled:
         net = nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None)
-    return model, net, arch_args
+            net, device_ids=[device.index] if device.type == "cuda" else None)
+    return model, net, arch_args, pose_net
 
 
 def make_provenance(config: TrainConfig, data: TrainData, n_params: int, ctx: DistContext,
@@ -402,7 +411,9 @@ def make_provenance(config: TrainConfig, data: TrainData, n_params: int, ctx: Di
         "train_rows": data.train_rows, "train_samples": len(data.train_ds),
         "val_frames": len(data.val_ds) if data.val_ds is not None else 0, "val_zero_mse": data.val_zero_mse,
         "road_truth_samples": data.road_truth_samples, "keys": data.keys,
-        "optimizer": "Adam", "loss": "MSE", "init_weights": config.weights_path,
+        "optimizer": "Adam", "loss": "MSE" + (f" + {config.aux_pose_weight:g} x road pose (training-only head)"
+                                              if config.aux_pose_weight > 0 else ""),
+        "init_weights": config.weights_path,
         "selected_by": _loop_selection(config) if config.loop_data else
                        ("val MSE" if data.val_ds is not None else "train MSE"),
         "parameters": n_params, "world_size": ctx.world_size, "device": str(device),
@@ -592,6 +603,7 @@ class Trainer:
     run: RunState
     best_state: dict | None = None
     loss_fn: nn.Module = field(default_factory=nn.MSELoss)
+    pose_net: PoseAuxNet | None = None       # --aux-pose-weight: the model with its training-only pose head
 
     @property
     def out(self) -> Path:
@@ -630,6 +642,8 @@ class Trainer:
             "config": _plain_config(self.config), "keys": self.data.keys, "world_size": self.ctx.world_size,
             "run": run, "model": {k: v.detach().cpu().clone() for k, v in self.model.state_dict().items()},
             "optimizer": self.optimizer.state_dict(), "best_state": self.best_state, "rng": rng,
+            "pose_head": (None if self.pose_net is None else
+                          {k: v.detach().cpu().clone() for k, v in self.pose_net.pose_head.state_dict().items()}),
             # every sample's augmentation draws from numpy default_rng((seed, epoch, index)) and
             # the epoch's order from (seed, epoch): nothing else to keep for them
             "augment_rng": {"kind": "numpy default_rng((seed, epoch, sample index))", "seed": self.config.seed},
@@ -638,6 +652,8 @@ class Trainer:
 
     def restore(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])
+        if self.pose_net is not None:
+            self.pose_net.pose_head.load_state_dict(state["pose_head"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.best_state = state["best_state"]
         known = {f.name for f in dataclasses.fields(RunState)}
@@ -667,15 +683,20 @@ class Trainer:
         bar = tqdm(loader, desc=f"epoch {run.epoch}/{cfg.epochs}", unit="batch", leave=False,
                    disable=not self.show, initial=run.batch, total=spe)
         t0 = time.monotonic()
-        for images, target in bar:
-            x = _batch_to_input(images, self.spec, self.device, cfg.fast_step)
-            y = target.to(self.device).view(-1, 1)
+        for batch in bar:
+            x = _batch_to_input(batch[0], self.spec, self.device, cfg.fast_step)
+            y = batch[1].to(self.device).view(-1, 1)
             lr = cfg.lr * lr_factor(cfg, run.epoch, run.step, spe)
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
-            loss = self.loss_fn(self.net(x), y)
+            if self.pose_net is not None:
+                steering, pose = self.net(x)
+                loss = self.loss_fn(steering, y)
+                total = loss + cfg.aux_pose_weight * pose_loss(pose, batch[2].to(self.device))
+            else:
+                loss = total = self.loss_fn(self.net(x), y)
             self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            total.backward()
             if cfg.grad_clip_norm:
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip_norm)
             self.optimizer.step()
@@ -862,13 +883,14 @@ def _train(config: TrainConfig, ctx: DistContext, t_start: float) -> TrainResult
     data = prepare_data(config, spec, ctx, config.progress and ctx.is_main)
     if state is not None:
         check_resume(state, config, data.keys, ctx)
-    model, net, arch_args = build_model(config, device, ctx)
+    model, net, arch_args, pose_net = build_model(config, device, ctx)
     if ctx.rank > 0:       # the weights came from rank 0 (DDP); dropout draws its own masks on each rank
         torch.manual_seed(config.seed * 1_000_003 + ctx.rank)
     n_params = sum(p.numel() for p in model.parameters())
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     provenance = make_provenance(config, data, n_params, ctx, device)
-    trainer = Trainer(config, ctx, device, spec, data, model, net, optimizer, arch_args, provenance, RunState())
+    trainer = Trainer(config, ctx, device, spec, data, model, net, optimizer, arch_args, provenance, RunState(),
+                      pose_net=pose_net)
     if state is not None:
         trainer.restore(state)
         if ctx.is_main:
@@ -1096,6 +1118,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --label-anchor road: frames without road truth keep driver labels, or are left out")
     p.add_argument("--road-min-confidence", type=float, default=d.road_min_confidence,
                    help="with --label-anchor road: road poses below this confidence (0..1) count as unknown")
+    p.add_argument("--aux-pose-weight", type=float, default=d.aux_pose_weight,
+                   help="with --label-anchor road: a training-only head also predicts each view's offset and "
+                        "heading from the road centre, its loss (1 m, 0.1 rad units) weighted by this (0: off)")
     p.add_argument("--loop-data", nargs="+", default=[], metavar="REC",
                    help="held-out recordings: select the epoch by the real-frame closed loop on them")
     p.add_argument("--loop-speed-mph", type=float, default=None,
@@ -1180,7 +1205,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction, balance_tracks=args.balance_tracks,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
-        road_min_confidence=args.road_min_confidence,
+        road_min_confidence=args.road_min_confidence, aux_pose_weight=args.aux_pose_weight,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
         loop_judge=args.loop_judge, loop_side_views=args.loop_side_views, augment=aug,
         workers=args.workers, threads=args.threads, procs=args.procs, cache=not args.no_cache,
