@@ -392,6 +392,20 @@ def test_command_reads_road_truth_from_models_road_json(tmp_path):
     assert proc.returncode == 2 and "20 entries for 40 rows" in proc.stderr
 
 
+def test_without_the_drivers_feed_forward_the_servo_lags_the_road_centre_in_the_bends(loop10):
+    """The driver drives the road centre through the jungle's bends. The servo, with the driver's
+    steering as feed-forward, stays on it; its feedback alone (the `road_feedback` baseline) only
+    reacts once the car is off the centre, so it sits farther from it and is put back in the bends."""
+    ref = prepare_reference(FIX / "jungle_curve_120")
+    truth = _truth(ref, 0.0)
+    servo = loop10.drive(road_servo_policy(loop10), ref, "servo", views=False, judge="road_departure", road=truth)
+    feedback = loop10.drive(road_servo_policy(loop10, feedforward=False), ref, "feedback", views=False,
+                            judge="road_departure", road=truth)
+    assert servo.mean_abs_road_offset_m < 0.1 and servo.interventions == 0
+    assert feedback.mean_abs_road_offset_m > 2 * servo.mean_abs_road_offset_m + 0.05
+    assert feedback.interventions > 0
+
+
 def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):
     """The servo drives the centre, 1.5 m from the driver; then the road is unknown and the judge
     falls back to the driver's 1 m rule, which the car breaks the moment the rule switches: that is

@@ -52,7 +52,7 @@ again, and counts those steps.
 Reported per checkpoint and recording: DAVE-2 autonomy (1 - interventions * 6 s / elapsed) * 100
 (floored at 0), time to the first intervention (the paper's "seconds on track"), interventions
 per minute and per km, mean and max |offset|; and the same for the zero-steering, constant-bias
-and road-centre-servo baselines.
+and road-centre-servo baselines (and `road_feedback`, the servo without the driver's feed-forward).
 
 Frames are taken in recorded (CSV) order. A repeated time stamp advances no time; a time stamp
 that goes backwards or a gap longer than `gap_s` (the recorder was paused, or rows are missing)
@@ -781,13 +781,16 @@ def pilot_policy(pilot) -> Policy:
     return lambda view, row: pilot.predict_frame(view)
 
 
-def road_servo_policy(loop: ClosedLoop, return_distance_m: float = SERVO_RETURN_DISTANCE_M) -> Policy:
+def road_servo_policy(loop: ClosedLoop, return_distance_m: float = SERVO_RETURN_DISTANCE_M,
+                      feedforward: bool = True) -> Policy:
     """The road-centre servo: the driver's steering (over the control step) as feed-forward, and
     pure pursuit back to the road centre from the known road pose (to the driver's path where the
-    road is unknown)."""
+    road is unknown). feedforward=False (the `road_feedback` baseline): the pursuit alone, as if
+    the road were straight, which says how much of the servo's driving is the road's curvature."""
     def policy(view, row) -> float:
         offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
-        return corrective_steering(loop.step_steering, offset, heading, loop.wheelbase_m, return_distance_m)
+        ff = loop.step_steering if feedforward else 0.0
+        return corrective_steering(ff, offset, heading, loop.wheelbase_m, return_distance_m)
     return policy
 
 
@@ -835,7 +838,7 @@ class LoopVideo:
         self.writer.release()
 
 
-BASELINES = ("zero", "bias", "human", "road_servo")
+BASELINES = ("zero", "bias", "human", "road_servo", "road_feedback")
 
 
 def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bias: float = DEFAULT_BIAS,
@@ -859,7 +862,8 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
                                                                               config.road_min_confidence)
               for i, ref in enumerate(refs)]
     baseline_policies = {"zero": constant_policy(0.0), "bias": constant_policy(bias), "human": reference_policy(loop),
-                         "road_servo": road_servo_policy(loop, servo_return_distance_m)}
+                         "road_servo": road_servo_policy(loop, servo_return_distance_m),
+                         "road_feedback": road_servo_policy(loop, servo_return_distance_m, feedforward=False)}
     unknown = [b for b in baselines if b not in baseline_policies]
     if unknown:
         raise ValueError(f"unknown baseline {unknown[0]!r} ({', '.join(BASELINES)})")
@@ -933,7 +937,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", nargs="+", required=True, help="recording folders (driving_log.csv + IMG/)")
     p.add_argument("--json", help="write the results here (a list, one object per checkpoint and recording)")
     p.add_argument("--video", help="MP4 of the first checkpoint's drive through the first recording")
-    p.add_argument("--baselines", default="zero,bias", help="comma list of zero, bias, human, road_servo ('' for none)")
+    p.add_argument("--baselines", default="zero,bias", help="comma list of zero, bias, human, road_servo, road_feedback ('' for none)")
     p.add_argument("--bias", type=float, default=DEFAULT_BIAS, help="the constant-bias baseline's steering")
     p.add_argument("--speed-mph", type=float, default=None,
                    help="drive the recorded path at this speed (the drive server holds 10); default: the recorded speed")
