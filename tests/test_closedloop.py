@@ -399,11 +399,28 @@ def test_without_the_drivers_feed_forward_the_servo_lags_the_road_centre_in_the_
     ref = prepare_reference(FIX / "jungle_curve_120")
     truth = _truth(ref, 0.0)
     servo = loop10.drive(road_servo_policy(loop10), ref, "servo", views=False, judge="road_departure", road=truth)
-    feedback = loop10.drive(road_servo_policy(loop10, feedforward=False), ref, "feedback", views=False,
+    feedback = loop10.drive(road_servo_policy(loop10, feedforward=0.0), ref, "feedback", views=False,
                             judge="road_departure", road=truth)
     assert servo.mean_abs_road_offset_m < 0.1 and servo.interventions == 0
     assert feedback.mean_abs_road_offset_m > 2 * servo.mean_abs_road_offset_m + 0.05
     assert feedback.interventions > 0
+
+
+def test_the_feed_forward_ladder_needs_fewer_interventions_the_more_of_the_curve_it_reads(tmp_path):
+    """benchmarks/servo_feedforward_scale.py on the jungle's bends with the driver on the road centre:
+    with the whole feed-forward nothing intervenes, with none of it the most, and between them the
+    count does not rise as the share read grows."""
+    from benchmarks.servo_feedforward_scale import run, table
+    rec = FIX / "jungle_curve_120"
+    rows = read_recording(rec).rows
+    (tmp_path / f"{rec.name}.json").write_text(json.dumps(
+        [{"image": r.center.name, "offset_m": 0.0, "heading_rad": 0.0, "road_width_m": 8.0, "confidence": 1.0}
+         for r in rows]))
+    ladder = run([rec], tmp_path, None)
+    counts = [r["road_centre"] for r in sorted(ladder, key=lambda r: r["feedforward_scale"])]
+    assert counts[-1] == 0 and counts[0] > 0
+    assert all(a >= b for a, b in zip(counts, counts[1:]))
+    assert "| 0.5 |" in table(ladder) and all(r["track"] == "jungle" for r in ladder)
 
 
 def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):

@@ -782,15 +782,16 @@ def pilot_policy(pilot) -> Policy:
 
 
 def road_servo_policy(loop: ClosedLoop, return_distance_m: float = SERVO_RETURN_DISTANCE_M,
-                      feedforward: bool = True) -> Policy:
+                      feedforward: float = 1.0) -> Policy:
     """The road-centre servo: the driver's steering (over the control step) as feed-forward, and
     pure pursuit back to the road centre from the known road pose (to the driver's path where the
-    road is unknown). feedforward=False (the `road_feedback` baseline): the pursuit alone, as if
-    the road were straight, which says how much of the servo's driving is the road's curvature."""
+    road is unknown). `feedforward` scales the feed-forward: 0 (the `road_feedback` baseline) is
+    the pursuit alone, as if the road were straight, which says how much of the servo's driving
+    is the road's curvature."""
     def policy(view, row) -> float:
         offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
-        ff = loop.step_steering if feedforward else 0.0
-        return corrective_steering(ff, offset, heading, loop.wheelbase_m, return_distance_m)
+        return corrective_steering(feedforward * loop.step_steering, offset, heading, loop.wheelbase_m,
+                                   return_distance_m)
     return policy
 
 
@@ -863,7 +864,7 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
               for i, ref in enumerate(refs)]
     baseline_policies = {"zero": constant_policy(0.0), "bias": constant_policy(bias), "human": reference_policy(loop),
                          "road_servo": road_servo_policy(loop, servo_return_distance_m),
-                         "road_feedback": road_servo_policy(loop, servo_return_distance_m, feedforward=False)}
+                         "road_feedback": road_servo_policy(loop, servo_return_distance_m, feedforward=0.0)}
     unknown = [b for b in baselines if b not in baseline_policies]
     if unknown:
         raise ValueError(f"unknown baseline {unknown[0]!r} ({', '.join(BASELINES)})")
