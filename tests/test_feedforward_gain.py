@@ -1,0 +1,41 @@
+"""benchmarks/feedforward_gain.py: the slopes of a steering on feed-forward, offset and heading are
+read back where they are known, and only confident road poses of the right rows are used."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.feedforward_gain import fit, known_frames, label_of
+from models.recordings.drivelog import read_recording
+from models.training.dataset import smooth_steering
+
+FIX = Path(__file__).parent / "fixtures"
+
+
+def test_the_labels_slopes_are_the_taught_gains_and_a_linear_policy_reads_back_exactly():
+    rng = np.random.default_rng(0)
+    ff, off, head = rng.uniform(-0.3, 0.3, 400), rng.uniform(-1.5, 1.5, 400), rng.uniform(-0.1, 0.1, 400)
+    got = fit(0.02 + 0.5 * ff - 0.07 * off - 0.9 * head, ff, off, head)
+    assert got["feedforward"] == pytest.approx(0.5) and got["offset_per_m"] == pytest.approx(-0.07)
+    assert got["heading_per_rad"] == pytest.approx(-0.9) and got["r2"] == pytest.approx(1.0)
+    labels = fit(label_of(ff, off, head, 10.0), ff, off, head)
+    assert labels["feedforward"] == pytest.approx(1.0, abs=0.1)          # near-linear in the feed-forward
+    assert labels["offset_per_m"] == pytest.approx(-0.134, abs=0.01)     # the labels' taught gains
+    assert labels["heading_per_rad"] == pytest.approx(-1.34, abs=0.1)
+
+
+def test_only_confident_known_poses_are_used_with_their_own_rows_feed_forward(tmp_path):
+    rec = FIX / "lake_a_40"
+    rows = read_recording(rec).rows
+    entries = [{"image": r.center.name, "offset_m": None if i % 3 == 0 else 0.1 * i, "heading_rad": 0.0,
+                "road_width_m": 8.0, "confidence": 0.5 if i % 4 == 0 else 0.9} for i, r in enumerate(rows)]
+    (tmp_path / "road.json").write_text(json.dumps(entries))
+    frames = known_frames(rec, tmp_path / "road.json", every=2)
+    ff = smooth_steering([r.steering for r in rows], 5)
+    want = [i for i in range(0, len(rows), 2) if i % 3 != 0 and i % 4 != 0]
+    assert [f[0] for f in frames] == [rows[i].center for i in want]
+    assert [f[1] for f in frames] == pytest.approx([ff[i] for i in want])
+    assert [f[2] for f in frames] == pytest.approx([0.1 * i for i in want])
