@@ -25,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.heldout_drivers import road_truth_path  # noqa: E402
 from models.core.preprocess import read_image  # noqa: E402
 from models.core.vehicle import corrective_steering  # noqa: E402
 from models.evaluation.camera import UNITY_WHEELBASE_M  # noqa: E402
@@ -44,10 +45,10 @@ def known_frames(rec: Path, road_json: Path, every: int) -> list[tuple]:
     road = read_road_json(road_json, rows, MIN_CONFIDENCE)
     ff = smooth_steering([r.steering for r in rows], DEFAULT_SMOOTH_WINDOW)
     out = []
-    for i, r in enumerate(rows[::every]):
-        pose = road.get(r.row_index)
+    for i in range(0, len(rows), every):
+        pose = road.get(rows[i].row_index)
         if pose is not None:
-            out.append((r.center, float(ff[i * every]), pose.offset_m, pose.heading_rad))
+            out.append((rows[i].center, float(ff[i]), pose.offset_m, pose.heading_rad))
     return out
 
 
@@ -70,20 +71,20 @@ def measure(checkpoints: dict[str, str], recordings: list[Path], road_dir: Path,
 
     frames = {}
     for rec in recordings:
-        path = road_dir / f"{rec.name}.json"
+        path = road_truth_path(road_dir, rec, None)
         if not path.exists():
             raise SystemExit(f"no road truth {path}: run benchmarks/heldout_drivers.py --road-judges "
                              f"--road-dir {road_dir} (without --max-rows) first")
         frames.setdefault(track_of_recording(rec.name), []).extend(known_frames(rec, path, every))
     return_distance_m = AugmentConfig().return_distance_m
+    pilots = {name: Pilot(path, device="cpu", threads=1) for name, path in checkpoints.items()}
     results = []
     for track, fr in sorted(frames.items()):
         ff, off, head = (np.array([f[k] for f in fr]) for k in (1, 2, 3))
         label = fit(label_of(ff, off, head, return_distance_m), ff, off, head)
         results.append({"policy": "labels", "track": track, "frames": len(fr), **label})
         images = [read_image(f[0]) for f in fr]
-        for name, path in checkpoints.items():
-            pilot = Pilot(path, device="cpu", threads=1)
+        for name, pilot in pilots.items():
             pred = np.array([pilot.predict_frame(img) for img in images])
             got = fit(pred, ff, off, head)
             share = {f"{k}_share": got[k] / label[k] for k in COEFFICIENTS}

@@ -53,6 +53,26 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def road_truth_path(road_dir: Path, rec, max_rows: int | None) -> Path:
+    """Where road_truth() caches a recording's estimate: ROAD_DIR/<name>[_firstN].json."""
+    return road_dir / (f"{Path(rec).name}_first{max_rows}.json" if max_rows else f"{Path(rec).name}.json")
+
+
+def cached_loop_truth(rec, road_dir: Path, cfg: LoopConfig):
+    """(the loop's reference, its RoadTruth) for a recording whose estimate road_truth() cached for
+    cfg.max_rows rows; SystemExit naming the command that writes it when it is missing (for the
+    benchmarks that drive on this script's truth)."""
+    from models.evaluation.closedloop import RoadTruth, prepare_reference
+    from models.evaluation.road import read_json
+
+    path = road_truth_path(road_dir, rec, cfg.max_rows)
+    if not path.exists():
+        raise SystemExit(f"no road truth {path}: run benchmarks/heldout_drivers.py --road-judges --road-dir "
+                         f"{road_dir}" + (f" --max-rows {cfg.max_rows}" if cfg.max_rows else "") + " first")
+    ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
+    return ref, RoadTruth.from_poses(read_json(path), ref, min_confidence=cfg.road_min_confidence)
+
+
 def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) -> tuple[list, float]:
     """models.evaluation.road's estimate by `estimator` (estimator_from_args' keywords: --road-estimator,
     --road-net) for one recording's first max_rows rows (all: None), cached as
@@ -60,7 +80,7 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) 
     from models.recordings.drivelog import read_recording
     from models.evaluation.road import estimate_rows, read_json, write_json
 
-    path = road_dir / (f"{Path(rec).name}_first{max_rows}.json" if max_rows else f"{Path(rec).name}.json")
+    path = road_truth_path(road_dir, rec, max_rows)
     if path.exists():
         return read_json(path), 0.0
     rows = read_recording(rec).rows[:max_rows] if max_rows else read_recording(rec).rows

@@ -21,15 +21,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models.evaluation.closedloop import ClosedLoop, LoopConfig, RoadTruth, prepare_reference, road_servo_policy  # noqa: E402
+from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
+from models.evaluation.closedloop import ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 
 SCALES = (0.0, 0.25, 0.5, 0.75, 1.0)
-
-
-def road_truth_file(road_dir: Path, rec: Path, max_rows: int | None) -> Path:
-    """heldout_drivers.road_truth's cache name for a recording."""
-    return road_dir / (f"{rec.name}_first{max_rows}.json" if max_rows else f"{rec.name}.json")
 
 
 def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCALES) -> list[dict]:
@@ -37,12 +33,7 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
     loop = ClosedLoop(config=cfg)
     rows = []
     for rec in recordings:
-        path = road_truth_file(road_dir, rec, max_rows)
-        if not path.exists():
-            raise SystemExit(f"no road truth {path}: run benchmarks/heldout_drivers.py --road-judges with the "
-                             "same --road-dir and --max-rows first")
-        ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
-        truth = RoadTruth.from_poses(json.loads(path.read_text()), ref, min_confidence=cfg.road_min_confidence)
+        ref, truth = cached_loop_truth(rec, road_dir, cfg)
         for scale in scales:
             policy = road_servo_policy(loop, feedforward=scale)
             centre = loop.drive(policy, ref, "servo", views=False, judge="road_centre", road=truth)

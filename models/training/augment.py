@@ -85,6 +85,11 @@ class ViewPose(NamedTuple):
     yaw_rad: float            # + = yawed right of the road direction
 
 
+def anchor_pose(anchor: Anchor | None) -> ViewPose | None:
+    """The recorded image's own pose relative to the road centre, None without an anchor."""
+    return ViewPose(anchor.lateral_m, anchor.yaw_rad) if anchor is not None else None
+
+
 def anchored_steering(anchor: Anchor, lateral_m: float = 0.0, yaw_rad: float = 0.0,
                       return_distance_m: float = AugmentConfig.return_distance_m,
                       wheelbase_m: float | None = None) -> float:
@@ -201,7 +206,7 @@ def augment_with_pose(img: np.ndarray, steering: float, cfg: AugmentConfig, rng:
     plus the synthesized view's shift and yaw, mirrored by a flip), or None where it is not known:
     no anchor, or a pixel shift/rotation, whose pose change the ground geometry does not give.
     The same random draws as augment(), so the image and label are the same."""
-    pose = ViewPose(anchor.lateral_m, anchor.yaw_rad) if anchor is not None else None
+    pose = anchor_pose(anchor)
     if cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
         lateral_m = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
         yaw_rad = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)

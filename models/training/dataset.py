@@ -36,7 +36,7 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from models.training.augment import Anchor, AugmentConfig, ViewPose, anchored_steering, augment_with_pose
+from models.training.augment import Anchor, AugmentConfig, anchor_pose, anchored_steering, augment_with_pose
 from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M
 from models.core.preprocess import ImageDecodeError, PreprocessSpec, crop_resize, read_image
 from models.recordings.drivelog import RecordingRow
@@ -303,11 +303,11 @@ class SteeringDataset(Dataset):
 
     def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
         """(image, steering), and with `with_pose` the image's pose relative to the road centre,
-        float32 (lateral m, yaw rad), NaN where it is not known (models.training.augment.ViewPose)."""
+        float32 (lateral m, yaw rad), NaN where it is not known (models.training.augment.augment_with_pose)."""
         img = self.images[i] if self.cached else load_model_image(self.samples[i].path, self.spec)
         steering = float(self.steering[i])
         anchor = self.anchors[i] if self.anchors is not None else None
-        pose = ViewPose(anchor.lateral_m, anchor.yaw_rad) if anchor is not None else None
+        pose = anchor_pose(anchor)
         if self.augment_cfg.enabled:
             rng = np.random.default_rng((self.seed, self.epoch, i))
             img, steering, pose = augment_with_pose(img, steering, self.augment_cfg, rng, self.frame_to_model_x,

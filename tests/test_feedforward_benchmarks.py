@@ -1,5 +1,6 @@
-"""benchmarks/feedforward_gain.py: the slopes of a steering on feed-forward, offset and heading are
-read back where they are known, and only confident road poses of the right rows are used."""
+"""benchmarks/feedforward_gain.py: the slopes of a steering on feed-forward, offset and heading are read
+back where they are known, and only confident road poses of the right rows are used;
+benchmarks/steering_variants.py: each variant changes the output or the loop as it says."""
 from __future__ import annotations
 
 import json
@@ -39,3 +40,25 @@ def test_only_confident_known_poses_are_used_with_their_own_rows_feed_forward(tm
     assert [f[0] for f in frames] == [rows[i].center for i in want]
     assert [f[1] for f in frames] == pytest.approx([ff[i] for i in want])
     assert [f[2] for f in frames] == pytest.approx([0.1 * i for i in want])
+
+
+def test_steering_variants_change_the_output_or_the_loop_and_nothing_else():
+    from benchmarks.steering_variants import variant
+    from models.evaluation.closedloop import LoopConfig
+
+    cfg = LoopConfig(speed_mph=10.0)
+    view = np.zeros((160, 320, 3), np.uint8)
+    view[:, :100] = 200                                    # brighter on the left
+    lean = lambda v, row: 0.8 * (float(v[:, :160].mean()) - float(v[:, 160:].mean())) / 200.0  # noqa: E731
+    assert variant("plain", lean, cfg) == (lean, cfg)
+    half, same = variant("scale:0.5", lean, cfg)
+    assert same is cfg and half(view, None) == pytest.approx(0.5 * lean(view, None))
+    assert variant("scale:4", lean, cfg)[0](view, None) == 1.0          # clamped to the steering range
+    mirror, _ = variant("mirror", lean, cfg)
+    assert mirror(view, None) == pytest.approx(lean(view, None))      # an antisymmetric policy is its own mirror mean
+    biased, _ = variant("mirror", lambda v, row: lean(v, row) + 0.1, cfg)
+    assert biased(view, None) == pytest.approx(lean(view, None))      # a constant bias cancels
+    policy, tight = variant("view-limit:1", lean, cfg)
+    assert policy is lean and tight.view_limit_m == 1.0 and cfg.view_limit_m == 2.0
+    with pytest.raises(SystemExit, match="unknown variant"):
+        variant("smooth", lean, cfg)
