@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.recipes_real import score_checkpoint  # noqa: E402
 from models.evaluation.closedloop import JUDGES, LoopConfig, evaluate_closed_loop  # noqa: E402
+from models.recordings.data import track_of_recording  # noqa: E402
 
 ROAD_BASELINES = ("zero", "bias", "road_servo")
 
@@ -114,6 +115,17 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
                    f"{per('road_departure'):.2f} | "
                    f"{per('road_departure') - per('road_departure', 'view_limit_resets'):.2f} / "
                    f"{per('road_departure', 'view_limit_resets'):.2f} | {mean_road} |")
+    out += ["", "The same per track (lake or jungle, models.recordings.data.track_of_recording), per km:", "",
+            "| policy | track | km | road centre | road departures | a wheel over the edge |", "| --- | --- | --- | --- | --- | --- |"]
+    for label in labels:
+        for track in ("lake", "jungle"):
+            mine = [r for r in rows if r["label"] == label and track_of_recording(r["recording"]) == track]
+            km = sum(r["distance_km"] for r in mine)
+            if not km:
+                continue
+            per = lambda j, key="interventions": sum(r["judges"][j].get(key, 0) for r in mine) / km  # noqa: E731
+            out.append(f"| {label} | {track} | {km:.2f} | {per('road_centre'):.1f} | {per('road_departure'):.1f} | "
+                       f"{per('road_departure') - per('road_departure', 'view_limit_resets'):.1f} |")
     out += ["", "| recording | policy | road truth % of frames | recorded speed, all frames, earlier loop: per min | "
             "recorded speed, these frames: earlier loop / Unity car per min | "
             f"{speed_mph:g} mph: km | driver's path: per km / per min / autonomy % | road centre: per km / per min / autonomy % | "

@@ -62,3 +62,21 @@ def test_steering_variants_change_the_output_or_the_loop_and_nothing_else():
     assert policy is lean and tight.view_limit_m == 1.0 and cfg.view_limit_m == 2.0
     with pytest.raises(SystemExit, match="unknown variant"):
         variant("smooth", lean, cfg)
+
+
+def test_the_held_out_table_splits_the_judges_by_track():
+    """benchmarks/heldout_drivers.road_markdown: the per-track table divides each track's counts by
+    that track's kilometres (a wheel over the edge = departures less the view-limit resets)."""
+    from benchmarks.heldout_drivers import road_markdown
+
+    def row(rec, km, centre, dep, resets):
+        judge = lambda n, v=0: {"interventions": n, "interventions_per_km": n / km, "interventions_per_min": 0.0,  # noqa: E731
+                                "autonomy_pct": 0.0, "first_intervention_s": None, "fallback_frames": 0,
+                                "view_limit_resets": v, "mean_abs_road_offset_m": 0.5}
+        return {"label": "m", "recording": rec, "distance_km": km, "road_coverage_pct": 90.0,
+                "interventions_per_min": 0.0, "recorded_builtin_per_min": None, "recorded_unity_per_min": None,
+                "judges": {"driver_path": judge(0), "road_centre": judge(centre), "road_departure": judge(dep, resets)}}
+    rows = [row("lake_w_150", 2.0, 10, 6, 2), row("12-0xR4Y-Track", 2.0, 2, 2, 0), row("15-b-sh-track2_new", 0.5, 5, 4, 1)]
+    text = road_markdown(rows, [], 10.0)
+    assert "| m | lake | 4.00 | 3.0 | 2.0 | 1.5 |" in text
+    assert "| m | jungle | 0.50 | 10.0 | 8.0 | 6.0 |" in text
