@@ -22,6 +22,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import sys
 import time
 from dataclasses import dataclass
 
@@ -127,6 +128,14 @@ def _child(fn, arg, rank: int, world_size: int, port: int, launcher_pid: int, re
         _report(results, (rank, "error", str(exc)))
         raise SystemExit(2) from None
     _report(results, (rank, "ok", out))
+    # The run is over (state and checkpoint written, process group destroyed, result reported).
+    # Leave without the interpreter's finalization: there, gloo's C++ threads can still be torn
+    # down and abort the process ("terminate called without an active exception", exit -6; seen
+    # once on a SIGTERM-stopped rank), which the launcher would report as a failed run.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _report(results, item) -> None:
