@@ -38,17 +38,21 @@ MIN_CONFIDENCE = 0.7         # the shipped pair's --road-min-confidence
 COEFFICIENTS = ("feedforward", "offset_per_m", "heading_per_rad")
 
 
-def known_frames(rec: Path, road_json: Path, every: int) -> list[tuple]:
-    """(center image path, feed-forward, offset m, heading rad) for every `every`-th row with a
-    known, confident road pose."""
+def known_frames(rec: Path, road_json: Path, every: int, regressor_window: int | None = None) -> list[tuple]:
+    """(center image path, feed-forward, offset m, heading rad, regressor) for every `every`-th row
+    with a known, confident road pose. The feed-forward is the label's (the driver's steering
+    smoothed over DEFAULT_SMOOTH_WINDOW rows); the regressor the fit uses in its place is the same
+    steering smoothed over `regressor_window` rows (None: the label's feed-forward)."""
     rows = read_recording(rec).rows
     road = read_road_json(road_json, rows, MIN_CONFIDENCE)
-    ff = smooth_steering([r.steering for r in rows], DEFAULT_SMOOTH_WINDOW)
+    steering = [r.steering for r in rows]
+    ff = smooth_steering(steering, DEFAULT_SMOOTH_WINDOW)
+    reg = ff if regressor_window is None else smooth_steering(steering, regressor_window)
     out = []
     for i in range(0, len(rows), every):
         pose = road.get(rows[i].row_index)
         if pose is not None:
-            out.append((rows[i].center, float(ff[i]), pose.offset_m, pose.heading_rad))
+            out.append((rows[i].center, float(ff[i]), pose.offset_m, pose.heading_rad, float(reg[i])))
     return out
 
 
@@ -66,7 +70,8 @@ def label_of(ff, offset, heading, return_distance_m: float) -> np.ndarray:
                      for f, o, h in zip(ff, offset, heading)])
 
 
-def measure(checkpoints: dict[str, str], recordings: list[Path], road_dir: Path, every: int) -> list[dict]:
+def measure(checkpoints: dict[str, str], recordings: list[Path], road_dir: Path, every: int,
+            regressor_window: int | None = None) -> list[dict]:
     from models.core.pilot import Pilot
 
     frames = {}
@@ -75,18 +80,18 @@ def measure(checkpoints: dict[str, str], recordings: list[Path], road_dir: Path,
         if not path.exists():
             raise SystemExit(f"no road truth {path}: run benchmarks/heldout_drivers.py --road-judges "
                              f"--road-dir {road_dir} (without --max-rows) first")
-        frames.setdefault(track_of_recording(rec.name), []).extend(known_frames(rec, path, every))
+        frames.setdefault(track_of_recording(rec.name), []).extend(known_frames(rec, path, every, regressor_window))
     return_distance_m = AugmentConfig().return_distance_m
     pilots = {name: Pilot(path, device="cpu", threads=1) for name, path in checkpoints.items()}
     results = []
     for track, fr in sorted(frames.items()):
-        ff, off, head = (np.array([f[k] for f in fr]) for k in (1, 2, 3))
-        label = fit(label_of(ff, off, head, return_distance_m), ff, off, head)
+        ff, off, head, reg = (np.array([f[k] for f in fr]) for k in (1, 2, 3, 4))
+        label = fit(label_of(ff, off, head, return_distance_m), reg, off, head)
         results.append({"policy": "labels", "track": track, "frames": len(fr), **label})
         images = [read_image(f[0]) for f in fr]
         for name, pilot in pilots.items():
             pred = np.array([pilot.predict_frame(img) for img in images])
-            got = fit(pred, ff, off, head)
+            got = fit(pred, reg, off, head)
             share = {f"{k}_share": got[k] / label[k] for k in COEFFICIENTS}
             results.append({"policy": name, "track": track, "frames": len(fr), **got, **share})
     return results
@@ -110,10 +115,13 @@ def main(argv=None) -> int:
     p.add_argument("--data", nargs="+", required=True)
     p.add_argument("--road-dir", default="data/road_truth_heldout_net3")
     p.add_argument("--every", type=int, default=5)
+    p.add_argument("--regressor-window", type=int, default=None, metavar="ROWS",
+                   help="fit on the driver's steering smoothed over ROWS rows instead of the label's feed-forward "
+                        "(does the model follow the curvature the driver's jitter hides?)")
     p.add_argument("--out", default=None, help="write OUT.md and OUT.json")
     args = p.parse_args(argv)
     ckpts = dict(c.split("=", 1) if "=" in c else (Path(c).name, c) for c in args.checkpoint)
-    results = measure(ckpts, [Path(d) for d in args.data], Path(args.road_dir), args.every)
+    results = measure(ckpts, [Path(d) for d in args.data], Path(args.road_dir), args.every, args.regressor_window)
     text = table(results)
     print(text)
     if args.out:

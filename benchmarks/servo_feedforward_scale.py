@@ -5,7 +5,11 @@ step (the curvature of the driver's path: the feed-forward) plus pure pursuit ba
 from the road truth (the feedback). Scaling the feed-forward by 0 (the `road_feedback` baseline),
 0.25, 0.5, 0.75 and 1 (the servo) gives a ladder to place a checkpoint on: a model whose
 interventions match the servo's at scale s drives as if it knew its pose exactly and read a fraction
-s of the curve ahead. The same loop and judges as benchmarks/heldout_drivers.py --road-judges
+s of the curve ahead. With --smooth-window W the feed-forward is instead the driver's recorded steering
+smoothed over W rows (centred): the road's curvature without the keyboard drivers' pulses, which a
+model cannot see in a frame. With --road-curvature-m W it is the road's own curvature over W metres
+(models.evaluation.road_curvature: the path's heading change minus the change of the heading
+relative to the road; the step's steering where that is unknown). The same loop and judges as benchmarks/heldout_drivers.py --road-judges
 --side-views (10 mph), on road truth cached by it under --road-dir.
 
     .venv/bin/python benchmarks/servo_feedforward_scale.py --data REC ... --road-dir data/road_truth_heldout_net3 \
@@ -18,31 +22,80 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
-from models.evaluation.closedloop import ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
+from models.core.vehicle import corrective_steering  # noqa: E402
+from models.evaluation.closedloop import SERVO_RETURN_DISTANCE_M, ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
+from models.evaluation.road_curvature import road_curvature_steering  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
+from models.training.dataset import smooth_steering  # noqa: E402
 
 SCALES = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
-def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCALES) -> list[dict]:
+def smoothed_servo_policy(loop: ClosedLoop, ref, window_rows: int, feedforward: float = 1.0):
+    """road_servo_policy with the driver's steering smoothed over window_rows rows of `ref` as its
+    feed-forward (scaled by `feedforward`) in place of the step's."""
+    smooth = dict(zip((r.row_index for r in ref.rows), smooth_steering([r.steering for r in ref.rows], window_rows)))
+
+    def policy(view, row) -> float:
+        offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
+        return corrective_steering(feedforward * float(smooth[row.row_index]), offset, heading, loop.wheelbase_m,
+                                   SERVO_RETURN_DISTANCE_M)
+    return policy
+
+
+def road_curvature_servo_policy(loop: ClosedLoop, ref, truth, window_m: float, feedforward: float = 1.0):
+    """road_servo_policy with the road's curvature over window_m metres (road_curvature_steering)
+    as its feed-forward, the step's steering where that is unknown."""
+    path = loop.path_geometry(ref)
+    ff = road_curvature_steering(path.arc_m, path.heading_rad, path.segment, truth.heading_rad, loop.wheelbase_m,
+                                 window_m)
+    by_row = dict(zip((r.row_index for r in ref.rows), ff))
+
+    def policy(view, row) -> float:
+        offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
+        road_ff = by_row[row.row_index]
+        base = float(road_ff) if np.isfinite(road_ff) else loop.step_steering
+        return corrective_steering(feedforward * base, offset, heading, loop.wheelbase_m, SERVO_RETURN_DISTANCE_M)
+    return policy
+
+
+def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCALES,
+        smooth_window: int | None = None, road_curvature_m: float | None = None) -> list[dict]:
     cfg = LoopConfig(speed_mph=10.0, max_rows=max_rows, side_views=True)
     loop = ClosedLoop(config=cfg)
     rows = []
     for rec in recordings:
         ref, truth = cached_loop_truth(rec, road_dir, cfg)
+        extra = {}
+        if road_curvature_m is not None:           # how the road's curvature compares with the driver's 2 s average
+            path = loop.path_geometry(ref)
+            ff = road_curvature_steering(path.arc_m, path.heading_rad, path.segment, truth.heading_rad,
+                                         loop.wheelbase_m, road_curvature_m)
+            known = np.isfinite(ff)
+            avg = smooth_steering([r.steering for r in ref.rows], 31)[known]
+            extra = {"road_curvature_known_pct": round(100.0 * float(known.mean()), 1),
+                     "road_curvature_corr_with_driver_31_rows": round(float(np.corrcoef(ff[known], avg)[0, 1]), 3)
+                     if known.sum() > 2 else None}
         for scale in scales:
-            policy = road_servo_policy(loop, feedforward=scale)
+            if road_curvature_m is not None:
+                policy = road_curvature_servo_policy(loop, ref, truth, road_curvature_m, scale)
+            elif smooth_window is not None:
+                policy = smoothed_servo_policy(loop, ref, smooth_window, scale)
+            else:
+                policy = road_servo_policy(loop, feedforward=scale)
             centre = loop.drive(policy, ref, "servo", views=False, judge="road_centre", road=truth)
             dep = loop.drive(policy, ref, "servo", views=False, judge="road_departure", road=truth)
             rows.append({"recording": rec.name, "track": track_of_recording(rec.name), "feedforward_scale": scale,
                          "distance_km": dep.distance_km, "road_centre": centre.interventions,
                          "road_centre_autonomy_pct": centre.autonomy_pct, "departures": dep.interventions,
                          "over_the_edge": dep.interventions - dep.view_limit_resets,
-                         "mean_abs_road_offset_m": centre.mean_abs_road_offset_m})
+                         "mean_abs_road_offset_m": centre.mean_abs_road_offset_m, **extra})
     return rows
 
 
@@ -67,15 +120,25 @@ def main(argv=None) -> int:
     p.add_argument("--data", nargs="+", required=True)
     p.add_argument("--road-dir", default="data/road_truth_heldout_net3")
     p.add_argument("--max-rows", type=int, default=None)
+    p.add_argument("--scales", default=",".join(f"{s:g}" for s in SCALES))
+    p.add_argument("--smooth-window", type=int, default=None, metavar="ROWS",
+                   help="feed-forward: the driver's steering smoothed over ROWS rows (odd) instead of the step's")
+    p.add_argument("--road-curvature-m", type=float, default=None, metavar="W",
+                   help="feed-forward: the road's curvature over W metres (models.evaluation.road_curvature)")
     p.add_argument("--out", default=None, help="write OUT.md and OUT.json")
     args = p.parse_args(argv)
-    rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows)
+    rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows,
+               tuple(float(x) for x in args.scales.split(",")), args.smooth_window, args.road_curvature_m)
     text = table(rows)
     print(text)
     if args.out:
         Path(args.out + ".json").write_text(json.dumps(rows, indent=1))
         Path(args.out + ".md").write_text(
-            "The road-centre servo with its feed-forward scaled (benchmarks/servo_feedforward_scale.py), 10 mph, "
+            "The road-centre servo with its feed-forward scaled (benchmarks/servo_feedforward_scale.py"
+            + (f" --smooth-window {args.smooth_window}: the driver's steering smoothed over {args.smooth_window} rows"
+               if args.smooth_window else "")
+            + (f" --road-curvature-m {args.road_curvature_m:g}: the road's curvature over {args.road_curvature_m:g} m"
+               if args.road_curvature_m else "") + "), 10 mph, "
             f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
     return 0
 

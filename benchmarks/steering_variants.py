@@ -5,6 +5,8 @@ Variants of one checkpoint in the closed loop of benchmarks/heldout_drivers.py -
 - `plain`: the checkpoint as the server drives it;
 - `scale:K`: its steering times K (clamped to +-1): does a weaker or stronger output drive better?
 - `mirror`: the mean of its steering on the view and minus its steering on the mirrored view;
+- `ema:A`: its steering through a first-order low-pass, out = A * previous out + (1 - A) * steering,
+  restarted at each recording (does frame-to-frame noise in its output take it off the road?);
 - `view-limit:M`: plain, with the loop resetting the car where its camera is more than M metres
   from a recorded camera (default 2): are the wheels over the edge made by far warps?
 Interventions on the road-centre judge per minute (the epoch-selection number) and per km,
@@ -32,8 +34,26 @@ from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from models.evaluation.closedloop import ClosedLoop, LoopConfig, pilot_policy  # noqa: E402
 
 
+class LowPass:
+    """A policy's steering through out_k = a * out_(k-1) + (1 - a) * steering_k; reset() forgets."""
+
+    def __init__(self, base, a: float):
+        if not 0.0 <= a < 1.0:
+            raise SystemExit(f"ema:A needs 0 <= A < 1, got {a}")
+        self.base, self.a, self.out = base, a, None
+
+    def reset(self) -> None:
+        self.out = None
+
+    def __call__(self, view, row) -> float:
+        steering = float(self.base(view, row))
+        self.out = steering if self.out is None else self.a * self.out + (1.0 - self.a) * steering
+        return self.out
+
+
 def variant(name: str, base, cfg: LoopConfig):
-    """(policy, loop config) of a variant name (see the module docstring)."""
+    """(policy, loop config) of a variant name (see the module docstring). A policy with a reset()
+    keeps state; run() resets it before each drive."""
     kind, _, arg = name.partition(":")
     if kind == "plain":
         return base, cfg
@@ -42,9 +62,11 @@ def variant(name: str, base, cfg: LoopConfig):
         return (lambda view, row: float(np.clip(k * base(view, row), -1.0, 1.0))), cfg
     if kind == "mirror":
         return (lambda view, row: 0.5 * (base(view, row) - base(np.ascontiguousarray(view[:, ::-1]), row))), cfg
+    if kind == "ema":
+        return LowPass(base, float(arg)), cfg
     if kind == "view-limit":
         return base, dataclasses.replace(cfg, view_limit_m=float(arg))
-    raise SystemExit(f"unknown variant {name!r}: plain, scale:K, mirror or view-limit:M")
+    raise SystemExit(f"unknown variant {name!r}: plain, scale:K, mirror, ema:A or view-limit:M")
 
 
 def run(checkpoint: str, variants: list[str], recordings: list[Path], road_dir: Path,
@@ -58,8 +80,11 @@ def run(checkpoint: str, variants: list[str], recordings: list[Path], road_dir: 
     for name in variants:
         policy, vcfg = variant(name, base, cfg)
         loop = ClosedLoop(config=vcfg)
+        reset = getattr(policy, "reset", lambda: None)
         for rec, (ref, truth) in zip(recordings, truths):
+            reset()
             centre = loop.drive(policy, ref, name, views=True, judge="road_centre", road=truth)
+            reset()
             dep = loop.drive(policy, ref, name, views=True, judge="road_departure", road=truth)
             out.append({"variant": name, "recording": rec.name, "distance_km": dep.distance_km,
                         "minutes": centre.elapsed_s / 60, "road_centre": centre.interventions,

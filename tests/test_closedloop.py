@@ -423,6 +423,25 @@ def test_the_feed_forward_ladder_needs_fewer_interventions_the_more_of_the_curve
     assert "| 0.5 |" in table(ladder) and all(r["track"] == "jungle" for r in ladder)
 
 
+def test_the_roads_curvature_feeds_the_servo_forward_where_a_two_second_average_of_the_driver_blurs_the_bends(tmp_path):
+    """benchmarks/servo_feedforward_scale.py --road-curvature-m / --smooth-window on the jungle's bends,
+    the driver on the road centre: the road's curvature over 10 m (models.evaluation.road_curvature)
+    keeps the car on the road as the driver's own steering does; the driver's steering averaged over
+    31 rows (2 s) cuts the bends and is put back."""
+    from benchmarks.servo_feedforward_scale import run
+    rec = FIX / "jungle_curve_120"
+    rows = read_recording(rec).rows
+    (tmp_path / f"{rec.name}.json").write_text(json.dumps(
+        [{"image": r.center.name, "offset_m": 0.0, "heading_rad": 0.0, "road_width_m": 8.0, "confidence": 1.0}
+         for r in rows]))
+    road = {r["feedforward_scale"]: r for r in run([rec], tmp_path, None, (0.0, 1.0), road_curvature_m=10.0)}
+    smooth = {r["feedforward_scale"]: r for r in run([rec], tmp_path, None, (1.0,), smooth_window=31)}
+    assert road[1.0]["road_centre"] == 0 and road[1.0]["mean_abs_road_offset_m"] < 0.2
+    assert road[0.0]["road_centre"] > 0                         # scale 0 is the feedback alone, as before
+    assert smooth[1.0]["road_centre"] > 0
+    assert smooth[1.0]["mean_abs_road_offset_m"] > road[1.0]["mean_abs_road_offset_m"] + 0.1
+
+
 def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):
     """The servo drives the centre, 1.5 m from the driver; then the road is unknown and the judge
     falls back to the driver's 1 m rule, which the car breaks the moment the rule switches: that is

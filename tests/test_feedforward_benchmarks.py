@@ -42,6 +42,36 @@ def test_only_confident_known_poses_are_used_with_their_own_rows_feed_forward(tm
     assert [f[2] for f in frames] == pytest.approx([0.1 * i for i in want])
 
 
+def test_the_regressor_can_be_the_drivers_steering_smoothed_longer_than_the_label(tmp_path):
+    """--regressor-window: the fit's feed-forward regressor is the steering smoothed over more rows;
+    the label keeps its own 5-row feed-forward."""
+    rec = FIX / "lake_a_40"
+    rows = read_recording(rec).rows
+    (tmp_path / "road.json").write_text(json.dumps(
+        [{"image": r.center.name, "offset_m": 0.0, "heading_rad": 0.0, "road_width_m": 8.0, "confidence": 0.9}
+         for r in rows]))
+    frames = known_frames(rec, tmp_path / "road.json", every=1, regressor_window=15)
+    steering = [r.steering for r in rows]
+    assert [f[1] for f in frames] == pytest.approx(list(smooth_steering(steering, 5)))
+    assert [f[4] for f in frames] == pytest.approx(list(smooth_steering(steering, 15)))
+    assert [f[4] for f in known_frames(rec, tmp_path / "road.json", every=1)] == pytest.approx([f[1] for f in frames])
+
+
+def test_the_low_pass_variant_smooths_the_output_and_starts_again_per_drive():
+    from benchmarks.steering_variants import variant
+    from models.evaluation.closedloop import LoopConfig
+
+    cfg = LoopConfig(speed_mph=10.0)
+    outputs = iter([1.0, 0.0, 0.0, 1.0])
+    ema, same = variant("ema:0.5", lambda v, row: next(outputs), cfg)
+    assert same is cfg
+    assert [ema(None, None) for _ in range(3)] == pytest.approx([1.0, 0.5, 0.25])
+    ema.reset()
+    assert ema(None, None) == pytest.approx(1.0)                # no memory of the last drive
+    with pytest.raises(SystemExit, match="0 <= A < 1"):
+        variant("ema:1", lambda v, row: 0.0, cfg)
+
+
 def test_steering_variants_change_the_output_or_the_loop_and_nothing_else():
     from benchmarks.steering_variants import variant
     from models.evaluation.closedloop import LoopConfig
