@@ -73,6 +73,14 @@ def test_command_writes_json_and_refuses_a_missing_recording(tmp_path):
     (r,) = json.loads(out.read_text())
     assert r["recording"] == "lake_a_40" and r["frames"] == 5
     assert "| c.pt | lake_a_40 | 5 |" in proc.stdout
+    # a larger probe (does it still steer back 1.5 m off?) is recorded beside its own label gains
+    (far,) = feedback_gains([ckpt], [FIX / "lake_a_40"], every=8, lateral_m=1.5, yaw_rad=0.15)
+    assert (far["probe_lateral_m"], far["probe_yaw_rad"]) == (1.5, 0.15) and r["probe_lateral_m"] == 0.5
+    assert (far["label_offset_gain_per_m"], far["label_heading_gain_per_rad"]) == pytest.approx(
+        label_gains(AugmentConfig().return_distance_m, lateral_m=1.5, yaw_rad=0.15))
+    assert far["offset_gain_per_m"] != pytest.approx(r["offset_gain_per_m"], abs=1e-6)
+    with pytest.raises(ValueError, match="probe offsets must be positive"):
+        feedback_gains([ckpt], [FIX / "lake_a_40"], lateral_m=0.0)
     proc = subprocess.run([sys.executable, "-m", "models.feedback", str(ckpt), "--data", str(tmp_path / "nope")],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "does not exist" in proc.stderr

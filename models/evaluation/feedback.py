@@ -1,6 +1,7 @@
 """How strongly a checkpoint steers back: its feedback gains on offset and heading error.
 
     python -m models.feedback CKPT [CKPT ...] --data REC [REC ...] [--json OUT] [--every 10]
+        [--probe-lateral-m 0.5 --probe-yaw-rad 0.05]
 
 A model keeps the car on the road only if it steers back when it is off the path: further
 left the more it sits to the right (offset gain, steering units per metre) and the more it is
@@ -55,6 +56,8 @@ class FeedbackGains:
     heading_gain_q75: float
     label_offset_gain_per_m: float        # what the viewpoint labels teach
     label_heading_gain_per_rad: float
+    probe_lateral_m: float = PROBE_LATERAL_M
+    probe_yaw_rad: float = PROBE_YAW_RAD
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,8 +96,12 @@ def measure_gains(predict, frames, lateral_m: float = PROBE_LATERAL_M, yaw_rad: 
 
 
 def feedback_gains(checkpoints, recordings, every: int = 10, return_distance_m: float | None = None,
-                   device: str = "cpu", threads: int | None = None) -> list[dict]:
-    """Gains of every checkpoint on every recording (every `every`-th center frame)."""
+                   device: str = "cpu", threads: int | None = None, lateral_m: float = PROBE_LATERAL_M,
+                   yaw_rad: float = PROBE_YAW_RAD) -> list[dict]:
+    """Gains of every checkpoint on every recording (every `every`-th center frame), probed at
+    +-lateral_m and +-yaw_rad (larger probes: does it still steer back far from the path?)."""
+    if lateral_m <= 0 or yaw_rad <= 0:
+        raise ValueError(f"probe offsets must be positive, got {lateral_m} m and {yaw_rad} rad")
     from models.core.pilot import Pilot
 
     if every < 1:
@@ -108,11 +115,11 @@ def feedback_gains(checkpoints, recordings, every: int = 10, return_distance_m: 
             raise ValueError(f"{rec_dir}: no usable frames")
         for name, pilot in pilots:
             distance = return_distance_m if return_distance_m is not None else trained_return_distance_m(pilot)
-            lab_off, lab_head = label_gains(distance)
-            off, head = measure_gains(pilot.predict_frame, frames)
+            lab_off, lab_head = label_gains(distance, lateral_m=lateral_m, yaw_rad=yaw_rad)
+            off, head = measure_gains(pilot.predict_frame, frames, lateral_m, yaw_rad)
             q = lambda a, p: float(np.percentile(a, p))  # noqa: E731
             g = FeedbackGains(name, rec.name, len(frames), q(off, 50), q(off, 25), q(off, 75), q(head, 50),
-                              q(head, 25), q(head, 75), lab_off, lab_head)
+                              q(head, 25), q(head, 75), lab_off, lab_head, lateral_m, yaw_rad)
             log.info("%s on %s: offset gain %.3f /m (labels %.3f), heading gain %.2f /rad (labels %.2f)",
                      name, rec.name, g.offset_gain_per_m, lab_off, g.heading_gain_per_rad, lab_head)
             results.append(g.to_dict())
@@ -137,13 +144,18 @@ def main(argv=None) -> int:
     p.add_argument("--every", type=int, default=10, help="probe every N-th frame")
     p.add_argument("--return-distance-m", type=float, default=None,
                    help="labels' return distance (default: the checkpoint's training value)")
+    p.add_argument("--probe-lateral-m", type=float, default=PROBE_LATERAL_M,
+                   help=f"warp the frame +-this far sideways (default {PROBE_LATERAL_M})")
+    p.add_argument("--probe-yaw-rad", type=float, default=PROBE_YAW_RAD,
+                   help=f"and +-this far in heading (default {PROBE_YAW_RAD})")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(message)s")
     return report_command("feedback", [*args.checkpoints, *args.data],
                           lambda: feedback_gains(args.checkpoints, args.data, every=args.every,
-                                                 return_distance_m=args.return_distance_m),
+                                                 return_distance_m=args.return_distance_m,
+                                                 lateral_m=args.probe_lateral_m, yaw_rad=args.probe_yaw_rad),
                           format_table, args.json)
 
 if __name__ == "__main__":
