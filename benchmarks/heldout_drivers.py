@@ -93,6 +93,19 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) 
     return read_json(path), seconds
 
 
+def _edge_and_fallback(rows: list[dict], km: float, digits: int = 2) -> tuple[float, str]:
+    """(wheels over the edge per km, the driver's-path interventions where the road was unknown per
+    km as text) of road-departure results. Results written before the loop counted the latter
+    (no `fallback_interventions`) give "n/a", and their wheels over the edge include them."""
+    dep = [r["judges"]["road_departure"] for r in rows]
+    known = all("fallback_interventions" in d for d in dep)
+    fallback = sum(d.get("fallback_interventions", 0) for d in dep)
+    edge = sum(d["interventions"] - d.get("view_limit_resets", 0) for d in dep) - fallback
+    if not km:
+        return 0.0, "n/a"
+    return edge / km, f"{fallback / km:.{digits}f}" if known else "n/a"
+
+
 def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
     """Per recording and policy: the recorded-speed number of the earlier loop beside the three
     judges at speed_mph; a summary over all recordings first (interventions per km of the whole
@@ -102,7 +115,8 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
     out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges); "
            "interventions per km over all recordings:", "",
            "| policy | km | driver's path per km | road centre per km | road departures per km | "
-           "of the departures: a wheel over the edge / the view ran out, per km | mean abs offset from the road centre m |",
+           "of the departures: a wheel over the edge / the driver's 1 m rule where the road is unknown / the view ran out, "
+           "per km | mean abs offset from the road centre m |",
            "| --- | --- | --- | --- | --- | --- | --- |"]
     for label in labels:
         mine = [r for r in rows if r["label"] == label]
@@ -111,12 +125,13 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
         road = [r["judges"]["road_centre"]["mean_abs_road_offset_m"] for r in mine
                 if r["judges"]["road_centre"]["mean_abs_road_offset_m"] is not None]
         mean_road = f"{sum(road) / len(road):.2f}" if road else "n/a"
+        edge, fallback = _edge_and_fallback(mine, km)
         out.append(f"| {label} | {km:.2f} | {per('driver_path'):.2f} | {per('road_centre'):.2f} | "
-                   f"{per('road_departure'):.2f} | "
-                   f"{per('road_departure') - per('road_departure', 'view_limit_resets'):.2f} / "
+                   f"{per('road_departure'):.2f} | {edge:.2f} / {fallback} / "
                    f"{per('road_departure', 'view_limit_resets'):.2f} | {mean_road} |")
     out += ["", "The same per track (lake or jungle, models.recordings.data.track_of_recording), per km:", "",
-            "| policy | track | km | road centre | road departures | a wheel over the edge |", "| --- | --- | --- | --- | --- | --- |"]
+            "| policy | track | km | road centre | road departures | a wheel over the edge | the driver's 1 m rule where the road is unknown |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
     for label in labels:
         for track in ("lake", "jungle"):
             mine = [r for r in rows if r["label"] == label and track_of_recording(r["recording"]) == track]
@@ -124,8 +139,9 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
             if not km:
                 continue
             per = lambda j, key="interventions": sum(r["judges"][j].get(key, 0) for r in mine) / km  # noqa: E731
+            edge, fallback = _edge_and_fallback(mine, km, digits=1)
             out.append(f"| {label} | {track} | {km:.2f} | {per('road_centre'):.1f} | {per('road_departure'):.1f} | "
-                       f"{per('road_departure') - per('road_departure', 'view_limit_resets'):.1f} |")
+                       f"{edge:.1f} | {fallback} |")
     out += ["", "| recording | policy | road truth % of frames | recorded speed, all frames, earlier loop: per min | "
             "recorded speed, these frames: earlier loop / Unity car per min | "
             f"{speed_mph:g} mph: km | driver's path: per km / per min / autonomy % | road centre: per km / per min / autonomy % | "

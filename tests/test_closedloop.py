@@ -442,6 +442,24 @@ def test_the_roads_curvature_feeds_the_servo_forward_where_a_two_second_average_
     assert smooth[1.0]["mean_abs_road_offset_m"] > road[1.0]["mean_abs_road_offset_m"] + 0.1
 
 
+def test_where_the_road_is_unknown_a_departure_is_the_drivers_rule_and_is_counted_apart(loop10):
+    """A car that steers away from the driver on a road 40 m wide never reaches its edge; where the
+    road truth is unknown the departure judge falls back to the driver's 1 m rule, and those
+    interventions are counted as fallback_interventions, not as wheels over the edge."""
+    ref = prepare_reference(FIX / "jungle_curve_120")
+    known = _truth(ref, 0.0, width_m=40.0)
+    half = _truth(ref, 0.0, width_m=40.0)
+    half.offset_m[60:] = np.nan
+    drift = lambda view, row: row.steering + 0.15  # noqa: E731
+    everywhere = loop10.drive(drift, ref, "drift", views=False, judge="road_departure", road=known)
+    partly = loop10.drive(drift, ref, "drift", views=False, judge="road_departure", road=half)
+    assert everywhere.fallback_interventions == 0
+    assert partly.fallback_interventions > 0
+    assert partly.interventions - partly.view_limit_resets - partly.fallback_interventions == \
+        everywhere.interventions - everywhere.view_limit_resets == 0
+    assert partly.judge_summary()["fallback_interventions"] == partly.fallback_interventions
+
+
 def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):
     """The servo drives the centre, 1.5 m from the driver; then the road is unknown and the judge
     falls back to the driver's 1 m rule, which the car breaks the moment the rule switches: that is

@@ -108,5 +108,42 @@ def test_the_held_out_table_splits_the_judges_by_track():
                 "judges": {"driver_path": judge(0), "road_centre": judge(centre), "road_departure": judge(dep, resets)}}
     rows = [row("lake_w_150", 2.0, 10, 6, 2), row("12-0xR4Y-Track", 2.0, 2, 2, 0), row("15-b-sh-track2_new", 0.5, 5, 4, 1)]
     text = road_markdown(rows, [], 10.0)
-    assert "| m | lake | 4.00 | 3.0 | 2.0 | 1.5 |" in text
-    assert "| m | jungle | 0.50 | 10.0 | 8.0 | 6.0 |" in text
+    assert "| m | lake | 4.00 | 3.0 | 2.0 | 1.5 | n/a |" in text          # written before the loop counted them
+    assert "| m | jungle | 0.50 | 10.0 | 8.0 | 6.0 | n/a |" in text
+    # with the driver's-path interventions where the road was unknown counted, they leave the edge column
+    for r, n in zip(rows, (3, 1, 2)):
+        r["judges"]["road_departure"]["fallback_interventions"] = n
+    text = road_markdown(rows, [], 10.0)
+    assert "| m | lake | 4.00 | 3.0 | 2.0 | 0.5 | 1.0 |" in text
+    assert "| m | jungle | 0.50 | 10.0 | 8.0 | 2.0 | 4.0 |" in text
+    assert "| 0.67 / 1.33 / 0.67 |" in text                              # all tracks: 3 edge, 6 rule, 3 view in 4.5 km
+
+
+def test_the_servos_pose_error_has_the_asked_size_and_memory():
+    """benchmarks/servo_pose_noise.py: an AR(1) error with sd sigma (heading sigma * 0.1 rad/m) whose
+    lag-one correlation is exp(-dt / correlation)."""
+    from benchmarks.servo_pose_noise import HEADING_RAD_PER_M, PoseError
+
+    err = PoseError(0.4, correlation_s=1.0, seed=3)
+    x = np.array([err.step(0.1) for _ in range(40000)])
+    assert x[:, 0].std() == pytest.approx(0.4, rel=0.05)
+    assert x[:, 1].std() == pytest.approx(0.4 * HEADING_RAD_PER_M, rel=0.05)
+    assert np.corrcoef(x[1:, 0], x[:-1, 0])[0, 1] == pytest.approx(np.exp(-0.1), abs=0.01)
+    assert np.all(PoseError(0.0, 1.0, 0).step(0.1) == 0.0)
+
+
+def test_a_servo_that_misreads_its_pose_needs_more_interventions(tmp_path):
+    """The ladder on the jungle's bends, the driver on the road centre: a metre of pose error puts the
+    car back at least twice as often as none (seeds 0-5: 6-13 against 2), and the same seed gives
+    the same drive."""
+    from benchmarks.servo_pose_noise import run
+
+    rec = FIX / "jungle_curve_120"
+    rows = read_recording(rec).rows
+    (tmp_path / f"{rec.name}.json").write_text(json.dumps(
+        [{"image": r.center.name, "offset_m": 0.0, "heading_rad": 0.0, "road_width_m": 8.0, "confidence": 1.0}
+         for r in rows]))
+    ladder = {r["sigma_m"]: r for r in run([rec], tmp_path, None, (0.0, 1.0))}
+    assert ladder[1.0]["road_centre"] >= 2 * ladder[0.0]["road_centre"] > 0
+    again = {r["sigma_m"]: r for r in run([rec], tmp_path, None, (1.0,))}
+    assert again[1.0] == ladder[1.0]

@@ -298,6 +298,7 @@ class LoopResult:
     view_heading_resets: int = 0          # of those, the ones where the heading (not the offset) was too far off
     held_steps: int = 0                   # steps after a reset that could not bring the car inside the rule
     mean_abs_road_offset_m: float | None = None   # the car's centre from the road centre, where known
+    fallback_interventions: int = 0       # road judges: interventions by the driver's-path rule, where the road was unknown
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -311,7 +312,7 @@ class LoopResult:
         d = self.to_dict()
         return {k: d[k] for k in ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
                                   "first_intervention_s", "fallback_frames", "view_limit_resets", "view_heading_resets",
-                                  "held_steps",
+                                  "held_steps", "fallback_interventions",
                                   "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames")}
 
 
@@ -344,6 +345,7 @@ class _Tally:
     view_resets: int = 0
     view_heading_resets: int = 0
     held_steps: int = 0
+    fallback_interventions: int = 0
 
 
 class ClosedLoop:
@@ -688,6 +690,7 @@ class ClosedLoop:
                 tally.where.append(k2)
                 tally.view_resets += int(view_lost and not rule)
                 tally.view_heading_resets += int(view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad)
+                tally.fallback_interventions += int(fell_back and rule)
             car.held = self._put_back(car, judge, road, row2, k2, d2, human_wheel, steering)[0]
         elif car.held:
             tally.held_steps += 1
@@ -709,6 +712,7 @@ class ClosedLoop:
             interventions_per_km=n / (distance / 1000.0) if distance > 0 else 0.0,
             fallback_frames=len(tally.fallback), view_limit_resets=tally.view_resets,
             view_heading_resets=tally.view_heading_resets, held_steps=tally.held_steps,
+            fallback_interventions=tally.fallback_interventions,
             mean_abs_road_offset_m=tally.road_sum / tally.road_time if tally.road_time > 0 else None)
 
     def drive_judged(self, policy: Policy, ref: Reference, name: str = "", road: RoadTruth | None = None,
