@@ -93,6 +93,26 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) 
     return read_json(path), seconds
 
 
+def _rule_itself(rows: list[dict]) -> int | None:
+    """The road-centre interventions where the road was known and the view followed, summed; None
+    for results written before the loop counted the driver's-rule ones."""
+    cen = [r["judges"]["road_centre"] for r in rows]
+    if not all("fallback_interventions" in c for c in cen):
+        return None
+    return sum(c["interventions"] - c.get("view_limit_resets", 0) - c["fallback_interventions"] for c in cen)
+
+
+def _rule_itself_cell(row: dict) -> str:
+    """'per km / autonomy %' of one result's road-centre rule itself (DAVE-2's autonomy over its
+    driven time), or n/a."""
+    from models.evaluation.autonomy import autonomy_pct
+
+    n = _rule_itself([row])
+    if n is None or not row.get("distance_km"):
+        return "n/a"
+    return f"{n / row['distance_km']:.1f} / {autonomy_pct(n, row['elapsed_s']):.0f}"
+
+
 def _edge_and_fallback(rows: list[dict], km: float, digits: int = 2) -> tuple[float, str]:
     """(wheels over the edge per km, the driver's-path interventions where the road was unknown per
     km as text) of road-departure results. Results written before the loop counted the latter
@@ -129,9 +149,12 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
         out.append(f"| {label} | {km:.2f} | {per('driver_path'):.2f} | {per('road_centre'):.2f} | "
                    f"{per('road_departure'):.2f} | {edge:.2f} / {fallback} / "
                    f"{per('road_departure', 'view_limit_resets'):.2f} | {mean_road} |")
-    out += ["", "The same per track (lake or jungle, models.recordings.data.track_of_recording), per km:", "",
-            "| policy | track | km | road centre | road departures | a wheel over the edge | the driver's 1 m rule where the road is unknown |",
-            "| --- | --- | --- | --- | --- | --- | --- |"]
+    out += ["", "The same per track (lake or jungle, models.recordings.data.track_of_recording), per km. \"The rule "
+            "itself\": the road-centre interventions where the road was known and the view could follow (not the "
+            "driver's 1 m rule where the road is unknown, not the view running out):", "",
+            "| policy | track | km | road centre | road centre: the rule itself | road departures | a wheel over the edge | "
+            "the driver's 1 m rule where the road is unknown |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for label in labels:
         for track in ("lake", "jungle"):
             mine = [r for r in rows if r["label"] == label and track_of_recording(r["recording"]) == track]
@@ -140,13 +163,15 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
                 continue
             per = lambda j, key="interventions": sum(r["judges"][j].get(key, 0) for r in mine) / km  # noqa: E731
             edge, fallback = _edge_and_fallback(mine, km, digits=1)
-            out.append(f"| {label} | {track} | {km:.2f} | {per('road_centre'):.1f} | {per('road_departure'):.1f} | "
+            own = _rule_itself(mine)
+            own = "n/a" if own is None else f"{own / km:.1f}"
+            out.append(f"| {label} | {track} | {km:.2f} | {per('road_centre'):.1f} | {own} | {per('road_departure'):.1f} | "
                        f"{edge:.1f} | {fallback} |")
     out += ["", "| recording | policy | road truth % of frames | recorded speed, all frames, earlier loop: per min | "
             "recorded speed, these frames: earlier loop / Unity car per min | "
             f"{speed_mph:g} mph: km | driver's path: per km / per min / autonomy % | road centre: per km / per min / autonomy % | "
-            "road departures: per km / first s | fallback frames |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            "road departures: per km / first s | fallback frames | road centre, the rule itself: per km / autonomy % |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in sorted(rows, key=lambda r: (r["recording"], labels.index(r["label"]))):
         j = r["judges"]
         o = old_by.get((r["label"], r["recording"]))
@@ -159,7 +184,8 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
         same = f"{fmt(r.get('recorded_builtin_per_min'))} / {fmt(r.get('recorded_unity_per_min'))}"
         out.append(f"| {r['recording']} | {r['label']} | {r['road_coverage_pct']:.0f} | {before} | {same} | {r['distance_km']:.2f} | "
                    f"{three('driver_path')} | {three('road_centre')} | "
-                   f"{j['road_departure']['interventions_per_km']:.1f} / {first} | {j['road_departure']['fallback_frames']} |")
+                   f"{j['road_departure']['interventions_per_km']:.1f} / {first} | {j['road_departure']['fallback_frames']} | "
+                   f"{_rule_itself_cell(r)} |")
     return "\n".join(out) + "\n"
 
 
@@ -276,6 +302,20 @@ def road_judges(args, estimator: dict) -> int:
     return 0
 
 
+def render(path: Path, out: Path, old_path: str | None) -> int:
+    """road_markdown of stored results (see --render); OUT.md, printed."""
+    data = json.loads(path.read_text())
+    rows = data["rows"] if isinstance(data, dict) else data
+    if not rows or "judges" not in rows[0]:
+        raise SystemExit(f"{path}: no road-judge results (run with --road-judges, or models.closedloop --judges ...)")
+    rows = [{**r, "label": r.get("label") or Path(r["checkpoint"]).name} for r in rows]
+    speed = data["speed_mph"] if isinstance(data, dict) else rows[0].get("speed_mph")
+    old = json.loads(Path(old_path).read_text()) if old_path and Path(old_path).exists() else []
+    out.with_suffix(".md").write_text(road_markdown(rows, old, speed))
+    print(out.with_suffix(".md").read_text())
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", nargs="+", default=[], metavar="LABEL=PATH")
@@ -302,7 +342,12 @@ def main() -> int:
                     help="the loop warps the nearest recorded camera (left, center, right), not always the center one")
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
+    ap.add_argument("--render", metavar="JSON",
+                    help="drive nothing: write OUT.md from a results JSON, this script's --road-judges output or "
+                         "python -m models.closedloop --json with the road judges (labelled by checkpoint file name)")
     args = ap.parse_args()
+    if args.render:
+        return render(Path(args.render), Path(args.out), args.old)
     estimator = estimator_from_args(args)    # RoadNet loaded once
     if args.diagnose_servo:
         if args.out == ap.get_default("out"):

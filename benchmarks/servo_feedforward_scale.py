@@ -94,24 +94,26 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
             rows.append({"recording": rec.name, "track": track_of_recording(rec.name), "feedforward_scale": scale,
                          "distance_km": dep.distance_km, "road_centre": centre.interventions,
                          "road_centre_autonomy_pct": centre.autonomy_pct, "departures": dep.interventions,
-                         "over_the_edge": dep.interventions - dep.view_limit_resets,
+                         "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
                          "mean_abs_road_offset_m": centre.mean_abs_road_offset_m, **extra})
     return rows
 
 
 def table(rows: list[dict]) -> str:
     out = ["| feed-forward scale | road centre per km: all / lake / jungle | departures per km | "
-           "a wheel over the edge per km: lake / jungle |", "| --- | --- | --- | --- |"]
+           "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km |",
+           "| --- | --- | --- | --- | --- |"]
     for scale in sorted({r["feedforward_scale"] for r in rows}):
         sel = [r for r in rows if r["feedforward_scale"] == scale]
 
         def per_km(key, track=None):
             part = [r for r in sel if track is None or r["track"] == track]
             km = sum(r["distance_km"] for r in part)
-            return sum(r[key] for r in part) / km if km else float("nan")
+            return sum(r.get(key, 0) for r in part) / km if km else float("nan")
         out.append(f"| {scale:g} | {per_km('road_centre'):.1f} / {per_km('road_centre', 'lake'):.1f} / "
                    f"{per_km('road_centre', 'jungle'):.1f} | {per_km('departures'):.1f} | "
-                   f"{per_km('over_the_edge', 'lake'):.1f} / {per_km('over_the_edge', 'jungle'):.1f} |")
+                   f"{per_km('over_the_edge', 'lake'):.1f} / {per_km('over_the_edge', 'jungle'):.1f} | "
+                   f"{per_km('road_unknown'):.1f} |")
     return "\n".join(out)
 
 

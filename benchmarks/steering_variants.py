@@ -89,19 +89,20 @@ def run(checkpoint: str, variants: list[str], recordings: list[Path], road_dir: 
             out.append({"variant": name, "recording": rec.name, "distance_km": dep.distance_km,
                         "minutes": centre.elapsed_s / 60, "road_centre": centre.interventions,
                         "departures": dep.interventions,
-                        "over_the_edge": dep.interventions - dep.view_limit_resets})
+                        "over_the_edge": dep.over_the_edge,
+                        "road_unknown": dep.fallback_interventions})
     return out
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| variant | road centre per min | road centre per km | departures per km | a wheel over the edge per km |",
-           "| --- | --- | --- | --- | --- |"]
+    out = ["| variant | road centre per min | road centre per km | departures per km | a wheel over the edge per km | "
+           "the driver's 1 m rule where the road is unknown per km |", "| --- | --- | --- | --- | --- | --- |"]
     for name in dict.fromkeys(r["variant"] for r in rows):
         sel = [r for r in rows if r["variant"] == name]
         km, minutes = sum(r["distance_km"] for r in sel), sum(r["minutes"] for r in sel)
-        total = {k: sum(r[k] for r in sel) for k in ("road_centre", "departures", "over_the_edge")}
+        total = {k: sum(r.get(k, 0) for r in sel) for k in ("road_centre", "departures", "over_the_edge", "road_unknown")}
         out.append(f"| {name} | {total['road_centre'] / minutes:.2f} | {total['road_centre'] / km:.1f} | "
-                   f"{total['departures'] / km:.1f} | {total['over_the_edge'] / km:.1f} |")
+                   f"{total['departures'] / km:.1f} | {total['over_the_edge'] / km:.1f} | {total['road_unknown'] / km:.1f} |")
     return "\n".join(out)
 
 

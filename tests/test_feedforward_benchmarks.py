@@ -108,14 +108,19 @@ def test_the_held_out_table_splits_the_judges_by_track():
                 "judges": {"driver_path": judge(0), "road_centre": judge(centre), "road_departure": judge(dep, resets)}}
     rows = [row("lake_w_150", 2.0, 10, 6, 2), row("12-0xR4Y-Track", 2.0, 2, 2, 0), row("15-b-sh-track2_new", 0.5, 5, 4, 1)]
     text = road_markdown(rows, [], 10.0)
-    assert "| m | lake | 4.00 | 3.0 | 2.0 | 1.5 | n/a |" in text          # written before the loop counted them
-    assert "| m | jungle | 0.50 | 10.0 | 8.0 | 6.0 | n/a |" in text
-    # with the driver's-path interventions where the road was unknown counted, they leave the edge column
+    assert "| m | lake | 4.00 | 3.0 | n/a | 2.0 | 1.5 | n/a |" in text          # written before the loop counted them
+    assert "| m | jungle | 0.50 | 10.0 | n/a | 8.0 | 6.0 | n/a |" in text
+    # with the driver's-path interventions where the road was unknown counted, they leave the edge column,
+    # and the road-centre rule itself leaves out them and the view-limit resets
     for r, n in zip(rows, (3, 1, 2)):
         r["judges"]["road_departure"]["fallback_interventions"] = n
+        r["judges"]["road_centre"]["fallback_interventions"] = 1
+        r["judges"]["road_centre"]["view_limit_resets"] = 1
+        r["elapsed_s"] = 600.0
     text = road_markdown(rows, [], 10.0)
-    assert "| m | lake | 4.00 | 3.0 | 2.0 | 0.5 | 1.0 |" in text
-    assert "| m | jungle | 0.50 | 10.0 | 8.0 | 2.0 | 4.0 |" in text
+    assert "| m | lake | 4.00 | 3.0 | 2.0 | 2.0 | 0.5 | 1.0 |" in text          # (10 + 2 - 4) road centre of its own
+    assert "| m | jungle | 0.50 | 10.0 | 6.0 | 8.0 | 2.0 | 4.0 |" in text
+    assert "| 4.0 / 92 |" in text                                          # lake_w_150: 8 in 2 km, 8 x 6 s of 600 s
     assert "| 0.67 / 1.33 / 0.67 |" in text                              # all tracks: 3 edge, 6 rule, 3 view in 4.5 km
 
 
@@ -147,3 +152,35 @@ def test_a_servo_that_misreads_its_pose_needs_more_interventions(tmp_path):
     assert ladder[1.0]["road_centre"] >= 2 * ladder[0.0]["road_centre"] > 0
     again = {r["sigma_m"]: r for r in run([rec], tmp_path, None, (1.0,))}
     assert again[1.0] == ladder[1.0]
+
+
+def test_stored_closed_loop_results_render_as_the_held_out_tables(tmp_path):
+    """benchmarks/heldout_drivers.py --render: a models.closedloop --json list (labelled by checkpoint
+    file name) or this script's own {"rows": ...} gives the same markdown, and a file without the road
+    judges is refused."""
+    import subprocess
+    import sys
+
+    judge = {"interventions": 2, "interventions_per_km": 2.0, "interventions_per_min": 0.7, "autonomy_pct": 80.0,
+             "first_intervention_s": 3.0, "fallback_frames": 0, "view_limit_resets": 1, "fallback_interventions": 0,
+             "mean_abs_road_offset_m": 0.4}
+    row = {"checkpoint": "data/x/laksnet_try.pt", "recording": "lake_w_150", "distance_km": 1.0, "elapsed_s": 180.0,
+           "road_coverage_pct": 95.0, "interventions_per_min": 0.7, "speed_mph": 10.0,
+           "judges": {"driver_path": judge, "road_centre": judge, "road_departure": judge}}
+    (tmp_path / "list.json").write_text(json.dumps([row]))
+    (tmp_path / "rows.json").write_text(json.dumps({"speed_mph": 10.0, "rows": [{**row, "label": "laksnet_try.pt"}]}))
+    (tmp_path / "bad.json").write_text(json.dumps([{"checkpoint": "a.pt"}]))
+    root = Path(__file__).resolve().parents[1]
+    texts = []
+    for name in ("list", "rows"):
+        proc = subprocess.run([sys.executable, "benchmarks/heldout_drivers.py", "--data", "x", "--render",
+                               str(tmp_path / f"{name}.json"), "--out", str(tmp_path / name), "--old", ""],
+                              cwd=root, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        texts.append((tmp_path / f"{name}.md").read_text())
+    assert texts[0] == texts[1]
+    assert "| laksnet_try.pt | lake | 1.00 | 2.0 | 1.0 | 2.0 | 1.0 | 0.0 |" in texts[0]
+    proc = subprocess.run([sys.executable, "benchmarks/heldout_drivers.py", "--data", "x", "--render",
+                           str(tmp_path / "bad.json"), "--out", str(tmp_path / "bad")],
+                          cwd=root, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "no road-judge results" in proc.stderr

@@ -308,6 +308,12 @@ class LoopResult:
         d["intervention_times_s"] = [round(t, 3) for t in self.intervention_times_s]
         return d
 
+    @property
+    def over_the_edge(self) -> int:
+        """Of a road-departure run's interventions, those where a wheel went over the known road
+        edge: not the view running out, not the driver's 1 m rule where the road was unknown."""
+        return self.interventions - self.view_limit_resets - self.fallback_interventions
+
     def judge_summary(self) -> dict:
         d = self.to_dict()
         return {k: d[k] for k in ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
