@@ -93,6 +93,7 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
             dep = loop.drive(policy, ref, "servo", views=False, judge="road_departure", road=truth)
             rows.append({"recording": rec.name, "track": track_of_recording(rec.name), "feedforward_scale": scale,
                          "distance_km": dep.distance_km, "road_centre": centre.interventions,
+                         "road_centre_rule_itself": centre.interventions - centre.view_limit_resets - centre.fallback_interventions,
                          "road_centre_autonomy_pct": centre.autonomy_pct, "departures": dep.interventions,
                          "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
                          "mean_abs_road_offset_m": centre.mean_abs_road_offset_m, **extra})
@@ -101,8 +102,9 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
 
 def table(rows: list[dict]) -> str:
     out = ["| feed-forward scale | road centre per km: all / lake / jungle | departures per km | "
-           "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km |",
-           "| --- | --- | --- | --- | --- |"]
+           "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km | "
+           "road centre, the rule itself (known road, the view follows) per km: lake / jungle |",
+           "| --- | --- | --- | --- | --- | --- |"]
     for scale in sorted({r["feedforward_scale"] for r in rows}):
         sel = [r for r in rows if r["feedforward_scale"] == scale]
 
@@ -113,7 +115,8 @@ def table(rows: list[dict]) -> str:
         out.append(f"| {scale:g} | {per_km('road_centre'):.1f} / {per_km('road_centre', 'lake'):.1f} / "
                    f"{per_km('road_centre', 'jungle'):.1f} | {per_km('departures'):.1f} | "
                    f"{per_km('over_the_edge', 'lake'):.1f} / {per_km('over_the_edge', 'jungle'):.1f} | "
-                   f"{per_km('road_unknown'):.1f} |")
+                   f"{per_km('road_unknown'):.1f} | {per_km('road_centre_rule_itself', 'lake'):.1f} / "
+                   f"{per_km('road_centre_rule_itself', 'jungle'):.1f} |")
     return "\n".join(out)
 
 

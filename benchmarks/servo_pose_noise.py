@@ -82,7 +82,10 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, sigmas=SIG
             dep = out["road_departure"]
             rows.append({"recording": rec.name, "track": track_of_recording(rec.name), "sigma_m": sigma,
                          "correlation_s": correlation_s, "distance_km": dep.distance_km,
-                         "road_centre": out["road_centre"].interventions, "departures": dep.interventions,
+                         "road_centre": out["road_centre"].interventions,
+                         "road_centre_rule_itself": (out["road_centre"].interventions - out["road_centre"].view_limit_resets
+                                                     - out["road_centre"].fallback_interventions),
+                         "departures": dep.interventions,
                          "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
                          "mean_abs_road_offset_m": out["road_centre"].mean_abs_road_offset_m})
     return rows
@@ -90,8 +93,9 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, sigmas=SIG
 
 def table(rows: list[dict]) -> str:
     out = ["| pose error sd (offset m / heading rad) | road centre per km: all / lake / jungle | departures per km | "
-           "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km |",
-           "| --- | --- | --- | --- | --- |"]
+           "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km | "
+           "road centre, the rule itself (known road, the view follows) per km: lake / jungle |",
+           "| --- | --- | --- | --- | --- | --- |"]
     for sigma in sorted({r["sigma_m"] for r in rows}):
         sel = [r for r in rows if r["sigma_m"] == sigma]
 
@@ -102,7 +106,8 @@ def table(rows: list[dict]) -> str:
         out.append(f"| {sigma:g} / {sigma * HEADING_RAD_PER_M:g} | {per_km('road_centre'):.1f} / "
                    f"{per_km('road_centre', 'lake'):.1f} / {per_km('road_centre', 'jungle'):.1f} | "
                    f"{per_km('departures'):.1f} | {per_km('over_the_edge', 'lake'):.1f} / "
-                   f"{per_km('over_the_edge', 'jungle'):.1f} | {per_km('road_unknown'):.1f} |")
+                   f"{per_km('over_the_edge', 'jungle'):.1f} | {per_km('road_unknown'):.1f} | "
+                   f"{per_km('road_centre_rule_itself', 'lake'):.1f} / {per_km('road_centre_rule_itself', 'jungle'):.1f} |")
     return "\n".join(out)
 
 
