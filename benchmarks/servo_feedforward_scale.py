@@ -89,30 +89,38 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
                 policy = smoothed_servo_policy(loop, ref, smooth_window, scale)
             else:
                 policy = road_servo_policy(loop, feedforward=scale)
-            centre = loop.drive(policy, ref, "servo", views=False, judge="road_centre", road=truth)
-            dep = loop.drive(policy, ref, "servo", views=False, judge="road_departure", road=truth)
-            rows.append({"recording": rec.name, "track": track_of_recording(rec.name), "feedforward_scale": scale,
-                         "distance_km": dep.distance_km, "road_centre": centre.interventions,
-                         "road_centre_rule_itself": centre.interventions - centre.view_limit_resets - centre.fallback_interventions,
-                         "road_centre_autonomy_pct": centre.autonomy_pct, "departures": dep.interventions,
-                         "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
-                         "mean_abs_road_offset_m": centre.mean_abs_road_offset_m, **extra})
+            rows.append({**judged_row(loop, lambda: policy, ref, truth, rec), "feedforward_scale": scale, **extra})
     return rows
 
 
-def table(rows: list[dict]) -> str:
-    out = ["| feed-forward scale | road centre per km: all / lake / jungle | departures per km | "
+def judged_row(loop: ClosedLoop, make_policy, ref, truth, rec: Path) -> dict:
+    """One view-less policy (make_policy() gives a fresh one per judge) on the road-centre and
+    road-departure judges: the interventions, split as the held-out tables split them."""
+    centre = loop.drive(make_policy(), ref, "servo", views=False, judge="road_centre", road=truth)
+    dep = loop.drive(make_policy(), ref, "servo", views=False, judge="road_departure", road=truth)
+    return {"recording": rec.name, "track": track_of_recording(rec.name), "distance_km": dep.distance_km,
+            "road_centre": centre.interventions,
+            "road_centre_rule_itself": centre.interventions - centre.view_limit_resets - centre.fallback_interventions,
+            "road_centre_autonomy_pct": centre.autonomy_pct, "departures": dep.interventions,
+            "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
+            "mean_abs_road_offset_m": centre.mean_abs_road_offset_m}
+
+
+def table(rows: list[dict], key: str = "feedforward_scale", header: str = "feed-forward scale",
+          label=lambda v: f"{v:g}") -> str:
+    """Per value of rows' `key` (the ladder's rung, shown as label(value)), per km over the recordings."""
+    out = [f"| {header} | road centre per km: all / lake / jungle | departures per km | "
            "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km | "
            "road centre, the rule itself (known road, the view follows) per km: lake / jungle |",
            "| --- | --- | --- | --- | --- | --- |"]
-    for scale in sorted({r["feedforward_scale"] for r in rows}):
-        sel = [r for r in rows if r["feedforward_scale"] == scale]
+    for value in sorted({r[key] for r in rows}):
+        sel = [r for r in rows if r[key] == value]
 
         def per_km(key, track=None):
             part = [r for r in sel if track is None or r["track"] == track]
             km = sum(r["distance_km"] for r in part)
             return sum(r.get(key, 0) for r in part) / km if km else float("nan")
-        out.append(f"| {scale:g} | {per_km('road_centre'):.1f} / {per_km('road_centre', 'lake'):.1f} / "
+        out.append(f"| {label(value)} | {per_km('road_centre'):.1f} / {per_km('road_centre', 'lake'):.1f} / "
                    f"{per_km('road_centre', 'jungle'):.1f} | {per_km('departures'):.1f} | "
                    f"{per_km('over_the_edge', 'lake'):.1f} / {per_km('over_the_edge', 'jungle'):.1f} | "
                    f"{per_km('road_unknown'):.1f} | {per_km('road_centre_rule_itself', 'lake'):.1f} / "

@@ -26,9 +26,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
+from benchmarks.servo_feedforward_scale import judged_row  # noqa: E402
+from benchmarks.servo_feedforward_scale import table as ladder_table  # noqa: E402
 from models.core.vehicle import corrective_steering  # noqa: E402
 from models.evaluation.closedloop import SERVO_RETURN_DISTANCE_M, ClosedLoop, LoopConfig  # noqa: E402
-from models.recordings.data import track_of_recording  # noqa: E402
 from models.training.dataset import smooth_steering  # noqa: E402
 
 SIGMAS_M = (0.0, 0.1, 0.2, 0.3, 0.5, 0.8)
@@ -74,41 +75,15 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, sigmas=SIG
         ref, truth = cached_loop_truth(rec, road_dir, cfg)
         dt_s = ref.typical_dt_s                      # the loop's control period at speed_mph
         for sigma in sigmas:
-            out = {}
-            for judge in ("road_centre", "road_departure"):
-                error = PoseError(sigma, correlation_s, seed + 1000 * j)
-                out[judge] = loop.drive(noisy_servo_policy(loop, ref, error, dt_s), ref, "servo", views=False,
-                                        judge=judge, road=truth)
-            dep = out["road_departure"]
-            rows.append({"recording": rec.name, "track": track_of_recording(rec.name), "sigma_m": sigma,
-                         "correlation_s": correlation_s, "distance_km": dep.distance_km,
-                         "road_centre": out["road_centre"].interventions,
-                         "road_centre_rule_itself": (out["road_centre"].interventions - out["road_centre"].view_limit_resets
-                                                     - out["road_centre"].fallback_interventions),
-                         "departures": dep.interventions,
-                         "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
-                         "mean_abs_road_offset_m": out["road_centre"].mean_abs_road_offset_m})
+            errors = iter([PoseError(sigma, correlation_s, seed + 1000 * j) for _ in range(2)])   # one per judge
+            row = judged_row(loop, lambda: noisy_servo_policy(loop, ref, next(errors), dt_s), ref, truth, rec)
+            rows.append({**row, "sigma_m": sigma, "correlation_s": correlation_s})
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| pose error sd (offset m / heading rad) | road centre per km: all / lake / jungle | departures per km | "
-           "a wheel over the edge per km: lake / jungle | the driver's 1 m rule where the road is unknown per km | "
-           "road centre, the rule itself (known road, the view follows) per km: lake / jungle |",
-           "| --- | --- | --- | --- | --- | --- |"]
-    for sigma in sorted({r["sigma_m"] for r in rows}):
-        sel = [r for r in rows if r["sigma_m"] == sigma]
-
-        def per_km(key, track=None):
-            part = [r for r in sel if track is None or r["track"] == track]
-            km = sum(r["distance_km"] for r in part)
-            return sum(r.get(key, 0) for r in part) / km if km else float("nan")
-        out.append(f"| {sigma:g} / {sigma * HEADING_RAD_PER_M:g} | {per_km('road_centre'):.1f} / "
-                   f"{per_km('road_centre', 'lake'):.1f} / {per_km('road_centre', 'jungle'):.1f} | "
-                   f"{per_km('departures'):.1f} | {per_km('over_the_edge', 'lake'):.1f} / "
-                   f"{per_km('over_the_edge', 'jungle'):.1f} | {per_km('road_unknown'):.1f} | "
-                   f"{per_km('road_centre_rule_itself', 'lake'):.1f} / {per_km('road_centre_rule_itself', 'jungle'):.1f} |")
-    return "\n".join(out)
+    return ladder_table(rows, "sigma_m", "pose error sd (offset m / heading rad)",
+                        lambda s: f"{s:g} / {s * HEADING_RAD_PER_M:g}")
 
 
 def main(argv=None) -> int:
