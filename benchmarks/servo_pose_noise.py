@@ -53,21 +53,23 @@ class PoseError:
         return self.value
 
 
-def noisy_servo_policy(loop: ClosedLoop, ref, error: PoseError, dt_s: float, window_rows: int = SMOOTH_ROWS):
+def noisy_servo_policy(loop: ClosedLoop, ref, error: PoseError, dt_s: float, window_rows: int = SMOOTH_ROWS,
+                       return_distance_m: float = SERVO_RETURN_DISTANCE_M):
     """The servo on the driver's steering averaged over window_rows rows, steering back on the road
-    pose plus `error` (advanced dt_s per control step)."""
+    pose plus `error` (advanced dt_s per control step) by pure pursuit over return_distance_m."""
     smooth = dict(zip((r.row_index for r in ref.rows), smooth_steering([r.steering for r in ref.rows], window_rows)))
 
     def policy(view, row) -> float:
         offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
         de, dh = error.step(dt_s)
         return corrective_steering(float(smooth[row.row_index]), offset + de, heading + dh, loop.wheelbase_m,
-                                   SERVO_RETURN_DISTANCE_M)
+                                   return_distance_m)
     return policy
 
 
 def run(recordings: list[Path], road_dir: Path, max_rows: int | None, sigmas=SIGMAS_M,
-        correlation_s: float = CORRELATION_S, seed: int = 0) -> list[dict]:
+        correlation_s: float = CORRELATION_S, seed: int = 0,
+        return_distance_m: float = SERVO_RETURN_DISTANCE_M) -> list[dict]:
     cfg = LoopConfig(speed_mph=10.0, max_rows=max_rows, side_views=True)
     loop = ClosedLoop(config=cfg)
     rows = []
@@ -76,8 +78,9 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, sigmas=SIG
         dt_s = ref.typical_dt_s                      # the loop's control period at speed_mph
         for sigma in sigmas:
             errors = iter([PoseError(sigma, correlation_s, seed + 1000 * j) for _ in range(2)])   # one per judge
-            row = judged_row(loop, lambda: noisy_servo_policy(loop, ref, next(errors), dt_s), ref, truth, rec)
-            rows.append({**row, "sigma_m": sigma, "correlation_s": correlation_s})
+            row = judged_row(loop, lambda: noisy_servo_policy(loop, ref, next(errors), dt_s,
+                                                              return_distance_m=return_distance_m), ref, truth, rec)
+            rows.append({**row, "sigma_m": sigma, "correlation_s": correlation_s, "return_distance_m": return_distance_m})
     return rows
 
 
@@ -94,12 +97,14 @@ def main(argv=None) -> int:
     p.add_argument("--sigmas-m", default=",".join(f"{s:g}" for s in SIGMAS_M))
     p.add_argument("--correlation-s", type=float, default=CORRELATION_S)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--return-distance-m", type=float, default=SERVO_RETURN_DISTANCE_M,
+                   help="the servo's pure-pursuit distance (the labels': 10 m); shorter steers back harder")
     p.add_argument("--out", default=None, help="write OUT.md and OUT.json")
     args = p.parse_args(argv)
-    if args.correlation_s <= 0:
-        raise SystemExit("--correlation-s must be positive")
+    if args.correlation_s <= 0 or args.return_distance_m <= 0:
+        raise SystemExit("--correlation-s and --return-distance-m must be positive")
     rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows,
-               tuple(float(x) for x in args.sigmas_m.split(",")), args.correlation_s, args.seed)
+               tuple(float(x) for x in args.sigmas_m.split(",")), args.correlation_s, args.seed, args.return_distance_m)
     text = table(rows)
     print(text)
     if args.out:
@@ -107,7 +112,7 @@ def main(argv=None) -> int:
         Path(args.out + ".md").write_text(
             f"The road-centre servo on the driver's steering averaged over {SMOOTH_ROWS} rows, steering back on a "
             f"noisy pose (benchmarks/servo_pose_noise.py, AR(1) errors, correlation {args.correlation_s:g} s, seed "
-            f"{args.seed}), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n"
+            f"{args.seed}, return distance {args.return_distance_m:g} m), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n"
             f"{text}\n")
     return 0
 

@@ -152,6 +152,10 @@ def test_a_servo_that_misreads_its_pose_needs_more_interventions(tmp_path):
     assert ladder[1.0]["road_centre"] >= 2 * ladder[0.0]["road_centre"] > 0
     again = {r["sigma_m"]: r for r in run([rec], tmp_path, None, (1.0,))}
     assert again[1.0] == ladder[1.0]
+    # the servo's return distance: a 5 m pursuit holds the exact pose nearer the centre than 10 m
+    (hard,) = run([rec], tmp_path, None, (0.0,), return_distance_m=5.0)
+    assert hard["return_distance_m"] == 5.0 and ladder[0.0]["return_distance_m"] == 10.0
+    assert hard["mean_abs_road_offset_m"] < ladder[0.0]["mean_abs_road_offset_m"]
 
 
 def test_stored_closed_loop_results_render_as_the_held_out_tables(tmp_path):
