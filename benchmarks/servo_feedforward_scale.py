@@ -5,12 +5,17 @@ step (the curvature of the driver's path: the feed-forward) plus pure pursuit ba
 from the road truth (the feedback). Scaling the feed-forward by 0 (the `road_feedback` baseline),
 0.25, 0.5, 0.75 and 1 (the servo) gives a ladder to place a checkpoint on: a model whose
 interventions match the servo's at scale s drives as if it knew its pose exactly and read a fraction
-s of the curve ahead. With --smooth-window W the feed-forward is instead the driver's recorded steering
-smoothed over W rows (centred): the road's curvature without the keyboard drivers' pulses, which a
-model cannot see in a frame. With --road-curvature-m W it is the road's own curvature over W metres
-(models.evaluation.road_curvature: the path's heading change minus the change of the heading
-relative to the road; the step's steering where that is unknown). The same loop and judges as benchmarks/heldout_drivers.py --road-judges
---side-views (10 mph), on road truth cached by it under --road-dir.
+s of the driver's steering. That steering has the keyboard drivers' pulses in it, which no frame
+shows, so two feed-forwards a frame can show replace it:
+- --smooth-window W: the driver's recorded steering smoothed over W rows (centred);
+- --road-curvature-m W: the road's own curvature over W metres (models.evaluation.road_curvature:
+  the path's heading change minus the change of the heading relative to the road; the step's
+  steering where that is unknown).
+Each row splits the interventions as benchmarks/heldout_drivers.py does (a wheel over a known edge,
+the driver's 1 m rule where the road is unknown, the road-centre rule itself). The same loop and
+judges as benchmarks/heldout_drivers.py --road-judges --side-views (10 mph), on road truth cached by
+it under --road-dir. docs/closedloop.md, "The servo without the driver's feed-forward" and "What a
+picture can show of the feed-forward".
 
     .venv/bin/python benchmarks/servo_feedforward_scale.py --data REC ... --road-dir data/road_truth_heldout_net3 \
         --max-rows 600 --out benchmarks/results/servo_feedforward_scale_first600

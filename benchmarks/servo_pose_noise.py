@@ -7,7 +7,8 @@ first-order autoregressive process with correlation time --correlation-s (a read
 stretch of road misreads it for a while, as RoadNet does). The judge keeps the true (estimated)
 truth. The ladder over sigma_m says how much pose error the judges allow; placing a checkpoint on it
 by its wheels over the edge says how well it reads its pose, in metres. The same loop and judges as
-benchmarks/heldout_drivers.py --road-judges --side-views (10 mph), on road truth cached by it.
+benchmarks/heldout_drivers.py --road-judges --side-views (10 mph), on road truth cached by it;
+docs/closedloop.md, "What a picture can show of the feed-forward".
 
     .venv/bin/python benchmarks/servo_pose_noise.py --data REC ... --road-dir data/road_truth_heldout_net3 \
         --out benchmarks/results/servo_pose_noise_whole

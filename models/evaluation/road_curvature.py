@@ -13,7 +13,7 @@ divided by the arc. Taken over a window of about `window_m` metres centred on ea
 the first and the last frame in it whose road heading is known and at least `min_span_m` apart (and
 in the same recorded segment), and turned into steering (atan(L kappa) / 25 deg), that is a
 feed-forward for the frame that has the road's bends and not the driver's wander. NaN where it
-cannot be told. docs/closedloop.md, "The road's curvature as the feed-forward".
+cannot be told. docs/closedloop.md, "What a picture can show of the feed-forward".
 """
 from __future__ import annotations
 
