@@ -93,19 +93,25 @@ def measure(checkpoints: dict[str, str], recordings: list[Path], road_dir: Path,
             pred = np.array([pilot.predict_frame(img) for img in images])
             got = fit(pred, reg, off, head)
             share = {f"{k}_share": got[k] / label[k] for k in COEFFICIENTS}
-            results.append({"policy": name, "track": track, "frames": len(fr), **got, **share})
+            # the model against the label built on the regressor: its error, and that error in metres of
+            # offset at the labels' offset slope (what a pose read that far wrong would steer)
+            resid = float(np.std(pred - label_of(reg, off, head, return_distance_m)))
+            results.append({"policy": name, "track": track, "frames": len(fr), **got, **share,
+                            "residual_sd": resid, "residual_sd_m": resid / abs(label["offset_per_m"])})
     return results
 
 
 def table(results: list[dict]) -> str:
     out = ["| policy | track | frames | feed-forward slope (share of the labels') | offset slope /m (share) | "
-           "heading slope /rad (share) | R^2 |", "| --- | --- | --- | --- | --- | --- | --- |"]
+           "heading slope /rad (share) | R^2 | error against the label: sd / as metres of offset |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         def cell(k, fmt):
             share = r.get(f"{k}_share")
             return f"{r[k]:{fmt}}" + ("" if share is None else f" ({100 * share:.0f} %)")
         out.append(f"| {r['policy']} | {r['track']} | {r['frames']} | {cell('feedforward', '.2f')} | "
-                   f"{cell('offset_per_m', '.3f')} | {cell('heading_per_rad', '.2f')} | {r['r2']:.2f} |")
+                   f"{cell('offset_per_m', '.3f')} | {cell('heading_per_rad', '.2f')} | {r['r2']:.2f} | "
+                   + (f"{r['residual_sd']:.3f} / {r['residual_sd_m']:.2f} m |" if "residual_sd" in r else "|"))
     return "\n".join(out)
 
 

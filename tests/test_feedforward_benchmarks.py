@@ -28,6 +28,18 @@ def test_the_labels_slopes_are_the_taught_gains_and_a_linear_policy_reads_back_e
     assert labels["heading_per_rad"] == pytest.approx(-1.34, abs=0.1)
 
 
+def test_the_table_gives_a_models_error_against_the_label_in_metres_of_offset():
+    from benchmarks.feedforward_gain import table
+
+    base = {"track": "lake", "frames": 10, "feedforward": 0.8, "offset_per_m": -0.11, "heading_per_rad": -0.7,
+            "r2": 0.8}
+    text = table([{**base, "policy": "labels", "offset_per_m": -0.15},
+                  {**base, "policy": "m.pt", "feedforward_share": 0.9, "offset_per_m_share": 0.7,
+                   "heading_per_rad_share": 0.5, "residual_sd": 0.105, "residual_sd_m": 0.70}])
+    assert "| m.pt | lake | 10 | 0.80 (90 %) | -0.110 (70 %) | -0.70 (50 %) | 0.80 | 0.105 / 0.70 m |" in text
+    assert "| labels | lake | 10 | 0.80 | -0.150 | -0.70 | 0.80 | |" in text
+
+
 def test_only_confident_known_poses_are_used_with_their_own_rows_feed_forward(tmp_path):
     rec = FIX / "lake_a_40"
     rows = read_recording(rec).rows
