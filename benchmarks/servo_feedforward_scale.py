@@ -33,8 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
-from models.core.vehicle import corrective_steering  # noqa: E402
-from models.evaluation.closedloop import SERVO_RETURN_DISTANCE_M, ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
+from models.evaluation.closedloop import ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
 from models.evaluation.road_curvature import road_curvature_steering  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 from models.training.dataset import smooth_steering  # noqa: E402
@@ -42,32 +41,20 @@ from models.training.dataset import smooth_steering  # noqa: E402
 SCALES = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
-def smoothed_servo_policy(loop: ClosedLoop, ref, window_rows: int, feedforward: float = 1.0):
-    """road_servo_policy with the driver's steering smoothed over window_rows rows of `ref` as its
-    feed-forward (scaled by `feedforward`) in place of the step's."""
-    smooth = dict(zip((r.row_index for r in ref.rows), smooth_steering([r.steering for r in ref.rows], window_rows)))
+def row_feedforward(ref, values):
+    """feedforward_of for road_servo_policy: values[i] for ref's row i, None where it is not finite
+    (the servo then takes the step's steering)."""
+    by_row = dict(zip((r.row_index for r in ref.rows), np.asarray(values, np.float64)))
 
-    def policy(view, row) -> float:
-        offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
-        return corrective_steering(feedforward * float(smooth[row.row_index]), offset, heading, loop.wheelbase_m,
-                                   SERVO_RETURN_DISTANCE_M)
-    return policy
+    def of(row) -> float | None:
+        v = by_row[row.row_index]
+        return float(v) if np.isfinite(v) else None
+    return of
 
 
-def road_curvature_servo_policy(loop: ClosedLoop, ref, truth, window_m: float, feedforward: float = 1.0):
-    """road_servo_policy with the road's curvature over window_m metres (road_curvature_steering)
-    as its feed-forward, the step's steering where that is unknown."""
-    path = loop.path_geometry(ref)
-    ff = road_curvature_steering(path.arc_m, path.heading_rad, path.segment, truth.heading_rad, loop.wheelbase_m,
-                                 window_m)
-    by_row = dict(zip((r.row_index for r in ref.rows), ff))
-
-    def policy(view, row) -> float:
-        offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
-        road_ff = by_row[row.row_index]
-        base = float(road_ff) if np.isfinite(road_ff) else loop.step_steering
-        return corrective_steering(feedforward * base, offset, heading, loop.wheelbase_m, SERVO_RETURN_DISTANCE_M)
-    return policy
+def smoothed_feedforward(ref, window_rows: int):
+    """The driver's recorded steering smoothed over window_rows rows of ref, as feedforward_of."""
+    return row_feedforward(ref, smooth_steering([r.steering for r in ref.rows], window_rows))
 
 
 def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCALES,
@@ -77,23 +64,21 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
     rows = []
     for rec in recordings:
         ref, truth = cached_loop_truth(rec, road_dir, cfg)
-        extra = {}
-        if road_curvature_m is not None:           # how the road's curvature compares with the driver's 2 s average
+        extra, source = {}, None
+        if road_curvature_m is not None:
             path = loop.path_geometry(ref)
             ff = road_curvature_steering(path.arc_m, path.heading_rad, path.segment, truth.heading_rad,
                                          loop.wheelbase_m, road_curvature_m)
-            known = np.isfinite(ff)
+            source = row_feedforward(ref, ff)
+            known = np.isfinite(ff)                # how the road's curvature compares with the driver's 2 s average
             avg = smooth_steering([r.steering for r in ref.rows], 31)[known]
             extra = {"road_curvature_known_pct": round(100.0 * float(known.mean()), 1),
                      "road_curvature_corr_with_driver_31_rows": round(float(np.corrcoef(ff[known], avg)[0, 1]), 3)
                      if known.sum() > 2 else None}
+        elif smooth_window is not None:
+            source = smoothed_feedforward(ref, smooth_window)
         for scale in scales:
-            if road_curvature_m is not None:
-                policy = road_curvature_servo_policy(loop, ref, truth, road_curvature_m, scale)
-            elif smooth_window is not None:
-                policy = smoothed_servo_policy(loop, ref, smooth_window, scale)
-            else:
-                policy = road_servo_policy(loop, feedforward=scale)
+            policy = road_servo_policy(loop, feedforward=scale, feedforward_of=source)
             rows.append({**judged_row(loop, lambda: policy, ref, truth, rec), "feedforward_scale": scale, **extra})
     return rows
 
@@ -105,9 +90,9 @@ def judged_row(loop: ClosedLoop, make_policy, ref, truth, rec: Path) -> dict:
     dep = loop.drive(make_policy(), ref, "servo", views=False, judge="road_departure", road=truth)
     return {"recording": rec.name, "track": track_of_recording(rec.name), "distance_km": dep.distance_km,
             "road_centre": centre.interventions,
-            "road_centre_rule_itself": centre.interventions - centre.view_limit_resets - centre.fallback_interventions,
+            "road_centre_rule_itself": centre.rule_interventions,
             "road_centre_autonomy_pct": centre.autonomy_pct, "departures": dep.interventions,
-            "over_the_edge": dep.over_the_edge, "road_unknown": dep.fallback_interventions,
+            "over_the_edge": dep.rule_interventions, "road_unknown": dep.fallback_interventions,
             "mean_abs_road_offset_m": centre.mean_abs_road_offset_m}
 
 

@@ -27,11 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
-from benchmarks.servo_feedforward_scale import judged_row  # noqa: E402
+from benchmarks.servo_feedforward_scale import judged_row, smoothed_feedforward  # noqa: E402
 from benchmarks.servo_feedforward_scale import table as ladder_table  # noqa: E402
-from models.core.vehicle import corrective_steering  # noqa: E402
-from models.evaluation.closedloop import SERVO_RETURN_DISTANCE_M, ClosedLoop, LoopConfig  # noqa: E402
-from models.training.dataset import smooth_steering  # noqa: E402
+from models.evaluation.closedloop import SERVO_RETURN_DISTANCE_M, ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
 
 SIGMAS_M = (0.0, 0.1, 0.2, 0.3, 0.5, 0.8)
 HEADING_RAD_PER_M = 0.1          # heading error sd per metre of offset error sd (RoadNet: ~0.04 rad at ~0.1-0.4 m)
@@ -58,14 +56,8 @@ def noisy_servo_policy(loop: ClosedLoop, ref, error: PoseError, dt_s: float, win
                        return_distance_m: float = SERVO_RETURN_DISTANCE_M):
     """The servo on the driver's steering averaged over window_rows rows, steering back on the road
     pose plus `error` (advanced dt_s per control step) by pure pursuit over return_distance_m."""
-    smooth = dict(zip((r.row_index for r in ref.rows), smooth_steering([r.steering for r in ref.rows], window_rows)))
-
-    def policy(view, row) -> float:
-        offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
-        de, dh = error.step(dt_s)
-        return corrective_steering(float(smooth[row.row_index]), offset + de, heading + dh, loop.wheelbase_m,
-                                   return_distance_m)
-    return policy
+    return road_servo_policy(loop, return_distance_m, feedforward_of=smoothed_feedforward(ref, window_rows),
+                             pose_error=lambda: tuple(error.step(dt_s)))
 
 
 def run(recordings: list[Path], road_dir: Path, max_rows: int | None, sigmas=SIGMAS_M,

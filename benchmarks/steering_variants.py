@@ -89,7 +89,7 @@ def run(checkpoint: str, variants: list[str], recordings: list[Path], road_dir: 
             out.append({"variant": name, "recording": rec.name, "distance_km": dep.distance_km,
                         "minutes": centre.elapsed_s / 60, "road_centre": centre.interventions,
                         "departures": dep.interventions,
-                        "over_the_edge": dep.over_the_edge,
+                        "over_the_edge": dep.rule_interventions,
                         "road_unknown": dep.fallback_interventions})
     return out
 

@@ -309,9 +309,11 @@ class LoopResult:
         return d
 
     @property
-    def over_the_edge(self) -> int:
-        """Of a road-departure run's interventions, those where a wheel went over the known road
-        edge: not the view running out, not the driver's 1 m rule where the road was unknown."""
+    def rule_interventions(self) -> int:
+        """The interventions the judge's own rule made where the road was known and the view
+        followed: not the view running out, not the driver's 1 m rule where the road was unknown.
+        On the road-departure judge, a wheel over a known edge; on the road-centre judge, "the rule
+        itself" of the held-out tables."""
         return self.interventions - self.view_limit_resets - self.fallback_interventions
 
     def judge_summary(self) -> dict:
@@ -792,16 +794,27 @@ def pilot_policy(pilot) -> Policy:
 
 
 def road_servo_policy(loop: ClosedLoop, return_distance_m: float = SERVO_RETURN_DISTANCE_M,
-                      feedforward: float = 1.0) -> Policy:
+                      feedforward: float = 1.0,
+                      feedforward_of: Callable[[RecordingRow], float | None] | None = None,
+                      pose_error: Callable[[], tuple[float, float]] | None = None) -> Policy:
     """The road-centre servo: the driver's steering (over the control step) as feed-forward, and
     pure pursuit back to the road centre from the known road pose (to the driver's path where the
     road is unknown). `feedforward` scales the feed-forward: 0 (the `road_feedback` baseline) is
     the pursuit alone, as if the road were straight, which says how much of the servo's driving
-    is the road's curvature."""
+    is the road's curvature.
+
+    For the analysis benchmarks (benchmarks/servo_feedforward_scale.py, servo_pose_noise.py):
+    feedforward_of(row), where it gives a number, is the feed-forward in place of the step's
+    steering (one a frame could show: a smoothed steering, the road's curvature); pose_error(),
+    called once per step, is added to the (offset m, heading rad) the servo steers back on."""
     def policy(view, row) -> float:
         offset, heading = loop.road_pose if loop.road_pose is not None else loop.rear_pose
-        return corrective_steering(feedforward * loop.step_steering, offset, heading, loop.wheelbase_m,
-                                   return_distance_m)
+        if pose_error is not None:
+            de, dh = pose_error()
+            offset, heading = offset + de, heading + dh
+        ff = feedforward_of(row) if feedforward_of is not None else None
+        ff = loop.step_steering if ff is None else ff
+        return corrective_steering(feedforward * ff, offset, heading, loop.wheelbase_m, return_distance_m)
     return policy
 
 

@@ -58,8 +58,7 @@ def road_curvature_steering(arc_m: np.ndarray, path_heading_rad: np.ndarray, seg
         ks = s[idx]                                # arcs of the known frames, increasing
         lo = np.searchsorted(ks, s - half, side="left")
         hi = np.searchsorted(ks, s + half, side="right") - 1
-        ok = (hi > lo) & (lo < idx.size) & (hi >= 0)
-        for i in np.flatnonzero(ok):
+        for i in np.flatnonzero(hi > lo):         # at least two known frames in the window
             j, k = a + idx[lo[i]], a + idx[hi[i]]
             span = arc[k] - arc[j]
             if span < min_span:
