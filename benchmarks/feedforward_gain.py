@@ -16,7 +16,6 @@ synthesized, so the loop's warp plays no part. docs/closedloop.md, "How much of 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.road_validation import write_results  # noqa: E402
 from benchmarks.heldout_drivers import road_truth_path  # noqa: E402
 from models.core.preprocess import read_image  # noqa: E402
 from models.core.vehicle import corrective_steering  # noqa: E402
@@ -129,12 +129,13 @@ def main(argv=None) -> int:
     ckpts = dict(c.split("=", 1) if "=" in c else (Path(c).name, c) for c in args.checkpoint)
     results = measure(ckpts, [Path(d) for d in args.data], Path(args.road_dir), args.every, args.regressor_window)
     text = table(results)
-    print(text)
+    md = (
+        f"Feed-forward, offset and heading slopes of each checkpoint's steering on the recorded frames "
+        f"(benchmarks/feedforward_gain.py, every {args.every}th row with confident road truth):\n\n{text}\n")
     if args.out:
-        Path(args.out + ".json").write_text(json.dumps(results, indent=1))
-        Path(args.out + ".md").write_text(
-            f"Feed-forward, offset and heading slopes of each checkpoint's steering on the recorded frames "
-            f"(benchmarks/feedforward_gain.py, every {args.every}th row with confident road truth):\n\n{text}\n")
+        write_results(Path(args.out), results, md)
+    else:
+        print(text)
     return 0
 
 

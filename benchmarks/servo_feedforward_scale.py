@@ -23,7 +23,6 @@ picture can show of the feed-forward".
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.road_validation import write_results  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from models.evaluation.closedloop import ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
 from models.evaluation.road_curvature import road_curvature_steering  # noqa: E402
@@ -133,16 +133,17 @@ def main(argv=None) -> int:
     rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows,
                tuple(float(x) for x in args.scales.split(",")), args.smooth_window, args.road_curvature_m)
     text = table(rows)
-    print(text)
+    md = (
+        "The road-centre servo with its feed-forward scaled (benchmarks/servo_feedforward_scale.py"
+        + (f" --smooth-window {args.smooth_window}: the driver's steering smoothed over {args.smooth_window} rows"
+           if args.smooth_window else "")
+        + (f" --road-curvature-m {args.road_curvature_m:g}: the road's curvature over {args.road_curvature_m:g} m"
+           if args.road_curvature_m else "") + "), 10 mph, "
+        f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
     if args.out:
-        Path(args.out + ".json").write_text(json.dumps(rows, indent=1))
-        Path(args.out + ".md").write_text(
-            "The road-centre servo with its feed-forward scaled (benchmarks/servo_feedforward_scale.py"
-            + (f" --smooth-window {args.smooth_window}: the driver's steering smoothed over {args.smooth_window} rows"
-               if args.smooth_window else "")
-            + (f" --road-curvature-m {args.road_curvature_m:g}: the road's curvature over {args.road_curvature_m:g} m"
-               if args.road_curvature_m else "") + "), 10 mph, "
-            f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
+        write_results(Path(args.out), rows, md)
+    else:
+        print(text)
     return 0
 
 

@@ -16,7 +16,6 @@ docs/closedloop.md, "What a picture can show of the feed-forward".
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -26,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.road_validation import write_results  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from benchmarks.servo_feedforward_scale import judged_row, smoothed_feedforward  # noqa: E402
 from benchmarks.servo_feedforward_scale import table as ladder_table  # noqa: E402
@@ -99,14 +99,15 @@ def main(argv=None) -> int:
     rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows,
                tuple(float(x) for x in args.sigmas_m.split(",")), args.correlation_s, args.seed, args.return_distance_m)
     text = table(rows)
-    print(text)
+    md = (
+        f"The road-centre servo on the driver's steering averaged over {SMOOTH_ROWS} rows, steering back on a "
+        f"noisy pose (benchmarks/servo_pose_noise.py, AR(1) errors, correlation {args.correlation_s:g} s, seed "
+        f"{args.seed}, return distance {args.return_distance_m:g} m), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n"
+        f"{text}\n")
     if args.out:
-        Path(args.out + ".json").write_text(json.dumps(rows, indent=1))
-        Path(args.out + ".md").write_text(
-            f"The road-centre servo on the driver's steering averaged over {SMOOTH_ROWS} rows, steering back on a "
-            f"noisy pose (benchmarks/servo_pose_noise.py, AR(1) errors, correlation {args.correlation_s:g} s, seed "
-            f"{args.seed}, return distance {args.return_distance_m:g} m), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n"
-            f"{text}\n")
+        write_results(Path(args.out), rows, md)
+    else:
+        print(text)
     return 0
 
 

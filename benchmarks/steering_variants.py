@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.road_validation import write_results  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from models.evaluation.closedloop import ClosedLoop, LoopConfig, pilot_policy  # noqa: E402
 
@@ -118,12 +118,13 @@ def main(argv=None) -> int:
     rows = run(args.checkpoint, args.variants.split(","), [Path(d) for d in args.data], Path(args.road_dir),
                args.max_rows)
     text = table(rows)
-    print(text)
+    md = (
+        f"{args.checkpoint} with its steering changed after the model (benchmarks/steering_variants.py), 10 mph, "
+        f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
     if args.out:
-        Path(args.out + ".json").write_text(json.dumps(rows, indent=1))
-        Path(args.out + ".md").write_text(
-            f"{args.checkpoint} with its steering changed after the model (benchmarks/steering_variants.py), 10 mph, "
-            f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
+        write_results(Path(args.out), rows, md)
+    else:
+        print(text)
     return 0
 
 
