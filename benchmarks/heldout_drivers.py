@@ -72,7 +72,8 @@ def cached_loop_truth(rec, road_dir: Path, cfg: LoopConfig):
         raise SystemExit(f"no road truth {path}: run benchmarks/heldout_drivers.py --road-judges --road-dir "
                          f"{road_dir}" + (f" --max-rows {cfg.max_rows}" if cfg.max_rows else "") + " first")
     ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
-    return ref, RoadTruth.from_poses(read_json(path), ref, min_confidence=cfg.road_min_confidence)
+    return ref, RoadTruth.from_poses(read_json(path), ref, min_confidence=cfg.road_min_confidence,
+                                     jump_guard=cfg.road_jump_guard)
 
 
 def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) -> tuple[list, float]:
@@ -132,13 +133,14 @@ def _edge_and_fallback(rows: list[dict], km: float, digits: int = 2) -> tuple[fl
     return edge / km, f"{fallback / km:.{digits}f}" if known else "n/a"
 
 
-def road_markdown(rows: list[dict], old: list[dict], speed_mph: float) -> str:
+def road_markdown(rows: list[dict], old: list[dict], speed_mph: float, jump_guard: bool = False) -> str:
     """Per recording and policy: the recorded-speed number of the earlier loop beside the three
     judges at speed_mph; a summary over all recordings first (interventions per km of the whole
     distance)."""
     old_by = {(r["label"], r["recording"]): r for r in old}
     labels = list(dict.fromkeys(r["label"] for r in rows))
-    out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges); "
+    guard = " --road-jump-guard: the rows around a jump of the road truth no car could make count as unknown" if jump_guard else ""
+    out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges{guard}); "
            "interventions per km over all recordings:", "",
            "| policy | km | driver's path per km | road centre per km | road departures per km | "
            "of the departures: a wheel over the edge / the driver's 1 m rule where the road is unknown / the view ran out, "
@@ -270,7 +272,8 @@ def road_judges(args, estimator: dict) -> int:
     out = Path(args.out)
     old = json.loads(Path(args.old).read_text()) if args.old and Path(args.old).exists() else []
     rows: list[dict] = json.loads(out.with_suffix(".json").read_text())["rows"] if args.add else []
-    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views)
+    cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views,
+                     road_jump_guard=args.road_jump_guard)
     items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
     timing: dict[str, float] = {}
     from models.core.pilot import Pilot
@@ -301,9 +304,10 @@ def road_judges(args, estimator: dict) -> int:
         print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps({"speed_mph": args.speed_mph, "max_rows": args.max_rows,
+                                                        "road_jump_guard": args.road_jump_guard,
                                                         "road_estimate_s": timing,
                                                         "rows": rows}, indent=1, allow_nan=False) + "\n")
-        out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph))
+        out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph, args.road_jump_guard))
     print(out.with_suffix(".md").read_text())
     return 0
 
@@ -317,7 +321,8 @@ def render(path: Path, out: Path, old_path: str | None) -> int:
     rows = [{**r, "label": r.get("label") or Path(r["checkpoint"]).name} for r in rows]
     speed = data["speed_mph"] if isinstance(data, dict) else rows[0].get("speed_mph")
     old = json.loads(Path(old_path).read_text()) if old_path and Path(old_path).exists() else []
-    out.with_suffix(".md").write_text(road_markdown(rows, old, speed))
+    guard = bool(data.get("road_jump_guard")) if isinstance(data, dict) else False
+    out.with_suffix(".md").write_text(road_markdown(rows, old, speed, guard))
     print(out.with_suffix(".md").read_text())
     return 0
 
@@ -346,6 +351,9 @@ def main() -> int:
                     help="--diagnose-servo: the loop's heading limit (the view's), for scale")
     ap.add_argument("--side-views", action="store_true",
                     help="the loop warps the nearest recorded camera (left, center, right), not always the center one")
+    ap.add_argument("--road-jump-guard", action="store_true",
+                    help="--road-judges: the rows around a jump of the road truth no car could make count as unknown "
+                         "(models.evaluation.closedloop.RoadTruth.jumps)")
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     ap.add_argument("--render", metavar="JSON",

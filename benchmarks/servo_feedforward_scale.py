@@ -83,11 +83,11 @@ def run(recordings: list[Path], road_dir: Path, max_rows: int | None, scales=SCA
     return rows
 
 
-def judged_row(loop: ClosedLoop, make_policy, ref, truth, rec: Path) -> dict:
-    """One view-less policy (make_policy() gives a fresh one per judge) on the road-centre and
-    road-departure judges: the interventions, split as the held-out tables split them."""
-    centre = loop.drive(make_policy(), ref, "servo", views=False, judge="road_centre", road=truth)
-    dep = loop.drive(make_policy(), ref, "servo", views=False, judge="road_departure", road=truth)
+def judged_row(loop: ClosedLoop, make_policy, ref, truth, rec: Path, views: bool = False, frames=None) -> dict:
+    """One policy (make_policy() gives a fresh one per judge; view-less unless views) on the
+    road-centre and road-departure judges: the interventions, split as the held-out tables split them."""
+    centre = loop.drive(make_policy(), ref, "servo", views=views, frames=frames, judge="road_centre", road=truth)
+    dep = loop.drive(make_policy(), ref, "servo", views=views, frames=frames, judge="road_departure", road=truth)
     return {"recording": rec.name, "track": track_of_recording(rec.name), "distance_km": dep.distance_km,
             "road_centre": centre.interventions,
             "road_centre_rule_itself": centre.rule_interventions,

@@ -7,6 +7,8 @@ Variants of one checkpoint in the closed loop of benchmarks/heldout_drivers.py -
 - `mirror`: the mean of its steering on the view and minus its steering on the mirrored view;
 - `ema:A`: its steering through a first-order low-pass, out = A * previous out + (1 - A) * steering,
   restarted at each recording (does frame-to-frame noise in its output take it off the road?);
+- `ensemble:CKPT`: the mean of its steering and another checkpoint's on the same view (are the
+  models' errors their own, which averaging two of them halves, or shared?);
 - `view-limit:M`: plain, with the loop resetting the car where its camera is more than M metres
   from a recorded camera (default 2): are the wheels over the edge made by far warps?
 Interventions on the road-centre judge per minute (the epoch-selection number) and per km,
@@ -64,9 +66,13 @@ def variant(name: str, base, cfg: LoopConfig):
         return (lambda view, row: 0.5 * (base(view, row) - base(np.ascontiguousarray(view[:, ::-1]), row))), cfg
     if kind == "ema":
         return LowPass(base, float(arg)), cfg
+    if kind == "ensemble":
+        from models.core.pilot import Pilot
+        other = pilot_policy(Pilot(arg, device="cpu", threads=1))
+        return (lambda view, row: 0.5 * (base(view, row) + other(view, row))), cfg
     if kind == "view-limit":
         return base, dataclasses.replace(cfg, view_limit_m=float(arg))
-    raise SystemExit(f"unknown variant {name!r}: plain, scale:K, mirror, ema:A or view-limit:M")
+    raise SystemExit(f"unknown variant {name!r}: plain, scale:K, mirror, ema:A, ensemble:CKPT or view-limit:M")
 
 
 def run(checkpoint: str, variants: list[str], recordings: list[Path], road_dir: Path,

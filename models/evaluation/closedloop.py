@@ -91,6 +91,14 @@ VIEW_LIMIT_M = 2.0              # camera farther than this from the driver's pat
 RESET_LIMIT_M = 0.8             # a road judge puts the car back at most this far from the driver's path
 SERVO_RETURN_DISTANCE_M = 10.0  # the road-centre servo's pure-pursuit distance (the labels' default)
 ROAD_MIN_CONFIDENCE = 0.5       # road estimates less sure than this are treated as unknown
+# The jump guard (--road-jump-guard): between two consecutive frames the driver's camera moves
+# sideways on the road by about its travel x sin(heading), and turns by at most its travel x
+# tan(25 deg) / wheelbase (0.16 rad in a frame at 30 mph). A truth that moves more than
+# JUMP_OFFSET_M beyond that, or turns more than JUMP_HEADING_RAD, has misread one side of the
+# jump; the rows within JUMP_GUARD_ROWS of it count as unknown.
+JUMP_OFFSET_M = 0.5
+JUMP_HEADING_RAD = 0.3
+JUMP_GUARD_ROWS = 5
 
 # The Unity car (Assets/1_SelfDrivingCar/Prefabs/Car.prefab): wheels at z +1.27 / -1.60 m over the
 # car's origin, the centre camera at z +1.0 m, track +-1.0 m.
@@ -120,6 +128,7 @@ class LoopConfig:
     half_track_m: float = UNITY_HALF_TRACK_M
     max_rows: int | None = None           # drive only the first rows of each recording
     road_min_confidence: float = ROAD_MIN_CONFIDENCE   # road truth below it counts as unknown
+    road_jump_guard: bool = False         # the rows around a jump of the truth no car could make count as unknown
     side_views: bool = False              # warp the nearest recorded camera (left, center, right), not always the center
 
 
@@ -204,11 +213,12 @@ class RoadTruth:
 
     @classmethod
     def from_poses(cls, poses: Sequence, ref: Reference, source: str = "road truth",
-                   min_confidence: float = 0.0) -> "RoadTruth":
+                   min_confidence: float = 0.0, jump_guard: bool = False) -> "RoadTruth":
         """From models.evaluation.road.RoadPose objects or models.evaluation.road.read_json dicts, in the reference's row
         order (a dict's `image`, if present, must name the row's center frame; entries past the
         reference's rows are ignored when it drives only the first rows); entries with a
-        confidence below min_confidence count as unknown."""
+        confidence below min_confidence count as unknown; with jump_guard, so do the rows around
+        a jump no car could make (jumps())."""
         if ref.max_rows and len(poses) > len(ref.rows):
             poses = poses[:len(ref.rows)]
         if len(poses) != len(ref.rows):
@@ -228,7 +238,29 @@ class RoadTruth:
                 if v is not None and math.isfinite(float(v)):
                     col[i] = float(v)
         cols["heading_rad"][np.isfinite(cols["offset_m"]) & ~np.isfinite(cols["heading_rad"])] = 0.0
-        return cls(cols["offset_m"], cols["heading_rad"], cols["road_width_m"])
+        truth = cls(cols["offset_m"], cols["heading_rad"], cols["road_width_m"])
+        if jump_guard:
+            for i in truth.jumps(ref):
+                lo, hi = max(0, i - JUMP_GUARD_ROWS), min(len(ref.rows), i + JUMP_GUARD_ROWS)
+                for col in (truth.offset_m, truth.heading_rad, truth.width_m):
+                    col[lo:hi] = np.nan
+        return truth
+
+    def jumps(self, ref: Reference) -> list[int]:
+        """Rows i whose truth moved from row i-1's (the same segment, both known) by more than
+        JUMP_OFFSET_M beyond the camera's travel x sin(mean heading), or turned by more than
+        JUMP_HEADING_RAD: a misread on one side (the recorded speed and frame times give the travel)."""
+        out = []
+        for i in range(1, len(ref.rows)):
+            dt = float(ref.dt_s[i - 1])
+            if dt <= 0 or not (self.known(i) and self.known(i - 1)):
+                continue
+            travel = ref.rows[i - 1].speed_mph * MPS_PER_MPH * dt
+            h0, h1 = float(self.heading_rad[i - 1]), float(self.heading_rad[i])
+            moved = float(self.offset_m[i] - self.offset_m[i - 1]) - travel * math.sin(0.5 * (h0 + h1))
+            if abs(moved) > JUMP_OFFSET_M or abs(h1 - h0) > JUMP_HEADING_RAD:
+                out.append(i)
+        return out
 
     def known(self, k: int) -> bool:
         return bool(np.isfinite(self.offset_m[k]))
@@ -385,6 +417,8 @@ class ClosedLoop:
         self.rear_pose = (0.0, 0.0)       # the same at the rear axle
         self.step_steering = 0.0          # the steering that follows the driver's path over this step exactly
         self.road_pose: tuple[float, float] | None = None   # the rear axle's (offset, heading) from the road centre
+        self.put_backs = 0     # times any drive put the car back (a policy with state restarts on a change)
+        self.view_warp = (0.0, 0.0, 0.0)  # the last view's (lateral m, forward m, yaw rad) from its recorded camera
         # the recorded cameras a view may be warped from, lateral m from the center one (+ right)
         self.source_offsets_m = {c: self.camera.camera_offset_m(c) for c in ("left", "center", "right")}
 
@@ -629,6 +663,7 @@ class ClosedLoop:
                   delta_m: float, wheel: float, steering: float) -> tuple[bool, bool, bool]:
         """Put the car where the judge wants it (delta_m past frame k), its wheel at `wheel` and the
         delayed commands at `steering`; the judge's _violations() there."""
+        self.put_backs += 1
         car.e, car.psi = self._reset_pose(judge, road, row, k, delta_m)
         car.actuator.reset(wheel)
         car.pending = [steering] * self.delay_frames
@@ -654,6 +689,7 @@ class ClosedLoop:
         pitch and yaw)."""
         lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
         source, source_m = self.view_source(row, lateral)
+        self.view_warp = (lateral - source_m, forward, yaw)
         rgb = frames.frame(k, source) if frames is not None else read_image(row.camera(source))
         return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
 
@@ -883,7 +919,8 @@ def evaluate_closed_loop(checkpoints, recordings, baselines=("zero", "bias"), bi
     if road is not None and len(road) != len(refs):
         raise ValueError(f"road truth for {len(road)} recordings, {len(refs)} given")
     truths = [None if road is None or road[i] is None else RoadTruth.from_poses(road[i], ref, f"road truth of {ref.name}",
-                                                                              config.road_min_confidence)
+                                                                              config.road_min_confidence,
+                                                                              config.road_jump_guard)
               for i, ref in enumerate(refs)]
     baseline_policies = {"zero": constant_policy(0.0), "bias": constant_policy(bias), "human": reference_policy(loop),
                          "road_servo": road_servo_policy(loop, servo_return_distance_m),
@@ -977,6 +1014,8 @@ def main(argv=None) -> int:
     p.add_argument("--servo-return-distance-m", type=float, default=SERVO_RETURN_DISTANCE_M)
     p.add_argument("--road-min-confidence", type=float, default=ROAD_MIN_CONFIDENCE,
                    help="road truth less confident than this counts as unknown")
+    p.add_argument("--road-jump-guard", action="store_true",
+                   help="the rows around a jump of the road truth that no car could make count as unknown")
     p.add_argument("--max-rows", type=int, default=None, help="drive only the first rows of each recording")
     p.add_argument("--offset-limit-m", type=float, default=OFFSET_LIMIT_M)
     p.add_argument("--heading-limit-rad", type=float, default=HEADING_LIMIT_RAD)
@@ -1001,7 +1040,8 @@ def main(argv=None) -> int:
     cfg = LoopConfig(offset_limit_m=args.offset_limit_m, heading_limit_rad=args.heading_limit_rad,
                      view_limit_m=args.view_limit_m, car=args.car, speed_mph=args.speed_mph,
                      control_period_s=1.0 / args.control_hz if args.control_hz else None, wheelbase_m=args.wheelbase_m,
-                     max_rows=args.max_rows, road_min_confidence=args.road_min_confidence, side_views=args.side_views)
+                     max_rows=args.max_rows, road_min_confidence=args.road_min_confidence, side_views=args.side_views,
+                     road_jump_guard=args.road_jump_guard)
 
     def compute():
         road = load_road(args.data, args.road_json, args.road_estimate)
