@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import write_results  # noqa: E402
+from benchmarks.road_validation import report  # noqa: E402
 from benchmarks.heldout_drivers import road_truth_path  # noqa: E402
 from models.core.preprocess import read_image  # noqa: E402
 from models.core.vehicle import corrective_steering  # noqa: E402
@@ -132,11 +132,7 @@ def main(argv=None) -> int:
     md = (
         f"Feed-forward, offset and heading slopes of each checkpoint's steering on the recorded frames "
         f"(benchmarks/feedforward_gain.py, every {args.every}th row with confident road truth):\n\n{text}\n")
-    if args.out:
-        write_results(Path(args.out), results, md)
-    else:
-        print(text)
-    return 0
+    return report(args.out, results, md, text)
 
 
 if __name__ == "__main__":

@@ -121,6 +121,16 @@ def write_results(out: Path, res: dict, md: str) -> None:
     print(md)
 
 
+def report(out: str | None, res, md: str, text: str) -> int:
+    """The end of a benchmark's main(): write_results to OUT.{json,md} when --out is given, else
+    print the table alone; exit status 0."""
+    if out:
+        write_results(Path(out), res, md)
+    else:
+        print(text)
+    return 0
+
+
 def run_recordings(res: dict, recs: list[str], measure, out: Path, markdown) -> None:
     """The per-recording benchmarks' loop: res["recordings"] gains measure(rec) for each recording
     (printed as it comes), res["seconds"] the time taken; then OUT.json and OUT.md (markdown(res))."""

@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import write_results  # noqa: E402
+from benchmarks.road_validation import report  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from models.evaluation.closedloop import ClosedLoop, LoopConfig, road_servo_policy  # noqa: E402
 from models.evaluation.road_curvature import road_curvature_steering  # noqa: E402
@@ -140,11 +140,7 @@ def main(argv=None) -> int:
         + (f" --road-curvature-m {args.road_curvature_m:g}: the road's curvature over {args.road_curvature_m:g} m"
            if args.road_curvature_m else "") + "), 10 mph, "
         f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
-    if args.out:
-        write_results(Path(args.out), rows, md)
-    else:
-        print(text)
-    return 0
+    return report(args.out, rows, md, text)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import write_results  # noqa: E402
+from benchmarks.road_validation import report  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from benchmarks.servo_feedforward_scale import judged_row, smoothed_feedforward  # noqa: E402
 from benchmarks.servo_feedforward_scale import table as ladder_table  # noqa: E402
@@ -104,11 +104,7 @@ def main(argv=None) -> int:
         f"noisy pose (benchmarks/servo_pose_noise.py, AR(1) errors, correlation {args.correlation_s:g} s, seed "
         f"{args.seed}, return distance {args.return_distance_m:g} m), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n"
         f"{text}\n")
-    if args.out:
-        write_results(Path(args.out), rows, md)
-    else:
-        print(text)
-    return 0
+    return report(args.out, rows, md, text)
 
 
 if __name__ == "__main__":

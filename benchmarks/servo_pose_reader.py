@@ -21,7 +21,7 @@ The same loop and judges as benchmarks/heldout_drivers.py --road-judges --side-v
 road truth cached by it; docs/closedloop.md, "A servo on the pose RoadNet reads".
 
     .venv/bin/python benchmarks/servo_pose_reader.py --data REC ... --road-dir data/road_truth_heldout_net3 \
-        --checkpoint checkpoints/laksnet.pt --out benchmarks/results/servo_pose_reader_whole
+        --max-rows 600 --checkpoint checkpoints/laksnet.pt --out benchmarks/results/servo_pose_reader_first600
 """
 from __future__ import annotations
 
@@ -35,10 +35,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import write_results  # noqa: E402
+from benchmarks.road_validation import report  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from benchmarks.servo_feedforward_scale import judged_row, smoothed_feedforward  # noqa: E402
 from benchmarks.servo_feedforward_scale import table as ladder_table  # noqa: E402
+from benchmarks.servo_pose_noise import SMOOTH_ROWS  # noqa: E402
 from models.core.preprocess import crop_resize  # noqa: E402
 from models.core.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering, corrective_steering  # noqa: E402
 from models.evaluation.camera import ViewSynthesizer  # noqa: E402
@@ -49,7 +50,6 @@ from models.evaluation.road_net import (NET_REFERENCE_SD_M, NET_UNKNOWN_SD_M, RO
                                         load_road_net, predict_model_images)
 
 POLICIES = ("pilot", "exact+smooth31", "roadnet+smooth31", "roadnet+pilot", "roadnet-kf+smooth31", "roadnet-kf+pilot")
-SMOOTH_ROWS = 31
 
 
 class CausalRoadFilter:
@@ -308,11 +308,7 @@ def main(argv=None) -> int:
     md = (f"The road-centre servo on the pose RoadNet reads from each view (benchmarks/servo_pose_reader.py"
           + (f", feed-forward checkpoint {args.checkpoint}" if args.checkpoint else "")
           + f"), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
-    if args.out:
-        write_results(Path(args.out), rows, md)
-    else:
-        print(text)
-    return 0
+    return report(args.out, rows, md, text)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.road_validation import write_results  # noqa: E402
+from benchmarks.road_validation import report  # noqa: E402
 from benchmarks.heldout_drivers import cached_loop_truth  # noqa: E402
 from models.evaluation.closedloop import ClosedLoop, LoopConfig, pilot_policy  # noqa: E402
 
@@ -127,11 +127,7 @@ def main(argv=None) -> int:
     md = (
         f"{args.checkpoint} with its steering changed after the model (benchmarks/steering_variants.py), 10 mph, "
         f"views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
-    if args.out:
-        write_results(Path(args.out), rows, md)
-    else:
-        print(text)
-    return 0
+    return report(args.out, rows, md, text)
 
 
 if __name__ == "__main__":
