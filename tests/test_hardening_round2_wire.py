@@ -156,14 +156,16 @@ def test_a_client_that_never_reads_is_closed_and_its_row_marked(server, fixture_
     # telemetries whose replies are never read (`{}`: not a bad packet, so not slowed down)
     burst = _masked(protocol.encode_event("telemetry", {}).encode()) * 200
     sent = 0
-    slow.settimeout(0.5)
+    pending = b""          # the rest of a burst cut short by the timeout, sent first next time: sendall
+    slow.settimeout(0.5)   # would lose count of it and leave half a frame followed by a new one
     deadline = time.monotonic() + 60
     with SimulatorClient(server.host, server.port, timeout_s=20) as sim:
         worst_s = 0.0
         while time.monotonic() < deadline:
             try:
-                slow.sendall(burst)
-                sent += 200
+                pending = pending or burst
+                pending = pending[slow.send(pending):]
+                sent += 0 if pending else 200
             except (socket.timeout, OSError):
                 pass                         # our own send buffer is full too: the server stopped reading
             t0 = time.monotonic()            # meanwhile a simulator is served as usual
