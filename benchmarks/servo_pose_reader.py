@@ -46,27 +46,22 @@ from models.evaluation.camera import ViewSynthesizer  # noqa: E402
 from models.evaluation.closedloop import (SERVO_RETURN_DISTANCE_M, ClosedLoop, LoopConfig,  # noqa: E402
                                           RecordingFrames, pilot_policy, road_servo_policy)
 from models.evaluation.road_filter import RoadFilter  # noqa: E402
-from models.evaluation.road_net import (NET_REFERENCE_SD_M, NET_UNKNOWN_SD_M, ROAD_NET_PREPROCESS,  # noqa: E402
-                                        load_road_net, predict_model_images)
+from models.evaluation.road_net import (NET_UNKNOWN_SD_M, ROAD_NET_PREPROCESS, load_road_net,  # noqa: E402
+                                        predict_model_images, reading_weight)
 
 POLICIES = ("pilot", "exact+smooth31", "roadnet+smooth31", "roadnet+pilot", "roadnet-kf+smooth31", "roadnet-kf+pilot")
 
 
 class CausalRoadFilter:
-    """The road estimator's time filter (models.evaluation.road_filter.RoadFilter, its settings)
-    run forward only, as a server could run it: state (camera offset m, heading rad from the road);
-    between steps the car moves by its own last command less the feed-forward (the road's curve as
-    the policy reads it), so the heading drifts only by what the policy steers off the curve; a
-    reading is the road centre's position `reference_m` ahead and the heading, weighed by RoadNet's
-    sd, gated at gate_sigma; after max_coast_s without an accepted reading, or when the car was put
-    back, it restarts on the next reading."""
+    """The road estimator's time filter (models.evaluation.road_filter.RoadFilter: its motion step,
+    reading step, gate and settings) run forward only, as a server could run it: state (camera
+    offset m, heading rad from the road); between steps the car moves by its own last command less
+    the feed-forward (the road's curve as the policy reads it), so the heading drifts only by what
+    the policy steers off the curve; after max_coast_s without an accepted reading, or when the car
+    was put back, it restarts on the next reading."""
 
-    def __init__(self, filt: RoadFilter, wheelbase_m: float):
-        self.f, self.L = filt, wheelbase_m
-        zr = filt.reference_m
-        self.H = np.array([[1.0, zr], [0.0, 1.0]])
-        self.H_inv = np.linalg.inv(self.H)
-        self.R0 = np.diag([filt.position_sd_m ** 2, filt.heading_sd_rad ** 2])
+    def __init__(self, filt: RoadFilter):
+        self.f = filt
         self.reset()
 
     def reset(self) -> None:
@@ -80,23 +75,17 @@ class CausalRoadFilter:
         if self.since_s > self.f.max_coast_s:
             self.reset()
             return
-        turn = v_mps * dt_s * (_tan_steer(command) - _tan_steer(feedforward)) / self.L
-        F = np.array([[1.0, v_mps * dt_s * math.cos(self.x[1])], [0.0, 1.0]])
-        self.x = np.array([self.x[0] + v_mps * dt_s * math.sin(self.x[1]), self.x[1] + turn])
-        self.P = F @ self.P @ F.T + np.diag([(self.f.drift_m_per_s * dt_s) ** 2, (self.f.turn_rad_per_s * dt_s) ** 2])
+        off_curve_rad = math.atan(_tan_steer(command) - _tan_steer(feedforward))
+        self.x, self.P, _ = self.f.predict(self.x, self.P, v_mps, dt_s, off_curve_rad)
 
     def update(self, offset_m: float, heading_rad: float, weight: float, travel_m: float) -> None:
-        y = np.array([offset_m + self.f.reference_m * heading_rad, heading_rad])
-        R = self.R0 / max(weight, 0.1)
         if self.x is None:
-            self.x, self.P, self.since_s = self.H_inv @ y, self.H_inv @ R @ self.H_inv.T, 0.0
+            self.x, self.P = self.f.start(offset_m, heading_rad, weight)
+            self.since_s = 0.0
             return
-        R = R * max(1.0, self.f.independent_m / max(travel_m, 1e-3))
-        r = y - self.H @ self.x
-        S = self.H @ self.P @ self.H.T + R
-        if float(r @ np.linalg.solve(S, r)) <= self.f.gate_sigma ** 2:
-            K = self.P @ self.H.T @ np.linalg.inv(S)
-            self.x, self.P, self.since_s = self.x + K @ r, (np.eye(2) - K @ self.H) @ self.P, 0.0
+        self.x, self.P, accepted = self.f.correct(self.x, self.P, offset_m, heading_rad, weight, travel_m)
+        if accepted:
+            self.since_s = 0.0
 
 
 def _tan_steer(steering: float) -> float:
@@ -173,19 +162,27 @@ def reader_servo_policy(loop: ClosedLoop, read, feedforward, log: ReadingLog,
         unsure = bool(sd_off > NET_UNKNOWN_SD_M)
         log.add(loop, float(off), float(hdg), unsure)
         ff = feedforward(view, row, float(off), float(hdg))
-        if unsure:
-            return clamp_steering(ff)
-        rear = float(off) - loop.camera_m * math.sin(float(hdg))
-        return corrective_steering(ff, rear, float(hdg), loop.wheelbase_m, return_distance_m)
+        return _servo_steering(loop, ff, None if unsure else (float(off), float(hdg)), return_distance_m)
     return policy
+
+
+def _servo_steering(loop: ClosedLoop, feedforward: float, camera_pose: tuple[float, float] | None,
+                    return_distance_m: float) -> float:
+    """The feed-forward plus the pure pursuit back to the road centre from the rear axle's offset
+    that the camera's (offset m, heading rad) implies; the feed-forward alone without a pose."""
+    if camera_pose is None:
+        return clamp_steering(feedforward)
+    off, hdg = camera_pose
+    return corrective_steering(feedforward, off - loop.camera_m * math.sin(hdg), hdg, loop.wheelbase_m, return_distance_m)
 
 
 def filtered_reader_servo_policy(loop: ClosedLoop, read, feedforward, log: ReadingLog, v_mps: float,
                                  dt_s: float, return_distance_m: float = SERVO_RETURN_DISTANCE_M):
     """reader_servo_policy with RoadNet's readings through CausalRoadFilter: the servo steers back
-    on the filtered pose (the feed-forward alone until the filter has one). The feed-forward is
-    computed on the view re-centred by the filtered pose."""
-    kf = CausalRoadFilter(RoadFilter(wheelbase_m=loop.wheelbase_m), loop.wheelbase_m)
+    on the filtered pose (the feed-forward alone until the filter has one). feedforward gets the
+    filtered pose (RoadNet's own reading until the filter has one): centred_pilot_feedforward
+    re-centres the view by it, the driver's average ignores it."""
+    kf = CausalRoadFilter(RoadFilter(wheelbase_m=loop.wheelbase_m))
     state = {"put_backs": loop.put_backs, "command": None, "ff": 0.0}
 
     def policy(view, row) -> float:
@@ -196,15 +193,12 @@ def filtered_reader_servo_policy(loop: ClosedLoop, read, feedforward, log: Readi
             kf.predict(v_mps, dt_s, state["command"], state["ff"])
         off, hdg, sd_off = read(view)
         if sd_off <= NET_UNKNOWN_SD_M:
-            kf.update(float(off), float(hdg), min(1.0, (NET_REFERENCE_SD_M / max(float(sd_off), 1e-3)) ** 2), v_mps * dt_s)
+            kf.update(float(off), float(hdg), reading_weight(float(sd_off)), v_mps * dt_s)
         known = kf.x is not None
         f_off, f_hdg = (float(kf.x[0]), float(kf.x[1])) if known else (float(off), float(hdg))
         log.add(loop, f_off, f_hdg, not known)
         ff = feedforward(view, row, f_off, f_hdg)
-        if known:
-            out = corrective_steering(ff, f_off - loop.camera_m * math.sin(f_hdg), f_hdg, loop.wheelbase_m, return_distance_m)
-        else:
-            out = clamp_steering(ff)
+        out = _servo_steering(loop, ff, (f_off, f_hdg) if known else None, return_distance_m)
         state.update(command=out, ff=ff)
         return out
     return policy

@@ -101,7 +101,7 @@ def test_roadnet_reads_a_real_view_and_its_shifts_with_the_loops_signs():
 
 
 def test_the_causal_filter_averages_noisy_readings_gates_an_outlier_and_restarts():
-    kf = CausalRoadFilter(RoadFilter(), 2.87)
+    kf = CausalRoadFilter(RoadFilter())
     rng = np.random.default_rng(0)
     raw, filtered = [], []
     for _ in range(300):                       # a car holding 0.5 m right, straight along the road

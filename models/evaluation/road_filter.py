@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -52,6 +53,19 @@ class RoadFilter:
     ambiguity_rows: int = 10            # rows each side over which rejected readings are counted
     ambiguity_gain: float = 4.0         # sd *= 1 + gain * (share of readings there the filter rejected)
 
+    @cached_property
+    def _H(self) -> np.ndarray:
+        """state (camera offset m, heading rad) -> reading (the centre's position reference_m ahead, heading)."""
+        return np.array([[1.0, self.reference_m], [0.0, 1.0]])
+
+    @cached_property
+    def _H_inv(self) -> np.ndarray:
+        return np.linalg.inv(self._H)
+
+    @cached_property
+    def _R0(self) -> np.ndarray:
+        return np.diag([self.position_sd_m ** 2, self.heading_sd_rad ** 2])
+
     def _Q(self, dt: float) -> np.ndarray:
         return np.diag([(self.drift_m_per_s * dt) ** 2, (self.turn_rad_per_s * dt) ** 2])
 
@@ -60,6 +74,38 @@ class RoadFilter:
         F = np.array([[1.0, v * dt * math.cos(x[1])], [0.0, 1.0]])
         return np.array([x[0] + v * dt * math.sin(x[1]), x[1] + v * dt * math.tan(steer) / self.wheelbase_m]), F
 
+    def predict(self, x: np.ndarray, P: np.ndarray, v_mps: float, dt_s: float, steer_rad: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The motion step: (state, covariance, motion Jacobian) after dt_s at v_mps with the front
+        wheels at steer_rad (relative to the road's own curve, which the process noise covers)."""
+        x, F = self._step(x, v_mps, dt_s, steer_rad)
+        return x, F @ P @ F.T + self._Q(dt_s), F
+
+    def _reading(self, offset_m: float, heading_rad: float, weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """A reading as the filter sees it, (position ahead, heading), and its noise: weights (0..1)
+        divide the variance."""
+        return (np.array([offset_m + self.reference_m * heading_rad, heading_rad]),
+                self._R0 / max(float(weight), 0.1))
+
+    def start(self, offset_m: float, heading_rad: float, weight: float) -> tuple[np.ndarray, np.ndarray]:
+        """(state, covariance) of a run that starts on this reading."""
+        y, Rm = self._reading(offset_m, heading_rad, weight)
+        return self._H_inv @ y, self._H_inv @ Rm @ self._H_inv.T
+
+    def correct(self, x: np.ndarray, P: np.ndarray, offset_m: float, heading_rad: float, weight: float,
+                travel_m: float) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The reading step: (state, covariance, accepted). travel_m since the previous reading
+        caps how much a repeated view counts (independent_m); beyond gate_sigma it is rejected."""
+        y, Rm = self._reading(offset_m, heading_rad, weight)
+        H = self._H
+        Rm = Rm * max(1.0, self.independent_m / max(travel_m, 1e-3))
+        r = y - H @ x
+        S = H @ P @ H.T + Rm
+        if float(r @ np.linalg.solve(S, r)) > self.gate_sigma ** 2:
+            return x, P, False
+        K = P @ H.T @ np.linalg.inv(S)
+        return x + K @ r, (np.eye(2) - K @ H) @ P, True
+
     def smooth(self, offsets_m: np.ndarray, headings_rad: np.ndarray, weights: np.ndarray,
                speeds_mps: np.ndarray, steer_rad: np.ndarray, dts_s: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -67,10 +113,6 @@ class RoadFilter:
         the frame was unknown; weights (0..1, the reading's own confidence) divide its variance;
         dts_s[i] is the time from row i-1 to row i."""
         n = len(offsets_m)
-        zr = self.reference_m
-        H = np.array([[1.0, zr], [0.0, 1.0]])           # state -> (position ahead, heading)
-        H_inv = np.linalg.inv(H)
-        R0 = np.diag([self.position_sd_m ** 2, self.heading_sd_rad ** 2])
         xf: list = [None] * n
         Pf: list = [None] * n
         xp: list = [None] * n
@@ -88,24 +130,17 @@ class RoadFilter:
                 if since > self.max_coast_s:
                     x = P = None
                 else:
-                    x, Fs[i] = self._step(x, v, dt, float(steer_rad[i]))
-                    P = Fs[i] @ P @ Fs[i].T + self._Q(dt)
+                    x, P, Fs[i] = self.predict(x, P, v, dt, float(steer_rad[i]))
                     xp[i], Pp[i] = x, P
             if math.isfinite(offsets_m[i]):
-                y = np.array([offsets_m[i] + zr * headings_rad[i], headings_rad[i]])
-                Rm = R0 / max(float(weights[i]), 0.1)
                 if x is None:
-                    x, P = H_inv @ y, H_inv @ Rm @ H_inv.T
+                    x, P = self.start(offsets_m[i], headings_rad[i], weights[i])
                     since, segment, accepted[i] = 0.0, segment + 1, True
                     xp[i] = None
                 else:
-                    Rm = Rm * max(1.0, self.independent_m / max(v * dt, 1e-3))
-                    r = y - H @ x
-                    S = H @ P @ H.T + Rm
-                    if float(r @ np.linalg.solve(S, r)) <= self.gate_sigma ** 2:
-                        K = P @ H.T @ np.linalg.inv(S)
-                        x, P = x + K @ r, (np.eye(2) - K @ H) @ P
-                        since, accepted[i] = 0.0, True
+                    x, P, accepted[i] = self.correct(x, P, offsets_m[i], headings_rad[i], weights[i], v * dt)
+                    if accepted[i]:
+                        since = 0.0
             if x is not None:
                 xf[i], Pf[i], seg[i] = x, P, segment
         xs, Ps = list(xf), list(Pf)

@@ -227,8 +227,14 @@ def read_frames_net(frames, model: RoadNet) -> list[tuple[float, float, float | 
         if sd_off > NET_UNKNOWN_SD_M:
             continue
         out[i] = (float(off), float(hdg), round(float(width), 2) if math.isfinite(width) else None,
-                  float(min(1.0, (NET_REFERENCE_SD_M / max(sd_off, 1e-3)) ** 2)))
+                  reading_weight(sd_off))
     return out
+
+
+def reading_weight(sd_offset_m: float) -> float:
+    """A reading's weight in the time filter, from RoadNet's predicted offset sd:
+    (NET_REFERENCE_SD_M / sd)^2, at most 1 (its confidence in read_frames_net)."""
+    return float(min(1.0, (NET_REFERENCE_SD_M / max(sd_offset_m, 1e-3)) ** 2))
 
 
 # --- training -------------------------------------------------------------------------------------
