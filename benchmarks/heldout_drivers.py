@@ -194,6 +194,29 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float, jump_guar
                    f"{three('driver_path')} | {three('road_centre')} | "
                    f"{j['road_departure']['interventions_per_km']:.1f} / {first} | {j['road_departure']['fallback_frames']} | "
                    f"{_rule_itself_cell(r)} |")
+    trace = departure_trace(rows)
+    return "\n".join(out) + "\n" + (f"\n{trace}" if trace else "")
+
+
+def departure_trace(rows: list[dict]) -> str:
+    """With --trace-interventions: every wheel over a known edge (the road-departure judge's own
+    rule), with where the car and the driver were; "" without traced events."""
+    events = [(r["recording"], r["label"], ev) for r in rows
+              for ev in r["judges"].get("road_departure", {}).get("intervention_events", []) if ev["kind"] == "rule"]
+    if not events:
+        return ""
+    out = ["Each wheel over a known edge (--trace-interventions): the axle farthest out, its offset from the road "
+           "centre, the driver's own pose there (the same axle of the recorded car), the edge (half the road's width "
+           "less half the track), and how many steps before the judge's rule had switched between the driver's path "
+           "and the road truth (truth appeared or vanished):", "",
+           "| recording | policy | frame | time s | car's axle from the road centre m | driver's m | edge m | "
+           "driver over the edge too | steps since the rule switched |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for rec, label, ev in sorted(events, key=lambda e: (e[0], e[1], e[2]["frame"])):
+        over = abs(ev["driver_road_offset_m"]) > ev["limit_m"]
+        out.append(f"| {rec} | {label} | {ev['frame']} | {ev['time_s']:.1f} | {ev['car_road_offset_m']:+.2f} | "
+                   f"{ev['driver_road_offset_m']:+.2f} | {ev['limit_m']:.2f} | {'yes' if over else 'no'} | "
+                   f"{ev['steps_since_switch']} |")
     return "\n".join(out) + "\n"
 
 
@@ -273,7 +296,7 @@ def road_judges(args, estimator: dict) -> int:
     old = json.loads(Path(args.old).read_text()) if args.old and Path(args.old).exists() else []
     rows: list[dict] = json.loads(out.with_suffix(".json").read_text())["rows"] if args.add else []
     cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views,
-                     road_jump_guard=args.road_jump_guard)
+                     road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions)
     items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
     timing: dict[str, float] = {}
     from models.core.pilot import Pilot
@@ -354,6 +377,9 @@ def main() -> int:
     ap.add_argument("--road-jump-guard", action="store_true",
                     help="--road-judges: the rows around a jump of the road truth no car could make count as unknown "
                          "(models.evaluation.closedloop.RoadTruth.jumps)")
+    ap.add_argument("--trace-interventions", action="store_true",
+                    help="--road-judges: each intervention's frame and circumstances in OUT.json, and a table of "
+                         "every wheel over a known edge in OUT.md")
     ap.add_argument("--diagnose-servo", action="store_true",
                     help="why the road-centre servo leaves the road on the cached estimates (see diagnose_servo)")
     ap.add_argument("--render", metavar="JSON",

@@ -301,6 +301,36 @@ def test_a_driver_off_the_road_centre_is_judged_by_the_road_not_by_the_driver(lo
     assert start_off.interventions == 0 and start_off.mean_abs_road_offset_m == pytest.approx(0.7, abs=0.05)
 
 
+def test_a_traced_departure_says_where_the_car_and_the_driver_were(loop10):
+    """--trace-interventions: the driver drifts 1.5 m right on a 4.5 m road (a wheel 0.25 m over
+    its edge): the replayed driver's one departure is traced as the judge's own rule, the car's axle
+    and the driver's own at the same offset, past the 1.25 m edge; where the road is unknown the
+    events are the driver's-path rule. Untraced drives carry no events."""
+    traced = ClosedLoop(config=LoopConfig(speed_mph=10.0, trace_interventions=True))
+    ref = prepare_reference(FIX / "lake_a_40")
+    narrow = _truth(ref, 0.0, width_m=4.5)
+    narrow.offset_m[:] = np.clip((np.arange(len(ref.rows)) - 10) / 15.0, 0.0, 1.0) * 1.5
+    human = reference_policy(traced)
+    r = traced.drive(human, ref, "human", views=False, judge="road_departure", road=narrow)
+    assert r.interventions == 1 and len(r.intervention_events) == 1
+    ev = r.intervention_events[0]
+    assert ev["kind"] == "rule" and ev["frame"] == r.intervention_frames[0]
+    assert ev["limit_m"] == pytest.approx(1.25) and ev["car_road_offset_m"] > 1.25
+    assert ev["driver_road_offset_m"] == pytest.approx(ev["car_road_offset_m"], abs=0.05)
+    assert r.judge_summary()["intervention_events"] == r.intervention_events
+    untraced = loop10.drive(reference_policy(loop10), ref, "human", views=False, judge="road_departure", road=narrow)
+    assert untraced.interventions == 1 and untraced.intervention_events == []
+    assert "intervention_events" not in untraced.judge_summary()
+    curve = prepare_reference(FIX / "jungle_curve_120")
+    half = _truth(curve, 0.0, width_m=40.0)
+    half.offset_m[60:] = np.nan
+    drift = traced.drive(lambda view, row: row.steering + 0.15, curve, "drift", views=False,
+                         judge="road_departure", road=half)
+    kinds = [e["kind"] for e in drift.intervention_events]
+    assert len(kinds) == drift.interventions and kinds.count("fallback") == drift.fallback_interventions > 0
+    assert all(e["car_road_offset_m"] is None for e in drift.intervention_events if e["kind"] == "fallback")
+
+
 def test_the_road_offset_minds_the_lever_arm_from_camera_to_axles(loop10):
     ref = prepare_reference(FIX / "lake_a_40")
     truth = _truth(ref, 0.0, heading_rad=0.05)          # camera on the centre line, yawed right of the road

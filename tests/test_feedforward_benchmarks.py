@@ -134,6 +134,17 @@ def test_the_held_out_table_splits_the_judges_by_track():
     assert "| m | jungle | 0.50 | 10.0 | 6.0 | 8.0 | 2.0 | 4.0 |" in text
     assert "| 4.0 / 92 |" in text                                          # lake_w_150: 8 in 2 km, 8 x 6 s of 600 s
     assert "| 0.67 / 1.33 / 0.67 |" in text                              # all tracks: 3 edge, 6 rule, 3 view in 4.5 km
+    assert "wheel over a known edge (--trace-interventions)" not in text
+    # traced: only the departure judge's own rule is listed, with whether the driver was over the edge too
+    ev = {"time_s": 12.34, "steps_since_switch": 3, "car_road_offset_m": -2.9, "limit_m": 2.75}
+    rows[0]["judges"]["road_departure"]["intervention_events"] = [
+        {**ev, "frame": 40, "kind": "rule", "driver_road_offset_m": -2.8},
+        {**ev, "frame": 50, "kind": "fallback", "car_road_offset_m": None, "driver_road_offset_m": None},
+        {**ev, "frame": 30, "kind": "rule", "driver_road_offset_m": 1.0}]
+    traced = road_markdown(rows, [], 10.0).split("(--trace-interventions)")[1]
+    assert traced.count("| lake_w_150 | m |") == 2
+    assert traced.index("| lake_w_150 | m | 30 | 12.3 | -2.90 | +1.00 | 2.75 | no | 3 |") < \
+        traced.index("| lake_w_150 | m | 40 | 12.3 | -2.90 | -2.80 | 2.75 | yes | 3 |")
 
 
 def test_the_servos_pose_error_has_the_asked_size_and_memory():

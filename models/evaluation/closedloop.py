@@ -130,6 +130,7 @@ class LoopConfig:
     road_min_confidence: float = ROAD_MIN_CONFIDENCE   # road truth below it counts as unknown
     road_jump_guard: bool = False         # the rows around a jump of the truth no car could make count as unknown
     side_views: bool = False              # warp the nearest recorded camera (left, center, right), not always the center
+    trace_interventions: bool = False     # each counted intervention's circumstances in LoopResult.intervention_events
 
 
 @dataclass
@@ -331,6 +332,7 @@ class LoopResult:
     held_steps: int = 0                   # steps after a reset that could not bring the car inside the rule
     mean_abs_road_offset_m: float | None = None   # the car's centre from the road centre, where known
     fallback_interventions: int = 0       # road judges: interventions by the driver's-path rule, where the road was unknown
+    intervention_events: list[dict] = field(default_factory=list)   # LoopConfig.trace_interventions: ClosedLoop._event
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -349,11 +351,14 @@ class LoopResult:
         return self.interventions - self.view_limit_resets - self.fallback_interventions
 
     def judge_summary(self) -> dict:
+        """The judge's numbers; with LoopConfig.trace_interventions also its intervention_events
+        (the key is there only where the drive had an event)."""
         d = self.to_dict()
-        return {k: d[k] for k in ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
-                                  "first_intervention_s", "fallback_frames", "view_limit_resets", "view_heading_resets",
-                                  "held_steps", "fallback_interventions",
-                                  "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames")}
+        keys = ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
+                "first_intervention_s", "fallback_frames", "view_limit_resets", "view_heading_resets",
+                "held_steps", "fallback_interventions",
+                "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames")
+        return {k: d[k] for k in keys + (("intervention_events",) if self.intervention_events else ())}
 
 
 @dataclass
@@ -367,6 +372,7 @@ class _LoopCar:
     pending: list[float] = field(default_factory=list)
     held: bool = False
     was_fallback: bool = False
+    steps_since_switch: int = 0          # judged steps since the rule last switched (truth appeared or vanished)
 
 
 @dataclass
@@ -386,6 +392,7 @@ class _Tally:
     view_heading_resets: int = 0
     held_steps: int = 0
     fallback_interventions: int = 0
+    events: list[dict] = field(default_factory=list)      # with LoopConfig.trace_interventions
 
 
 class ClosedLoop:
@@ -723,7 +730,9 @@ class ClosedLoop:
         rule, view_lost, fell_back = self._violations(judge, road, row2, k2, d2, car.e, car.psi)
         if fell_back:
             tally.fallback.add(k2)
-        if fell_back != car.was_fallback and rule and not view_lost:
+        switched = fell_back != car.was_fallback
+        car.steps_since_switch = 0 if switched else car.steps_since_switch + 1
+        if switched and rule and not view_lost:
             car.held = True                  # the rule switched under the car (truth appeared or vanished)
         car.was_fallback = fell_back
         if car.held and not rule:
@@ -735,9 +744,36 @@ class ClosedLoop:
                 tally.view_resets += int(view_lost and not rule)
                 tally.view_heading_resets += int(view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad)
                 tally.fallback_interventions += int(fell_back and rule)
+                if self.config.trace_interventions:
+                    kind = "fallback" if fell_back and rule else "rule" if rule else "view"
+                    tally.events.append(self._event(tally, car, judge, road, k2, d2, kind))
             car.held = self._put_back(car, judge, road, row2, k2, d2, human_wheel, steering)[0]
         elif car.held:
             tally.held_steps += 1
+
+    def _event(self, tally: "_Tally", car: "_LoopCar", judge: str, road: RoadTruth | None, k: int,
+               delta_m: float, kind: str) -> dict:
+        """One counted intervention, for a trace: the recorded frame and time; `kind` "rule" (the
+        judge's own rule where its truth was known), "fallback" (the driver's 1 m rule where the
+        road was unknown) or "view" (the view could not follow); the steps since the rule last
+        switched between the driver's path and the road truth; the car's centre from the driver's
+        path and its heading there; and, on a road judge with truth, the judged point's offset from
+        the road centre (the centre; on road_departure, the axle farthest out), the same point of
+        the driver's own recorded pose, and the rule's limit (offset_limit_m, or the road's half
+        width less half_track_m)."""
+        def r(v):
+            return None if v is None else round(float(v), 3)
+        ev = {"frame": k, "time_s": r(tally.elapsed), "kind": kind, "steps_since_switch": car.steps_since_switch,
+              "car_path_offset_m": r(car.e + self.centre_m * math.sin(car.psi)), "car_heading_rad": r(car.psi),
+              "car_road_offset_m": None, "driver_road_offset_m": None, "limit_m": self.config.offset_limit_m}
+        if self._has_truth(judge, road, k):
+            points = (self.centre_m,) if judge == "road_centre" else self.axles_m
+            car_off = max((self.road_offset_m(road, k, delta_m, car.e, car.psi, a) for a in points), key=abs)
+            driver_off = max((self.road_offset_m(road, k, delta_m, 0.0, 0.0, a) for a in points), key=abs)
+            limit = (self.config.offset_limit_m if judge == "road_centre"
+                     else 0.5 * float(road.width_m[k]) - self.config.half_track_m)
+            ev.update(car_road_offset_m=r(car_off), driver_road_offset_m=r(driver_off), limit_m=r(limit))
+        return ev
 
     def _result(self, tally: "_Tally", name: str, ref: Reference, st: Steps, judge: str,
                 seconds: float) -> LoopResult:
@@ -756,7 +792,7 @@ class ClosedLoop:
             interventions_per_km=n / (distance / 1000.0) if distance > 0 else 0.0,
             fallback_frames=len(tally.fallback), view_limit_resets=tally.view_resets,
             view_heading_resets=tally.view_heading_resets, held_steps=tally.held_steps,
-            fallback_interventions=tally.fallback_interventions,
+            fallback_interventions=tally.fallback_interventions, intervention_events=tally.events,
             mean_abs_road_offset_m=tally.road_sum / tally.road_time if tally.road_time > 0 else None)
 
     def drive_judged(self, policy: Policy, ref: Reference, name: str = "", road: RoadTruth | None = None,
@@ -1016,6 +1052,9 @@ def main(argv=None) -> int:
                    help="road truth less confident than this counts as unknown")
     p.add_argument("--road-jump-guard", action="store_true",
                    help="the rows around a jump of the road truth that no car could make count as unknown")
+    p.add_argument("--trace-interventions", action="store_true",
+                   help="in --json, each judge's intervention_events: frame, kind, the car's and the driver's "
+                        "offsets from the road centre, the rule's limit")
     p.add_argument("--max-rows", type=int, default=None, help="drive only the first rows of each recording")
     p.add_argument("--offset-limit-m", type=float, default=OFFSET_LIMIT_M)
     p.add_argument("--heading-limit-rad", type=float, default=HEADING_LIMIT_RAD)
@@ -1041,7 +1080,7 @@ def main(argv=None) -> int:
                      view_limit_m=args.view_limit_m, car=args.car, speed_mph=args.speed_mph,
                      control_period_s=1.0 / args.control_hz if args.control_hz else None, wheelbase_m=args.wheelbase_m,
                      max_rows=args.max_rows, road_min_confidence=args.road_min_confidence, side_views=args.side_views,
-                     road_jump_guard=args.road_jump_guard)
+                     road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions)
 
     def compute():
         road = load_road(args.data, args.road_json, args.road_estimate)
