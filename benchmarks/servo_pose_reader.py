@@ -97,9 +97,12 @@ class ReadingLog:
     heading rad), and how many steps it was unsure of."""
 
     WARP_BINS_M = (0.0, 0.5, 1.0, 2.0, math.inf)    # |lateral warp| of the view from its recorded camera
+    FORWARD_BINS_M = (-math.inf, 0.25, 0.5, 1.0, math.inf)  # forward warp (the car is ahead of the frame it sees)
+    YAW_BINS_RAD = (0.0, 0.05, 0.1, 0.2, math.inf)    # |yaw warp|
 
     def __init__(self):
         self.offset_err, self.heading_err, self.warp_m, self.steps, self.unsure = [], [], [], 0, 0
+        self.forward_m, self.yaw_rad = [], []
 
     def add(self, loop: ClosedLoop, offset_m: float, heading_rad: float, unsure: bool) -> None:
         self.steps += 1
@@ -109,11 +112,15 @@ class ReadingLog:
             self.offset_err.append(offset_m - (rear + loop.camera_m * math.sin(heading)))
             self.heading_err.append(heading_rad - heading)
             self.warp_m.append(abs(loop.view_warp[0]))
+            self.forward_m.append(loop.view_warp[1])
+            self.yaw_rad.append(abs(loop.view_warp[2]))
 
     def extend(self, other: "ReadingLog") -> None:
         self.offset_err += other.offset_err
         self.heading_err += other.heading_err
         self.warp_m += other.warp_m
+        self.forward_m += other.forward_m
+        self.yaw_rad += other.yaw_rad
         self.steps += other.steps
         self.unsure += other.unsure
 
@@ -126,13 +133,18 @@ class ReadingLog:
                 "reader_offset_err_median_m": q(off, 50), "reader_offset_err_p90_m": q(off, 90),
                 "reader_offset_bias_m": round(float(np.mean(self.offset_err)), 3) if len(off) else None,
                 "reader_heading_err_median_rad": q(hdg, 50), "reader_heading_err_p90_rad": q(hdg, 90),
-                "reader_by_warp": self.by_warp()}
+                "reader_by_warp": self.by_warp(),
+                "reader_by_forward_warp": self.by_warp(self.forward_m, self.FORWARD_BINS_M),
+                "reader_by_yaw_warp": self.by_warp(self.yaw_rad, self.YAW_BINS_RAD)}
 
-    def by_warp(self) -> list[dict]:
-        """The offset and heading errors per band of the view's lateral warp: what the warp costs."""
-        warp, off, hdg = np.array(self.warp_m), np.abs(self.offset_err), np.abs(self.heading_err)
+    def by_warp(self, values=None, bins=None) -> list[dict]:
+        """The offset and heading errors per band of the view's warp from its recorded camera
+        (default: |lateral| m; or the forward or |yaw| warps): what the warp costs."""
+        values = self.warp_m if values is None else values
+        bins = self.WARP_BINS_M if bins is None else bins
+        warp, off, hdg = np.array(values), np.abs(self.offset_err), np.abs(self.heading_err)
         out = []
-        for lo, hi in zip(self.WARP_BINS_M[:-1], self.WARP_BINS_M[1:]):
+        for lo, hi in zip(bins[:-1], bins[1:]):
             sel = (warp >= lo) & (warp < hi)
             if sel.any():
                 out.append({"warp_from_m": lo, "warp_to_m": hi, "steps": int(sel.sum()),
@@ -275,14 +287,16 @@ def table(rows: list[dict]) -> str:
             reads.append(f"| {r['recording']} | {r['policy']} | {r['reader_unsure_pct']} | {r['reader_offset_err_median_m']} / "
                          f"{r['reader_offset_err_p90_m']} | {r['reader_offset_bias_m']} | "
                          f"{r['reader_heading_err_median_rad']} / {r['reader_heading_err_p90_rad']} |")
-    warps = ["", "By the view's lateral warp from its recorded camera (all recordings of a track; steps of both judges' drives):", "",
-             "| track | policy | warp m | steps | \\|offset error\\| median / p90 m | \\|heading error\\| median / p90 rad |",
+    warps = ["", "By the view's warp from its recorded camera, lateral, forward and yaw (all recordings of a track; steps of both judges' drives):", "",
+             "| track | policy | warp | steps | \\|offset error\\| median / p90 m | \\|heading error\\| median / p90 rad |",
              "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        for b in r.get("reader_by_warp", []) if r.get("pooled") else []:
-            warps.append(f"| {r['track']} | {r['policy']} | {b['warp_from_m']:g}–{b['warp_to_m']:g} | {b['steps']} | "
-                         f"{b['offset_err_median_m']} / {b['offset_err_p90_m']} | "
-                         f"{b['heading_err_median_rad']} / {b['heading_err_p90_rad']} |")
+        for key, what in (("reader_by_warp", "lateral m"), ("reader_by_forward_warp", "forward m"),
+                          ("reader_by_yaw_warp", "yaw rad")):
+            for b in r.get(key, []) if r.get("pooled") else []:
+                warps.append(f"| {r['track']} | {r['policy']} | {what} {b['warp_from_m']:g}–{b['warp_to_m']:g} | {b['steps']} | "
+                             f"{b['offset_err_median_m']} / {b['offset_err_p90_m']} | "
+                             f"{b['heading_err_median_rad']} / {b['heading_err_p90_rad']} |")
     return text + "\n\n" + "\n".join(reads[1:] + warps)
 
 
