@@ -133,13 +133,16 @@ def _edge_and_fallback(rows: list[dict], km: float, digits: int = 2) -> tuple[fl
     return edge / km, f"{fallback / km:.{digits}f}" if known else "n/a"
 
 
-def road_markdown(rows: list[dict], old: list[dict], speed_mph: float, jump_guard: bool = False) -> str:
+def road_markdown(rows: list[dict], old: list[dict], speed_mph: float, jump_guard: bool = False,
+                  min_confidence: float | None = None) -> str:
     """Per recording and policy: the recorded-speed number of the earlier loop beside the three
     judges at speed_mph; a summary over all recordings first (interventions per km of the whole
     distance)."""
     old_by = {(r["label"], r["recording"]): r for r in old}
     labels = list(dict.fromkeys(r["label"] for r in rows))
     guard = " --road-jump-guard: the rows around a jump of the road truth no car could make count as unknown" if jump_guard else ""
+    if min_confidence is not None and min_confidence != LoopConfig.road_min_confidence:
+        guard += f"; --road-min-confidence {min_confidence:g}: truth less confident counts as unknown"
     out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges{guard}); "
            "interventions per km over all recordings:", "",
            "| policy | km | driver's path per km | road centre per km | road departures per km | "
@@ -296,7 +299,8 @@ def road_judges(args, estimator: dict) -> int:
     old = json.loads(Path(args.old).read_text()) if args.old and Path(args.old).exists() else []
     rows: list[dict] = json.loads(out.with_suffix(".json").read_text())["rows"] if args.add else []
     cfg = LoopConfig(speed_mph=args.speed_mph, max_rows=args.max_rows, side_views=args.side_views,
-                     road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions)
+                     road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions,
+                     road_min_confidence=args.road_min_confidence)
     items = [(label or path, path) for label, _, path in (c.rpartition("=") for c in args.checkpoint)]
     timing: dict[str, float] = {}
     from models.core.pilot import Pilot
@@ -328,9 +332,11 @@ def road_judges(args, estimator: dict) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps({"speed_mph": args.speed_mph, "max_rows": args.max_rows,
                                                         "road_jump_guard": args.road_jump_guard,
+                                                        "road_min_confidence": args.road_min_confidence,
                                                         "road_estimate_s": timing,
                                                         "rows": rows}, indent=1, allow_nan=False) + "\n")
-        out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph, args.road_jump_guard))
+        out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph, args.road_jump_guard,
+                                                        args.road_min_confidence))
     print(out.with_suffix(".md").read_text())
     return 0
 
@@ -345,7 +351,8 @@ def render(path: Path, out: Path, old_path: str | None) -> int:
     speed = data["speed_mph"] if isinstance(data, dict) else rows[0].get("speed_mph")
     old = json.loads(Path(old_path).read_text()) if old_path and Path(old_path).exists() else []
     guard = bool(data.get("road_jump_guard")) if isinstance(data, dict) else False
-    out.with_suffix(".md").write_text(road_markdown(rows, old, speed, guard))
+    conf = data.get("road_min_confidence") if isinstance(data, dict) else None
+    out.with_suffix(".md").write_text(road_markdown(rows, old, speed, guard, conf))
     print(out.with_suffix(".md").read_text())
     return 0
 
@@ -377,6 +384,8 @@ def main() -> int:
     ap.add_argument("--road-jump-guard", action="store_true",
                     help="--road-judges: the rows around a jump of the road truth no car could make count as unknown "
                          "(models.evaluation.closedloop.RoadTruth.jumps)")
+    ap.add_argument("--road-min-confidence", type=float, default=LoopConfig.road_min_confidence,
+                    help="--road-judges: road truth less confident than this counts as unknown")
     ap.add_argument("--trace-interventions", action="store_true",
                     help="--road-judges: each intervention's frame and circumstances in OUT.json, and a table of "
                          "every wheel over a known edge in OUT.md")
