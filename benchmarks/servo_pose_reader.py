@@ -135,11 +135,12 @@ class ReadingLog:
                 "reader_heading_err_median_rad": q(hdg, 50), "reader_heading_err_p90_rad": q(hdg, 90),
                 "reader_by_warp": self.by_warp(),
                 "reader_by_forward_warp": self.by_warp(self.forward_m, self.FORWARD_BINS_M),
-                "reader_by_yaw_warp": self.by_warp(self.yaw_rad, self.YAW_BINS_RAD)}
+                "reader_by_yaw_warp": self.by_warp(self.yaw_rad, self.YAW_BINS_RAD, unit="rad")}
 
-    def by_warp(self, values=None, bins=None) -> list[dict]:
+    def by_warp(self, values=None, bins=None, unit: str = "m") -> list[dict]:
         """The offset and heading errors per band of the view's warp from its recorded camera
-        (default: |lateral| m; or the forward or |yaw| warps): what the warp costs."""
+        (default: |lateral| m; or the forward m or |yaw| rad warps), the band's ends as
+        warp_from_<unit> and warp_to_<unit>: what the warp costs."""
         values = self.warp_m if values is None else values
         bins = self.WARP_BINS_M if bins is None else bins
         warp, off, hdg = np.array(values), np.abs(self.offset_err), np.abs(self.heading_err)
@@ -147,7 +148,7 @@ class ReadingLog:
         for lo, hi in zip(bins[:-1], bins[1:]):
             sel = (warp >= lo) & (warp < hi)
             if sel.any():
-                out.append({"warp_from_m": lo, "warp_to_m": hi, "steps": int(sel.sum()),
+                out.append({f"warp_from_{unit}": lo, f"warp_to_{unit}": hi, "steps": int(sel.sum()),
                             "offset_err_median_m": round(float(np.median(off[sel])), 3),
                             "offset_err_p90_m": round(float(np.percentile(off[sel], 90)), 3),
                             "heading_err_median_rad": round(float(np.median(hdg[sel])), 3),
@@ -291,10 +292,11 @@ def table(rows: list[dict]) -> str:
              "| track | policy | warp | steps | \\|offset error\\| median / p90 m | \\|heading error\\| median / p90 rad |",
              "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        for key, what in (("reader_by_warp", "lateral m"), ("reader_by_forward_warp", "forward m"),
-                          ("reader_by_yaw_warp", "yaw rad")):
+        for key, what, unit in (("reader_by_warp", "lateral m", "m"), ("reader_by_forward_warp", "forward m", "m"),
+                                ("reader_by_yaw_warp", "yaw rad", "rad")):
             for b in r.get(key, []) if r.get("pooled") else []:
-                warps.append(f"| {r['track']} | {r['policy']} | {what} {b['warp_from_m']:g}–{b['warp_to_m']:g} | {b['steps']} | "
+                warps.append(f"| {r['track']} | {r['policy']} | {what} {b[f'warp_from_{unit}']:g}–{b[f'warp_to_{unit}']:g} | "
+                             f"{b['steps']} | "
                              f"{b['offset_err_median_m']} / {b['offset_err_p90_m']} | "
                              f"{b['heading_err_median_rad']} / {b['heading_err_p90_rad']} |")
     return text + "\n\n" + "\n".join(reads[1:] + warps)
