@@ -140,10 +140,10 @@ def road_markdown(rows: list[dict], old: list[dict], speed_mph: float, jump_guar
     distance)."""
     old_by = {(r["label"], r["recording"]): r for r in old}
     labels = list(dict.fromkeys(r["label"] for r in rows))
-    guard = " --road-jump-guard: the rows around a jump of the road truth no car could make count as unknown" if jump_guard else ""
+    flags = " --road-jump-guard: the rows around a jump of the road truth no car could make count as unknown" if jump_guard else ""
     if min_confidence is not None and min_confidence != LoopConfig.road_min_confidence:
-        guard += f"; --road-min-confidence {min_confidence:g}: truth less confident counts as unknown"
-    out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges{guard}); "
+        flags += f"; --road-min-confidence {min_confidence:g}: truth less confident counts as unknown"
+    out = [f"Closed loop at {speed_mph:g} mph, the Unity car, three judges (benchmarks/heldout_drivers.py --road-judges{flags}); "
            "interventions per km over all recordings:", "",
            "| policy | km | driver's path per km | road centre per km | road departures per km | "
            "of the departures: a wheel over the edge / the driver's 1 m rule where the road is unknown / the view ran out, "

@@ -340,6 +340,8 @@ class LoopResult:
             if isinstance(v, float):
                 d[k] = round(v, 4)
         d["intervention_times_s"] = [round(t, 3) for t in self.intervention_times_s]
+        if not self.intervention_events:
+            del d["intervention_events"]      # traced drives only (LoopConfig.trace_interventions)
         return d
 
     @property
@@ -357,8 +359,8 @@ class LoopResult:
         keys = ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
                 "first_intervention_s", "fallback_frames", "view_limit_resets", "view_heading_resets",
                 "held_steps", "fallback_interventions",
-                "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames")
-        return {k: d[k] for k in keys + (("intervention_events",) if self.intervention_events else ())}
+                "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames", "intervention_events")
+        return {k: d[k] for k in keys if k in d}
 
 
 @dataclass
@@ -816,6 +818,7 @@ class ClosedLoop:
             else:
                 runs[judge] = self.drive(policy, ref, name, frames=frames, views=views, judge=judge, road=road, steps=st)
         out = base.to_dict()
+        out.pop("intervention_events", None)      # judges["driver_path"] has them
         out["road_coverage_pct"] = round(100.0 * road.coverage(), 2) if road is not None else 0.0
         out["judges"] = {j: r.judge_summary() for j, r in runs.items()}
         return out
