@@ -333,6 +333,7 @@ def road_judges(args, estimator: dict) -> int:
         out.with_suffix(".json").write_text(json.dumps({"speed_mph": args.speed_mph, "max_rows": args.max_rows,
                                                         "road_jump_guard": args.road_jump_guard,
                                                         "road_min_confidence": args.road_min_confidence,
+                                                        "road_dir": args.road_dir,
                                                         "road_estimate_s": timing,
                                                         "rows": rows}, indent=1, allow_nan=False) + "\n")
         out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph, args.road_jump_guard,

@@ -235,6 +235,7 @@ def main() -> int:
     if args.blocks <= 0:
         args.blocks, args.block = 1, 10 ** 9
     res = {"estimator": args.estimator, "road_net": args.road_net if args.estimator == "net" else None,
+           "road_mirror": bool(args.road_mirror and args.estimator == "net"),
            "every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}
     readings: dict = {}

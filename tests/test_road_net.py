@@ -151,6 +151,48 @@ def test_the_shipped_net_is_unsure_of_a_frame_without_a_road(shipped):
     assert sd[0] > 2 * np.median(sd[1:])
 
 
+def test_the_mirrored_reader_averages_a_frame_with_its_mirror_image(shipped):
+    """--road-mirror: each reading is the mean of the net's reading and the mirrored image's,
+    mapped back (offset -> -offset, heading -> -heading - 2 x camera yaw); so the mirror image of a
+    frame reads exactly the mirrored pose, and the sd is the two sds' root mean square."""
+    mirrored = road_net.load_road_net(mirror=True)
+    assert mirrored.provenance["mirror_read"] is True
+    spec = road_net.ROAD_NET_PREPROCESS
+    imgs = np.stack([crop_resize(read_image(r.center), spec) for r in read_recording(FIX / "lake_a_40").rows[:12]])
+    flipped = np.ascontiguousarray(imgs[:, :, ::-1])
+    a, b = road_net.predict_model_images(shipped, imgs), road_net.predict_model_images(shipped, flipped)
+    m = road_net.predict_model_images(mirrored, imgs)
+    yaw = UNITY_CAMERA.yaw_rad
+    np.testing.assert_allclose(m[:, 0], (a[:, 0] - b[:, 0]) / 2, atol=1e-5)
+    np.testing.assert_allclose(m[:, 1], (a[:, 1] + (-b[:, 1] - 2 * yaw)) / 2, atol=1e-5)
+    np.testing.assert_allclose(m[:, 2], np.sqrt((a[:, 2] ** 2 + b[:, 2] ** 2) / 2), rtol=1e-4)
+    np.testing.assert_allclose(m[:, 4], (a[:, 4] + b[:, 4]) / 2, atol=1e-4)
+    mf = road_net.predict_model_images(mirrored, flipped)
+    np.testing.assert_allclose(mf[:, 0], -m[:, 0], atol=1e-5)
+    np.testing.assert_allclose(mf[:, 1], -m[:, 1] - 2 * yaw, atol=1e-5)
+    assert np.abs(a[:, 0] - m[:, 0]).max() > 1e-3        # the mirror reading does change the reading
+
+
+def test_models_road_reads_with_the_mirrored_net_and_the_side_cameras_still_agree(tmp_path):
+    """python -m models.road --estimator net --road-mirror: a reading per row, and the fixtures'
+    side cameras read at their known offsets as closely as the plain net reads them."""
+    rec = FIX / "lake_a_40"
+    errs = {}
+    for mirror in (False, True):
+        out = {}
+        for cam in ("center", "left"):
+            path = tmp_path / f"{cam}_{mirror}.json"
+            cmd = [sys.executable, "-m", "models.road", str(rec), "--estimator", "net", "--camera", cam, "--json", str(path)]
+            proc = subprocess.run(cmd + (["--road-mirror"] if mirror else []), capture_output=True, text=True, timeout=300)
+            assert proc.returncode == 0, proc.stderr
+            out[cam] = json.loads(path.read_text())
+        assert len(out["center"]) == len(read_recording(rec).rows)
+        errs[mirror] = [abs(lf["offset_m"] - c["offset_m"] - UNITY_CAMERA.camera_offset_m("left"))
+                        for c, lf in zip(out["center"], out["left"]) if c["offset_m"] is not None and lf["offset_m"] is not None]
+    assert len(errs[True]) >= 20
+    assert np.median(errs[True]) < 0.15 and np.median(errs[True]) <= np.median(errs[False]) + 0.03
+
+
 def test_balancing_repeats_the_smaller_tracks_samples():
     from types import SimpleNamespace
     lake = [SimpleNamespace(recording="03-rmunoz78-Track_1", row_index=i) for i in range(30)]

@@ -485,6 +485,9 @@ def add_estimator_args(ap: argparse.ArgumentParser, flag: str = "--estimator") -
                     help="lines: painted lines and curbs (default); net: the learned RoadNet (models.road_net)")
     ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint for the net estimator "
                     "(default checkpoints/road_net.pt)")
+    ap.add_argument("--road-mirror", action="store_true",
+                    help="the net estimator reads every frame and its mirror image and averages the two "
+                         "(models.evaluation.road_net.MirroredRoadNet; twice the reading time)")
 
 
 def estimator_from_args(args) -> dict:
@@ -493,7 +496,7 @@ def estimator_from_args(args) -> dict:
     if args.estimator != "net":
         return {"estimator": "lines", "road_net": None}
     from models.evaluation.road_net import load_road_net
-    return {"estimator": "net", "road_net": load_road_net(args.road_net)}
+    return {"estimator": "net", "road_net": load_road_net(args.road_net, mirror=getattr(args, "road_mirror", False))}
 
 
 def read_frames_by(frames, estimator: str = "lines", road_net=None,

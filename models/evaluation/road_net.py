@@ -182,7 +182,32 @@ def save_road_net(model: RoadNet, path: str | Path, provenance: dict) -> None:
     tmp.replace(path)
 
 
-def load_road_net(path: str | Path | None = None, device: str = "cpu") -> RoadNet:
+class MirroredRoadNet(nn.Module):
+    """A RoadNet that reads every image twice, as it is and mirrored, and averages the two readings
+    (test-time augmentation by the flip RoadNet is trained on, PoseAugment.flip_prob): the mirrored
+    image's offset is -offset and its heading -heading - 2 x the camera's yaw, so
+    offset = (a - b) / 2, heading = (a + (-b - 2 yaw)) / 2, and each sd the root mean square of the
+    two. Its outputs are RoadNet's, so every reader of RoadNet reads it unchanged; it costs two
+    forward passes. benchmarks/road_validation.py --road-mirror measures what it buys."""
+
+    def __init__(self, net: RoadNet, camera_yaw_rad: float = UNITY_CAMERA.yaw_rad):
+        super().__init__()
+        self.net, self.outputs, self.camera_yaw_rad = net, net.outputs, camera_yaw_rad
+        self.provenance = {**getattr(net, "provenance", {}), "mirror_read": True}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, b = self.net(x), self.net(torch.flip(x, dims=[3]))
+        out = (a + b) / 2                                   # the road width, where there is one
+        out[:, 0] = (a[:, 0] - b[:, 0]) / 2
+        out[:, 1] = (a[:, 1] - b[:, 1]) / 2 - self.camera_yaw_rad
+        log_sd_a, log_sd_b = a[:, 2:4].clamp(MIN_LOG_SD, MAX_LOG_SD), b[:, 2:4].clamp(MIN_LOG_SD, MAX_LOG_SD)
+        out[:, 2:4] = 0.5 * torch.log((torch.exp(2 * log_sd_a) + torch.exp(2 * log_sd_b)) / 2)
+        return out
+
+
+def load_road_net(path: str | Path | None = None, device: str = "cpu", mirror: bool = False) -> RoadNet:
+    """The RoadNet checkpoint at `path` (default checkpoints/road_net.pt), in eval mode; mirror: read
+    through MirroredRoadNet (every image and its mirror image, averaged)."""
     path = Path(path) if path is not None else DEFAULT_ROAD_NET
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no RoadNet checkpoint (train one: python -m models.road_net train ...)")
@@ -194,7 +219,8 @@ def load_road_net(path: str | Path | None = None, device: str = "cpu") -> RoadNe
     model = RoadNet(outputs=int(ck.get("outputs", 4)))
     model.load_state_dict(ck["state_dict"])
     model.provenance = ck.get("provenance", {})
-    return model.to(device).eval()
+    model = model.to(device).eval()
+    return MirroredRoadNet(model).eval() if mirror else model
 
 
 # --- reading frames -------------------------------------------------------------------------------
