@@ -29,7 +29,7 @@ from models.recordings.drivelog import read_recording  # noqa: E402
 
 def wander(rec: str, block: int, count: int, estimator: dict) -> dict:
     """The driver's offset from the road centre over `count` blocks of `block` rows, read by
-    `estimator` (road.estimator_from_args' keywords)."""
+    `estimator` (road.estimate_rows' keywords: which estimator, the RoadNet, the time filter)."""
     runs = blocks(read_recording(rec).rows, block, count)
     offs = []
     rows = 0
@@ -71,7 +71,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/driver_wander")
     road.add_estimator_args(ap)
     args = ap.parse_args()
-    estimator = road.estimator_from_args(args)
+    estimator = {**road.estimator_from_args(args), "road_filter": road.road_filter_from_args(args)}
     recs = args.recordings or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "public").glob("[0-9]*") if p.is_dir())
     if not args.recordings:
         recs += [f"data/udacity/{n}" for n in ("lake_a", "jungle_a_1200", "lake_w_150") if (ROOT / "data/udacity" / n).is_dir()]

@@ -77,8 +77,8 @@ def cached_loop_truth(rec, road_dir: Path, cfg: LoopConfig):
 
 
 def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) -> tuple[list, float]:
-    """models.evaluation.road's estimate by `estimator` (estimator_from_args' keywords: --road-estimator,
-    --road-net) for one recording's first max_rows rows (all: None), cached as
+    """models.evaluation.road's estimate by `estimator` (estimate_rows' keywords: --road-estimator,
+    --road-net, --road-mirror, --road-filter) for one recording's first max_rows rows (all: None), cached as
     ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache)."""
     from models.recordings.drivelog import read_recording
     from models.evaluation.road import estimate_rows, read_json, write_json
@@ -369,7 +369,7 @@ def main() -> int:
                     help="the closed loop at --speed-mph with the road judges and baselines (see above)")
     ap.add_argument("--speed-mph", type=float, default=10.0)
     ap.add_argument("--road-dir", default="data/road_truth", help="models.evaluation.road estimates per recording (cache)")
-    from models.evaluation.road import add_estimator_args, estimator_from_args
+    from models.evaluation.road import add_estimator_args, estimator_from_args, road_filter_from_args
     add_estimator_args(ap, "--road-estimator")    # how ROAD_DIR's missing estimates are made
     ap.add_argument("--old", default="benchmarks/results/heldout_drivers.json",
                     help="recorded-speed results to show beside (--road-judges)")
@@ -398,7 +398,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.render:
         return render(Path(args.render), Path(args.out), args.old)
-    estimator = estimator_from_args(args)    # RoadNet loaded once
+    estimator = {**estimator_from_args(args), "road_filter": road_filter_from_args(args)}    # RoadNet loaded once
     if args.diagnose_servo:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road_servo"

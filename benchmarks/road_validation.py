@@ -143,7 +143,7 @@ def run_recordings(res: dict, recs: list[str], measure, out: Path, markdown) -> 
     write_results(out, res, markdown(res))
 
 
-def synth_check(recs: list[str], frames_per_rec: int, estimator: dict) -> dict:
+def synth_check(recs: list[str], frames_per_rec: int, estimator: dict, filt=None) -> dict:
     """Per-frame: `frames_per_rec` centre frames spread over each recording, each warped by every
     shift and read alone. Filtered: `frames_per_rec` consecutive rows from the middle of each
     recording, every frame warped by the same shift (the car driven that far to the side all
@@ -166,9 +166,9 @@ def synth_check(recs: list[str], frames_per_rec: int, estimator: dict) -> dict:
                     errs.append(moved - d)
         run = rows[len(rows) // 2:len(rows) // 2 + frames_per_rec]     # mid-recording: the car is moving
         frames = [read_image(r.center) for r in run]
-        base = road.smooth(road.read_frames_by(frames, **estimator), run)
+        base = road.smooth(road.read_frames_by(frames, **estimator), run, filt)
         for d in SHIFTS_M:
-            moved = road.smooth(road.read_frames_by([vs.warp(f, lateral_m=d).copy() for f in frames], **estimator), run)
+            moved = road.smooth(road.read_frames_by([vs.warp(f, lateral_m=d).copy() for f in frames], **estimator), run, filt)
             errs_f += [m.offset_m - b.offset_m - d for m, b in zip(moved, base) if m.known and b.known]
     return {**_stats(errs), "filtered": _stats(errs_f)}
 
@@ -227,6 +227,7 @@ def main() -> int:
     road.add_estimator_args(ap)
     args = ap.parse_args()
     estimator = road.estimator_from_args(args)
+    filt_settings = road.road_filter_from_args(args)
     recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
     if not recs:
         print("road_validation: no recordings (give REC or put the held-out ones under data/)", file=sys.stderr)
@@ -235,7 +236,7 @@ def main() -> int:
     if args.blocks <= 0:
         args.blocks, args.block = 1, 10 ** 9
     res = {"estimator": args.estimator, "road_net": args.road_net if args.estimator == "net" else None,
-           "road_mirror": bool(args.road_mirror and args.estimator == "net"),
+           "road_mirror": bool(args.road_mirror and args.estimator == "net"), "road_filter": args.road_filter,
            "every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}
     readings: dict = {}
@@ -247,7 +248,7 @@ def main() -> int:
         for c in raw:
             filt[c], i = [], 0
             for run in runs:
-                filt[c] += road.smooth(raw[c][i:i + len(run)], run)
+                filt[c] += road.smooth(raw[c][i:i + len(run)], run, filt_settings)
                 i += len(run)
         if args.readings:
             readings[rec] = {"runs": [len(run) for run in runs], "rows": [[r.speed_mph, r.steering, r.center.name] for r in rows],
@@ -274,7 +275,7 @@ def main() -> int:
             e[k].pop("_centre_confidence")
     if args.readings:
         Path(args.readings).write_text(json.dumps(readings))
-    res["synthesized"] = synth_check(recs, args.synth_frames, estimator)
+    res["synthesized"] = synth_check(recs, args.synth_frames, estimator, filt_settings)
     res["seconds"] = time.perf_counter() - t0
     write_results(ROOT / args.out, res, markdown(res))
     return 0

@@ -100,6 +100,29 @@ def test_the_filter_takes_the_heading_from_the_motion_not_from_the_noisy_frames(
     assert np.median(np.abs(hdg - heading)) < 0.5 * np.median(np.abs(e_h))
 
 
+def test_on_a_bend_the_curves_filter_follows_the_readings_the_straight_one_runs_off():
+    """A driver holding a 25 m bend: the steering turns the car as fast as the road turns, so its
+    pose on the road stays put (0.4 m right, heading 0). The straight filter takes the steering
+    as turning the car on the road and the road's own curve as 0.05 rad/s of noise, so it drifts
+    off its readings; the curves filter (--road-filter curves) and one that takes the driver's
+    running mean steering as the road's curve (curve_rows) stay on them."""
+    from dataclasses import replace
+    from models.evaluation.road_filter import ROAD_FILTERS
+    n, v, dt, wheelbase = 200, 9.0, 0.1, 2.93
+    rng = np.random.default_rng(0)
+    steer = np.full(n, math.atan(wheelbase / 25.0))
+    read_off, read_hdg = 0.4 + rng.normal(0.0, 0.05, n), rng.normal(0.0, 0.03, n)
+    p90 = {}
+    for name, filt in (("straight", ROAD_FILTERS["straight"]), ("curves", ROAD_FILTERS["curves"]),
+                       ("curve_rows", RoadFilter(curve_rows=15))):
+        off, _, _ = replace(filt, wheelbase_m=wheelbase).smooth(read_off, read_hdg, np.ones(n), np.full(n, v),
+                                                                 steer, np.full(n, dt))
+        assert np.all(np.isfinite(off))
+        p90[name] = float(np.percentile(np.abs(off - 0.4), 90))
+    assert p90["curves"] < 0.1 and p90["curve_rows"] < 0.1
+    assert p90["straight"] > 4 * max(p90["curves"], p90["curve_rows"])
+
+
 def test_a_parked_car_does_not_grow_sure_of_its_repeated_misreading():
     """A standing car sees the same frame again and again, with the same error: the filter counts
     those frames as one, so its uncertainty stays that of a single reading, while a moving car's

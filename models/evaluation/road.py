@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 
 from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, CameraModel, ground_points
-from models.evaluation.road_filter import RoadFilter
+from models.evaluation.road_filter import ROAD_FILTERS, RoadFilter
 from models.core.preprocess import FRAME_HEIGHT, FRAME_WIDTH, read_image
 from models.recordings.drivelog import CAMERAS, frame_timestamp_s, read_recording
 from models.core.vehicle import MAX_STEER_ANGLE_DEG, MPS_PER_MPH, clamp_steering
@@ -446,14 +446,16 @@ ESTIMATORS = ("lines", "net")
 
 
 def estimate_recording(path, camera: str = "center", calibration: CameraModel | None = None,
-                       filtered: bool = True, estimator: str = "lines", road_net=None) -> list[RoadPose]:
+                       filtered: bool = True, estimator: str = "lines", road_net=None,
+                       road_filter: RoadFilter | None = None) -> list[RoadPose]:
     """One RoadPose per row of models.recordings.drivelog.read_recording(path), in that order (see
     estimate_rows)."""
-    return estimate_rows(read_recording(path).rows, camera, calibration, filtered, estimator, road_net)
+    return estimate_rows(read_recording(path).rows, camera, calibration, filtered, estimator, road_net, road_filter)
 
 
 def estimate_rows(rows, camera: str = "center", calibration: CameraModel | None = None,
-                  filtered: bool = True, estimator: str = "lines", road_net=None) -> list[RoadPose]:
+                  filtered: bool = True, estimator: str = "lines", road_net=None,
+                  road_filter: RoadFilter | None = None) -> list[RoadPose]:
     """One RoadPose per row, in order: every frame of the named camera read (`find_lines`,
     estimator="lines"; or the learned reader models.evaluation.road_net, estimator="net", with
     `road_net` a loaded RoadNet, by default checkpoints/road_net.pt), one-edge frames placed with
@@ -476,7 +478,7 @@ def estimate_rows(rows, camera: str = "center", calibration: CameraModel | None 
             log.warning("%s: %s", p, e)
             frames.append(None)
     readings = read_frames_by(frames, estimator, road_net, calibration)
-    return smooth(readings, rows) if filtered else readings
+    return smooth(readings, rows, road_filter) if filtered else readings
 
 
 def add_estimator_args(ap: argparse.ArgumentParser, flag: str = "--estimator") -> None:
@@ -485,6 +487,9 @@ def add_estimator_args(ap: argparse.ArgumentParser, flag: str = "--estimator") -
                     help="lines: painted lines and curbs (default); net: the learned RoadNet (models.road_net)")
     ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint for the net estimator "
                     "(default checkpoints/road_net.pt)")
+    ap.add_argument("--road-filter", choices=sorted(ROAD_FILTERS), default="straight",
+                    help="the time filter's settings (models.evaluation.road_filter.ROAD_FILTERS): straight, "
+                         "the settings of record (default), or curves, for roads that bend (the jungle)")
     ap.add_argument("--road-mirror", action="store_true",
                     help="the net estimator reads every frame and its mirror image and averages the two "
                          "(models.evaluation.road_net.MirroredRoadNet; twice the reading time)")
@@ -497,6 +502,12 @@ def estimator_from_args(args) -> dict:
         return {"estimator": "lines", "road_net": None}
     from models.evaluation.road_net import load_road_net
     return {"estimator": "net", "road_net": load_road_net(args.road_net, mirror=getattr(args, "road_mirror", False))}
+
+
+def road_filter_from_args(args) -> RoadFilter:
+    """The time filter named by add_estimator_args' --road-filter (straight where a parser has none),
+    on the Unity car's wheelbase (as smooth's default)."""
+    return replace(ROAD_FILTERS[getattr(args, "road_filter", "straight")], wheelbase_m=UNITY_WHEELBASE_M)
 
 
 def read_frames_by(frames, estimator: str = "lines", road_net=None,
@@ -583,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
     for rec in args.recordings:
         try:
             rows = read_recording(rec).rows
-            poses = estimate_rows(rows, args.camera, filtered=not args.raw, **how)
+            poses = estimate_rows(rows, args.camera, filtered=not args.raw, road_filter=road_filter_from_args(args), **how)
         except (OSError, ValueError) as e:
             print(f"models.evaluation.road: {rec}: {e}", file=sys.stderr)
             return 2

@@ -52,6 +52,8 @@ class RoadFilter:
     max_coast_s: float = 0.4
     ambiguity_rows: int = 10            # rows each side over which rejected readings are counted
     ambiguity_gain: float = 4.0         # sd *= 1 + gain * (share of readings there the filter rejected)
+    curve_rows: int = 0                 # > 0: the driver's steering averaged over this many rows each side is
+                                        # taken as the road's own curve, and only the rest turns the car on the road
 
     @cached_property
     def _H(self) -> np.ndarray:
@@ -113,6 +115,7 @@ class RoadFilter:
         the frame was unknown; weights (0..1, the reading's own confidence) divide its variance;
         dts_s[i] is the time from row i-1 to row i."""
         n = len(offsets_m)
+        steer_rad = self.steering_on_road(np.asarray(steer_rad, float))
         xf: list = [None] * n
         Pf: list = [None] * n
         xp: list = [None] * n
@@ -167,6 +170,17 @@ class RoadFilter:
                 off[i], hdg[i], sd[i] = xs[i][0], xs[i][1], inflate[i] * math.sqrt(max(Ps[i][0, 0], 0.0))
         return off, hdg, sd
 
+    def steering_on_road(self, steer_rad: np.ndarray) -> np.ndarray:
+        """The front wheel angle relative to the road's own curve: with curve_rows > 0, the
+        steering minus its centred running mean over 2 curve_rows + 1 rows (in tan, the curvature);
+        else the steering as it is."""
+        if self.curve_rows <= 0 or len(steer_rad) == 0:
+            return steer_rad
+        k = np.ones(2 * self.curve_rows + 1)
+        t = np.tan(steer_rad)
+        mean = np.convolve(t, k, mode="same") / np.convolve(np.ones(len(t)), k, mode="same")
+        return np.arctan(t - mean)
+
     def _coast_back(self, xs, Ps, accepted, speeds_mps, steer_rad, dts_s) -> None:
         """Rows just before a run's first reading (up to max_coast_s) get its pose driven back."""
         n = len(xs)
@@ -184,3 +198,16 @@ class RoadFilter:
             xs[i] = np.array([x1[0] - v * dt * math.sin(x1[1]),
                               x1[1] - v * dt * math.tan(float(steer_rad[i + 1])) / self.wheelbase_m])
             Ps[i] = Ps[i + 1] + self._Q(dt)
+
+
+# The filters a command can choose (--road-filter NAME, models.evaluation.road.add_estimator_args).
+# straight: the settings of record, chosen on the training recordings' line readings; it takes the
+#   road's own curve as small noise (0.05 rad/s), so on the jungle's bends its prediction runs off
+#   the readings and the gate rejects the right ones.
+# curves: the road may turn the car's heading by 1 rad/s more than its steering says, and a
+#   reading's heading is trusted to 0.08 rad; chosen on the training recordings' side cameras
+#   (benchmarks/road_filter_tuning.py, docs/closedloop.md "A time filter for curving roads").
+ROAD_FILTERS = {
+    "straight": RoadFilter(),
+    "curves": RoadFilter(turn_rad_per_s=1.0, heading_sd_rad=0.08),
+}
