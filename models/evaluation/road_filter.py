@@ -204,10 +204,12 @@ class RoadFilter:
 # straight: the settings of record, chosen on the training recordings' line readings; it takes the
 #   road's own curve as small noise (0.05 rad/s), so on the jungle's bends its prediction runs off
 #   the readings and the gate rejects the right ones.
-# curves: the road may turn the car's heading by 1 rad/s more than its steering says, and a
-#   reading's heading is trusted to 0.08 rad; chosen on the training recordings' side cameras
-#   (benchmarks/road_filter_tuning.py, docs/closedloop.md "A time filter for curving roads").
+# curves: the driver's steering averaged over 21 rows is the road's own curve (curve_rows), the
+#   road may still turn the car's heading by 0.5 rad/s more than the rest of the steering says, and
+#   a reading's heading is trusted to 0.08 rad; chosen on the training recordings' side cameras
+#   (RoadNet read with its mirror image; benchmarks/road_filter_tuning.py, docs/closedloop.md
+#   "A time filter for curving roads").
 ROAD_FILTERS = {
     "straight": RoadFilter(),
-    "curves": RoadFilter(turn_rad_per_s=1.0, heading_sd_rad=0.08),
+    "curves": RoadFilter(turn_rad_per_s=0.5, heading_sd_rad=0.08, curve_rows=10),
 }
