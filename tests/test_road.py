@@ -121,6 +121,9 @@ def test_on_a_bend_the_curves_filter_follows_the_readings_the_straight_one_runs_
         p90[name] = float(np.percentile(np.abs(off - 0.4), 90))
     assert p90["curves"] < 0.1 and p90["curve_rows"] < 0.1
     assert p90["straight"] > 4 * max(p90["curves"], p90["curve_rows"])
+    # a run shorter than the steering window: the mean is over the rows there are
+    short = ROAD_FILTERS["curves"].steering_on_road(np.full(5, 0.2))
+    np.testing.assert_allclose(short, 0.0, atol=1e-12)
 
 
 def test_a_parked_car_does_not_grow_sure_of_its_repeated_misreading():

@@ -174,12 +174,14 @@ class RoadFilter:
         """The front wheel angle relative to the road's own curve: with curve_rows > 0, the
         steering minus its centred running mean over 2 curve_rows + 1 rows (in tan, the curvature);
         else the steering as it is."""
-        if self.curve_rows <= 0 or len(steer_rad) == 0:
+        n = len(steer_rad)
+        if self.curve_rows <= 0 or n == 0:
             return steer_rad
-        k = np.ones(2 * self.curve_rows + 1)
         t = np.tan(steer_rad)
-        mean = np.convolve(t, k, mode="same") / np.convolve(np.ones(len(t)), k, mode="same")
-        return np.arctan(t - mean)
+        total = np.concatenate([[0.0], np.cumsum(t)])
+        i = np.arange(n)
+        lo, hi = np.maximum(i - self.curve_rows, 0), np.minimum(i + self.curve_rows + 1, n)
+        return np.arctan(t - (total[hi] - total[lo]) / (hi - lo))
 
     def _coast_back(self, xs, Ps, accepted, speeds_mps, steer_rad, dts_s) -> None:
         """Rows just before a run's first reading (up to max_coast_s) get its pose driven back."""
