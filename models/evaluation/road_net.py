@@ -34,6 +34,10 @@ held-out lake recordings' side cameras to a median of 0.059 m and a 90th percent
 >= 0.7); the line estimator reads 0.099 / 0.71 m at 75 % and 0.14 / 0.47 m at 53 %. The first
 shipped net, checkpoints/road_net_v2c.pt (unbalanced: 0.053 / 0.30 m at 88 % on the lake, 0.18 /
 0.44 m at 42 % on the jungle), is kept for the results made with it.
+Read with its mirror image (--road-mirror, MirroredRoadNet) and smoothed by the filter for
+curving roads (--road-filter curves, models.evaluation.road_filter.ROAD_FILTERS), the same net
+reads the lake to 0.043 / 0.11 m at 79 % and the jungle to 0.10 / 0.34 m at 64 % (its two-lane
+recordings 15 and 16 to 0.08-0.09 / 0.22-0.23 m at 50-52 %).
 """
 from __future__ import annotations
 
