@@ -2,6 +2,7 @@
 relative to the road and the road's width, read from one recorded frame (or a whole recording).
 
     python -m models.road REC [REC ...] [--camera center|left|right] --json OUT
+        [--estimator lines|net] [--road-net CKPT] [--road-mirror] [--road-filter straight|curves]
 
 How a frame is read (`estimate_frame`):
 1. Painted lines and curbs are picked out by colour: yellow edge lines (lake, and the
@@ -29,6 +30,8 @@ times that). `estimate_recording` therefore smooths the readings over the record
 car's own motion (models.evaluation.road_filter: the heading is what makes the offset move,
 v sin(heading)), and reports a row as known only when the smoothed offset's standard deviation
 is at most UNKNOWN_SD_M; the confidence falls from 1 to 0.5 as that deviation grows to it.
+--road-filter picks the filter's settings (models.evaluation.road_filter.ROAD_FILTERS: straight,
+the default, or curves, which follows a bend the driver steers through).
 
 Accuracy (benchmarks/road_validation.py, docs/closedloop.md): see there; single frames
 (`estimate_frame`, --raw) are several times less accurate than the smoothed estimate.
