@@ -334,6 +334,9 @@ def road_judges(args, estimator: dict) -> int:
                                                         "road_jump_guard": args.road_jump_guard,
                                                         "road_min_confidence": args.road_min_confidence,
                                                         "road_dir": args.road_dir,
+                                                        "road_estimator": {"estimator": args.estimator, "road_net": args.road_net,
+                                                                           "road_mirror": args.road_mirror,
+                                                                           "road_filter": args.road_filter},
                                                         "road_estimate_s": timing,
                                                         "rows": rows}, indent=1, allow_nan=False) + "\n")
         out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph, args.road_jump_guard,

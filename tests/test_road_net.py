@@ -193,6 +193,28 @@ def test_models_road_reads_with_the_mirrored_net_and_the_side_cameras_still_agre
     assert np.median(errs[True]) < 0.15 and np.median(errs[True]) <= np.median(errs[False]) + 0.03
 
 
+def test_the_held_out_truth_cache_is_made_with_the_reader_and_filter_asked_for(tmp_path):
+    """benchmarks/heldout_drivers.py's road truth (--road-estimator net --road-mirror --road-filter
+    curves): the cached estimate is the mirror-read, curve-filtered one, not the default."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from heldout_drivers import road_truth
+    from models.evaluation.road_filter import ROAD_FILTERS
+    rec = str(FIX / "lake_a_40")
+    plain, _ = road_truth(rec, tmp_path / "plain", None, {"estimator": "net", "road_net": road_net.load_road_net()})
+    asked = {"estimator": "net", "road_net": road_net.load_road_net(mirror=True), "road_filter": ROAD_FILTERS["curves"]}
+    both, seconds = road_truth(rec, tmp_path / "both", None, asked)
+    assert seconds > 0 and (tmp_path / "both" / "lake_a_40.json").exists()
+    rows = read_recording(rec).rows
+    direct = road.estimate_rows(rows, estimator="net", road_net=asked["road_net"], road_filter=ROAD_FILTERS["curves"])
+    assert len(both) == len(plain) == len(rows)
+    for cached, p in zip(both, direct):
+        assert (cached["offset_m"] is None) == (p.offset_m is None)
+        if p.offset_m is not None:
+            assert abs(cached["offset_m"] - p.offset_m) < 1e-3
+    assert any(a["offset_m"] is not None and b["offset_m"] is not None and abs(a["offset_m"] - b["offset_m"]) > 0.01
+               for a, b in zip(plain, both))
+
+
 def test_balancing_repeats_the_smaller_tracks_samples():
     from types import SimpleNamespace
     lake = [SimpleNamespace(recording="03-rmunoz78-Track_1", row_index=i) for i in range(30)]
