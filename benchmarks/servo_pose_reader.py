@@ -226,12 +226,12 @@ def centred_pilot_feedforward(pilot, synth: ViewSynthesizer):
 
 
 def run(recordings: list[Path], road_dir: Path, max_rows: int | None, policies=POLICIES,
-        checkpoint: str | None = None, road_net: str | None = None) -> list[dict]:
-    """road_net: the reader's RoadNet checkpoint (None: the shipped one); the road truth the loop
-    judges by is road_dir's either way."""
+        checkpoint: str | None = None, road_net: str | None = None, mirror: bool = False) -> list[dict]:
+    """road_net: the reader's RoadNet checkpoint (None: the shipped one), read with its mirror
+    image when `mirror` (MirroredRoadNet); the road truth the loop judges by is road_dir's either way."""
     cfg = LoopConfig(speed_mph=10.0, max_rows=max_rows, side_views=True)
     loop = ClosedLoop(config=cfg)
-    read = roadnet_reader(load_road_net(road_net))
+    read = roadnet_reader(load_road_net(road_net, mirror=mirror))
     pilot = None
     if any(p.endswith("pilot") for p in policies):
         if checkpoint is None:
@@ -310,17 +310,21 @@ def main(argv=None) -> int:
     p.add_argument("--policies", default=",".join(POLICIES))
     p.add_argument("--checkpoint", default=None, help="the checkpoint of `pilot` and of the +pilot feed-forward")
     p.add_argument("--road-net", default=None, help="the reader's RoadNet checkpoint (default: the shipped one)")
+    p.add_argument("--road-mirror", action="store_true",
+                   help="the reader reads each view and its mirror image and averages the two (MirroredRoadNet)")
     p.add_argument("--out", default=None, help="write OUT.md and OUT.json")
     args = p.parse_args(argv)
     policies = tuple(args.policies.split(","))
     bad = [x for x in policies if x not in POLICIES]
     if bad:
         raise SystemExit(f"unknown policies {bad}: {', '.join(POLICIES)}")
-    rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows, policies, args.checkpoint, args.road_net)
+    rows = run([Path(d) for d in args.data], Path(args.road_dir), args.max_rows, policies, args.checkpoint, args.road_net,
+               args.road_mirror)
     text = table(rows)
     md = (f"The road-centre servo on the pose RoadNet reads from each view (benchmarks/servo_pose_reader.py"
           + (f", feed-forward checkpoint {args.checkpoint}" if args.checkpoint else "")
           + (f", reader {args.road_net}" if args.road_net else "")
+          + (", read with its mirror image" if args.road_mirror else "")
           + f"), 10 mph, views from the nearest camera, {args.max_rows or 'all'} rows per recording:\n\n{text}\n")
     return report(args.out, rows, md, text)
 

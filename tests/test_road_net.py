@@ -191,6 +191,10 @@ def test_models_road_reads_with_the_mirrored_net_and_the_side_cameras_still_agre
                         for c, lf in zip(out["center"], out["left"]) if c["offset_m"] is not None and lf["offset_m"] is not None]
     assert len(errs[True]) >= 20
     assert np.median(errs[True]) < 0.15 and np.median(errs[True]) <= np.median(errs[False]) + 0.03
+    # the line estimator has no mirror reading: said in one line, not ignored
+    proc = subprocess.run([sys.executable, "-m", "models.road", str(rec), "--road-mirror", "--json", str(tmp_path / "x.json")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--road-mirror reads frames with RoadNet" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_the_held_out_truth_cache_is_made_with_the_reader_and_filter_asked_for(tmp_path):

@@ -495,13 +495,15 @@ def add_estimator_args(ap: argparse.ArgumentParser, flag: str = "--estimator") -
                          "the settings of record (default), or curves, for roads that bend (the jungle)")
     ap.add_argument("--road-mirror", action="store_true",
                     help="the net estimator reads every frame and its mirror image and averages the two "
-                         "(models.evaluation.road_net.MirroredRoadNet; twice the reading time)")
+                         "(models.evaluation.road_net.MirroredRoadNet; two forward passes per frame)")
 
 
 def estimator_from_args(args) -> dict:
     """estimate_rows / read_frames_by keywords from add_estimator_args' options, RoadNet loaded once
     (OSError / ValueError for a missing or wrong checkpoint)."""
     if args.estimator != "net":
+        if getattr(args, "road_mirror", False):
+            raise ValueError("--road-mirror reads frames with RoadNet: give the net estimator too")
         return {"estimator": "lines", "road_net": None}
     from models.evaluation.road_net import load_road_net
     return {"estimator": "net", "road_net": load_road_net(args.road_net, mirror=getattr(args, "road_mirror", False))}

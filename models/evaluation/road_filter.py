@@ -29,6 +29,11 @@ whole road): the offset's deviation is multiplied by 1 + `ambiguity_gain` r. Aft
 `max_coast_s` without an accepted reading the filter stops (unknown) and restarts on the next
 reading. The result per row is the smoothed (offset, heading) and the offset's standard deviation;
 models.evaluation.road turns that deviation into the confidence and the unknown rows.
+
+On a bend the driver steers about as fast as the road turns, so the car's pose on the road
+changes only by the difference. `curve_rows` > 0 takes the driver's steering averaged over that
+many rows each side as the road's own curve, and moves the heading by the rest only. ROAD_FILTERS
+(below) names the settings a command can choose with --road-filter.
 """
 from __future__ import annotations
 
@@ -210,7 +215,7 @@ class RoadFilter:
 #   road may still turn the car's heading by 0.5 rad/s more than the rest of the steering says, and
 #   a reading's heading is trusted to 0.08 rad; chosen on the training recordings' side cameras
 #   (RoadNet read with its mirror image; benchmarks/road_filter_tuning.py, docs/closedloop.md
-#   "A time filter for curving roads").
+#   "RoadNet read with its mirror image, and a time filter for curving roads").
 ROAD_FILTERS = {
     "straight": RoadFilter(),
     "curves": RoadFilter(turn_rad_per_s=0.5, heading_sd_rad=0.08, curve_rows=10),
