@@ -71,7 +71,7 @@ def main() -> int:
     ap.add_argument("--out", default="benchmarks/results/driver_wander")
     road.add_estimator_args(ap)
     args = ap.parse_args()
-    estimator = {**road.estimator_from_args(args), "road_filter": road.road_filter_from_args(args)}
+    estimator = road.estimate_keywords_from_args(args)
     recs = args.recordings or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "public").glob("[0-9]*") if p.is_dir())
     if not args.recordings:
         recs += [f"data/udacity/{n}" for n in ("lake_a", "jungle_a_1200", "lake_w_150") if (ROOT / "data/udacity" / n).is_dir()]

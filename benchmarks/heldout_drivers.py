@@ -372,7 +372,7 @@ def main() -> int:
                     help="the closed loop at --speed-mph with the road judges and baselines (see above)")
     ap.add_argument("--speed-mph", type=float, default=10.0)
     ap.add_argument("--road-dir", default="data/road_truth", help="models.evaluation.road estimates per recording (cache)")
-    from models.evaluation.road import add_estimator_args, estimator_from_args, road_filter_from_args
+    from models.evaluation.road import add_estimator_args, estimate_keywords_from_args
     add_estimator_args(ap, "--road-estimator")    # how ROAD_DIR's missing estimates are made
     ap.add_argument("--old", default="benchmarks/results/heldout_drivers.json",
                     help="recorded-speed results to show beside (--road-judges)")
@@ -401,7 +401,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.render:
         return render(Path(args.render), Path(args.out), args.old)
-    estimator = {**estimator_from_args(args), "road_filter": road_filter_from_args(args)}    # RoadNet loaded once
+    estimator = estimate_keywords_from_args(args)    # RoadNet loaded once
     if args.diagnose_servo:
         if args.out == ap.get_default("out"):
             args.out = "benchmarks/results/heldout_road_servo"

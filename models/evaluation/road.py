@@ -509,6 +509,12 @@ def estimator_from_args(args) -> dict:
     return {"estimator": "net", "road_net": load_road_net(args.road_net, mirror=getattr(args, "road_mirror", False))}
 
 
+def estimate_keywords_from_args(args) -> dict:
+    """estimate_rows' keywords from add_estimator_args' options: the estimator and its RoadNet
+    (estimator_from_args) and the time filter (road_filter_from_args)."""
+    return {**estimator_from_args(args), "road_filter": road_filter_from_args(args)}
+
+
 def road_filter_from_args(args) -> RoadFilter:
     """The time filter named by add_estimator_args' --road-filter (straight where a parser has none),
     on the Unity car's wheelbase (as smooth's default)."""
@@ -592,14 +598,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     result = {}
     try:
-        how = estimator_from_args(args)
+        how = estimate_keywords_from_args(args)
     except (OSError, ValueError) as e:
         print(f"models.evaluation.road: {e}", file=sys.stderr)
         return 2
     for rec in args.recordings:
         try:
             rows = read_recording(rec).rows
-            poses = estimate_rows(rows, args.camera, filtered=not args.raw, road_filter=road_filter_from_args(args), **how)
+            poses = estimate_rows(rows, args.camera, filtered=not args.raw, **how)
         except (OSError, ValueError) as e:
             print(f"models.evaluation.road: {rec}: {e}", file=sys.stderr)
             return 2
