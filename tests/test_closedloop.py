@@ -373,6 +373,10 @@ def test_command_at_10_mph_reports_every_judge(tmp_path):
     for r in results:
         assert KEYS <= set(r) and r["speed_mph"] == 10.0 and r["distance_km"] > 0.07
         assert set(r["judges"]) == set(JUDGES) and all(JUDGE_KEYS <= set(j) for j in r["judges"].values())
+        # the result file says how it was made: the options as given, and the defaults that applied
+        assert r["run"]["command"] == "python -m models.closedloop"
+        assert r["run"]["speed_mph"] == 10.0 and r["run"]["baselines"] == "zero,human,road_servo"
+        assert r["run"]["data"] == [str(FIX / "lake_a_40")] and r["run"]["road_jump_guard"] is False
     assert results[1]["interventions"] == 0
 
 

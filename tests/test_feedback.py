@@ -72,6 +72,7 @@ def test_command_writes_json_and_refuses_a_missing_recording(tmp_path):
     assert proc.returncode == 0, proc.stderr
     (r,) = json.loads(out.read_text())
     assert r["recording"] == "lake_a_40" and r["frames"] == 5
+    assert r["run"]["command"] == "python -m models.feedback" and r["run"]["every"] == 8
     assert "| c.pt | lake_a_40 | 5 |" in proc.stdout
     # a larger probe (does it still steer back 1.5 m off?) is recorded beside its own label gains
     (far,) = feedback_gains([ckpt], [FIX / "lake_a_40"], every=8, lateral_m=1.5, yaw_rad=0.15)

@@ -1093,7 +1093,7 @@ def main(argv=None) -> int:
                                     servo_return_distance_m=args.servo_return_distance_m)
 
     return report_command("closedloop", [*args.checkpoints, *args.data, *(args.road_json or [])], compute,
-                          format_table, args.json)
+                          format_table, args.json, options=args)
 
 
 if __name__ == "__main__":

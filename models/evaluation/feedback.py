@@ -156,7 +156,7 @@ def main(argv=None) -> int:
                           lambda: feedback_gains(args.checkpoints, args.data, every=args.every,
                                                  return_distance_m=args.return_distance_m,
                                                  lateral_m=args.probe_lateral_m, yaw_rad=args.probe_yaw_rad),
-                          format_table, args.json)
+                          format_table, args.json, options=args)
 
 if __name__ == "__main__":
     sys.exit(main())
