@@ -328,3 +328,47 @@ def test_procs_errors_are_one_line(tmp_path):
         run_training(_config(tmp_path / "x.pt", data=[str(tmp_path / "nothing")], procs=2))
     with pytest.raises(SystemExit):
         main(["--data", str(FIX / "lake_a_40"), "--procs", "two"])
+
+
+# ---------------------------------------------------------------- the main process alone, the others waiting
+def _main_process_late(arg):
+    """Both processes gather once; the main one comes `late_s` late, as it does after its selection closed loop."""
+    from models.training.distributed import all_gather_objects, cleanup, init_distributed
+
+    timeout_s, late_s = arg
+    ctx = init_distributed("cpu", timeout_s=timeout_s)
+    try:
+        if ctx.is_main:
+            time.sleep(late_s)
+        return all_gather_objects(ctx.rank, ctx)
+    finally:
+        cleanup(ctx)
+
+
+def test_the_other_processes_wait_for_the_main_one_as_long_as_the_timeout_says():
+    """A 2-process run whose main process ran the epoch's selection loop alone for longer than the
+    process group's timeout (5 min then) lost its other rank ('Timed out waiting ... for send') and
+    then itself. The wait is the group's timeout: within it the gather completes, past it the run fails."""
+    from models.training.distributed import LaunchError, launch_local
+
+    assert launch_local(_main_process_late, (60.0, 3.0), 2, timeout_s=120) == [0, 1]
+    with pytest.raises(LaunchError):
+        launch_local(_main_process_late, (3.0, 10.0), 2, timeout_s=120)
+
+
+def test_the_training_processes_get_the_configured_timeout(monkeypatch):
+    import models.training.train as train
+
+    seen = []
+
+    def fake_init(device_type, timeout_s):
+        seen.append(timeout_s)
+        raise KeyboardInterrupt            # stop before training: only the call is under test
+
+    monkeypatch.setattr(train, "init_distributed", fake_init)
+    for minutes in (TrainConfig(data=[]).dist_timeout_min, 0.5):
+        with pytest.raises(KeyboardInterrupt):
+            train._run_process(_config(Path("unused.pt"), dist_timeout_min=minutes))
+    assert seen == [180 * 60, 30] and TrainConfig(data=[]).dist_timeout_min >= 60
+    # and a resumed run may be given another one
+    assert "dist_timeout_min" in train.RESUME_MAY_CHANGE

@@ -134,6 +134,9 @@ class TrainConfig:
     time_limit_min: float | None = None      # stop after the epoch that crosses this wall time
     time_budget_min: float | None = None     # stop mid-epoch at this wall time, write the state, exit 0 (0: none)
     state_every_min: float = 10.0            # write the run's state this often (and at every epoch's end)
+    dist_timeout_min: float = 180.0          # --procs/torchrun: how long a process waits for the others in a
+                                             # collective; the main process runs each epoch's selection closed loop
+                                             # alone (over 5 min, the old limit, on a shared 2-core CPU)
     state_path: str | None = None            # default <out stem>.state.pt
     resume: str | None = None                # a state file to go on from
     plot: bool = True
@@ -141,7 +144,8 @@ class TrainConfig:
 
 #: TrainConfig fields a resume may change; every other one must be what the state was written with.
 RESUME_MAY_CHANGE = ("epochs", "workers", "threads", "cache", "cache_dir", "device", "progress",
-                     "time_limit_min", "time_budget_min", "state_every_min", "state_path", "resume", "plot", "out")
+                     "time_limit_min", "time_budget_min", "state_every_min", "state_path", "resume", "plot", "out",
+                     "dist_timeout_min")
 
 #: Fields the data key checks instead (the same recordings under another path resume).
 _CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
@@ -857,7 +861,7 @@ def _run_process(config: TrainConfig) -> TrainResult:
     # Denormal floats slow CPU math many times over (the suspected cause of an NVIDIA-model epoch
     # that ran 5x slower after a loss spike); flushing them to zero changes no result that matters.
     torch.set_flush_denormal(True)
-    ctx: DistContext = init_distributed(resolve_device(config.device).type)
+    ctx: DistContext = init_distributed(resolve_device(config.device).type, timeout_s=config.dist_timeout_min * 60)
     try:
         return _train(config, ctx, t_start)
     finally:
@@ -1178,10 +1182,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state-every-min", type=float, default=d.state_every_min,
                    help="write the run's state this often (also at every epoch's end, the budget and SIGTERM/SIGINT)")
     p.add_argument("--state", default=None, metavar="PATH", help="state file (default: <out stem>.state.pt)")
+    p.add_argument("--dist-timeout-min", type=float, default=d.dist_timeout_min,
+                   help="--procs/torchrun: how long a process waits for the others (the main process runs the "
+                        "--loop-data closed loop alone at each epoch's end)")
     p.add_argument("--resume", default=None, metavar="STATE",
                    help="go on from a state file; its settings are used, only --epochs (constant lr), "
                         "--time-budget-min, --time-limit-min, --state-every-min, --threads, --workers, "
-                        "--device, --out, --state and cache options may be given anew")
+                        "--device, --out, --state, --dist-timeout-min and cache options may be given anew")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -1211,7 +1218,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         workers=args.workers, threads=args.threads, procs=args.procs, cache=not args.no_cache,
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir, fast_step=not args.plain_step,
         progress=not args.no_progress, time_limit_min=args.time_limit_min, time_budget_min=args.time_budget_min,
-        state_every_min=args.state_every_min, state_path=args.state, resume=args.resume)
+        state_every_min=args.state_every_min, state_path=args.state, resume=args.resume,
+        dist_timeout_min=args.dist_timeout_min)
 
 
 def resume_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> TrainConfig:
