@@ -361,13 +361,16 @@ def test_the_training_processes_get_the_configured_timeout(monkeypatch):
 
     seen = []
 
+    class Stop(Exception):
+        """Raised before training starts: only the call is under test."""
+
     def fake_init(device_type, timeout_s):
         seen.append(timeout_s)
-        raise KeyboardInterrupt            # stop before training: only the call is under test
+        raise Stop
 
     monkeypatch.setattr(train, "init_distributed", fake_init)
     for minutes in (TrainConfig(data=[]).dist_timeout_min, 0.5):
-        with pytest.raises(KeyboardInterrupt):
+        with pytest.raises(Stop):
             train._run_process(_config(Path("unused.pt"), dist_timeout_min=minutes))
     assert seen == [180 * 60, 30] and TrainConfig(data=[]).dist_timeout_min >= 60
     # and a resumed run may be given another one

@@ -53,7 +53,9 @@ class DistContext:
         return self.launcher_pid is not None and os.getppid() != self.launcher_pid
 
 
-def init_distributed(device_type: str, timeout_s: float = 300.0) -> DistContext:
+def init_distributed(device_type: str, timeout_s: float) -> DistContext:
+    """Join the process group torchrun or launch_local set up (nothing without one). `timeout_s`: how long a
+    collective waits for the other processes (models.train's --dist-timeout-min)."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size <= 1:
         return DistContext()
