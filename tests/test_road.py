@@ -253,3 +253,32 @@ def test_an_edge_pair_much_wider_than_the_recordings_road_is_not_taken():
     w = 7.2
     narrow = road.pose_from_lines(lines, w, (w - road.WIDTH_TOLERANCE_M, w + road.WIDTH_TOLERANCE_M))
     assert narrow.known and narrow.offset_m == pytest.approx(0.0, abs=1e-9) and narrow.confidence < wide.confidence
+
+
+def test_a_run_shorter_than_the_ambiguity_window_counts_its_own_rejected_readings():
+    """The ambiguity count (rejected readings within 10 rows) of a 12-row run must be the one the
+    same rows get inside a longer recording: rows of unknown road after the run change nothing
+    before them. np.convolve(mode="same") returned 21 values for 12 rows, misaligned by 4."""
+    from dataclasses import replace
+    n, v, dt = 12, 9.0, 0.1
+    rng = np.random.default_rng(3)
+    read_off, read_hdg = 0.3 + rng.normal(0.0, 0.03, n), rng.normal(0.0, 0.01, n)
+    read_off[-2:] = 2.5                                  # a misread the gate rejects
+    filt = RoadFilter(max_coast_s=0.2)
+    args = (np.ones(n), np.full(n, v), np.zeros(n), np.full(n, dt))
+    off, _, sd = filt.smooth(read_off, read_hdg, *args)
+    pad = 30
+    long_off = np.concatenate([read_off, np.full(pad, np.nan)])
+    long_hdg = np.concatenate([read_hdg, np.full(pad, np.nan)])
+    long_args = tuple(np.concatenate([a, np.full(pad, a[0])]) for a in args)
+    off_long, _, sd_long = filt.smooth(long_off, long_hdg, *long_args)
+    np.testing.assert_allclose(off, off_long[:n])
+    np.testing.assert_allclose(sd, sd_long[:n])
+    _, _, sd_no_count = replace(filt, ambiguity_gain=0.0).smooth(read_off, read_hdg, *args)
+    assert np.all(sd[: n - 2] > 1.2 * sd_no_count[: n - 2])    # every row sees the rejected readings
+    # from 21 rows on, the count is the one np.convolve(mode="same") gave: the numbers of record stand
+    from models.evaluation.road_filter import _window_sum
+    flags = rng.random(60) < 0.3
+    for m in (21, 22, 60):
+        np.testing.assert_array_equal(_window_sum(flags[:m], 10),
+                                      np.convolve(flags[:m].astype(float), np.ones(21), mode="same"))

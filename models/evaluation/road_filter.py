@@ -161,9 +161,8 @@ class RoadFilter:
         self._coast_back(xs, Ps, accepted, speeds_mps, steer_rad, dts_s)
         read = np.isfinite(offsets_m)
         if self.ambiguity_rows > 0 and self.ambiguity_gain > 0:
-            k = np.ones(2 * self.ambiguity_rows + 1)
-            n_read = np.convolve(read.astype(float), k, mode="same")
-            n_rej = np.convolve((read & ~accepted).astype(float), k, mode="same")
+            n_read = _window_sum(read, self.ambiguity_rows)
+            n_rej = _window_sum(read & ~accepted, self.ambiguity_rows)
             inflate = 1.0 + self.ambiguity_gain * n_rej / np.maximum(n_read, 1.0)
         else:
             inflate = np.ones(n)
@@ -183,10 +182,7 @@ class RoadFilter:
         if self.curve_rows <= 0 or n == 0:
             return steer_rad
         t = np.tan(steer_rad)
-        total = np.concatenate([[0.0], np.cumsum(t)])
-        i = np.arange(n)
-        lo, hi = np.maximum(i - self.curve_rows, 0), np.minimum(i + self.curve_rows + 1, n)
-        return np.arctan(t - (total[hi] - total[lo]) / (hi - lo))
+        return np.arctan(t - _window_sum(t, self.curve_rows) / _window_sum(np.ones(n), self.curve_rows))
 
     def _coast_back(self, xs, Ps, accepted, speeds_mps, steer_rad, dts_s) -> None:
         """Rows just before a run's first reading (up to max_coast_s) get its pose driven back."""
@@ -205,6 +201,15 @@ class RoadFilter:
             xs[i] = np.array([x1[0] - v * dt * math.sin(x1[1]),
                               x1[1] - v * dt * math.tan(float(steer_rad[i + 1])) / self.wheelbase_m])
             Ps[i] = Ps[i + 1] + self._Q(dt)
+
+
+def _window_sum(values: np.ndarray, half_rows: int) -> np.ndarray:
+    """For each row, the sum of `values` (booleans count 1) over half_rows rows each side, fewer at
+    the ends. One value per row for any length: np.convolve(mode="same") returns
+    max(len(values), len(kernel)) values, so a run shorter than the window came back misaligned."""
+    total = np.concatenate([[0.0], np.cumsum(np.asarray(values, dtype=float))])
+    i = np.arange(len(values))
+    return total[np.minimum(i + half_rows + 1, len(values))] - total[np.maximum(i - half_rows, 0)]
 
 
 # The filters a command can choose (--road-filter NAME, models.evaluation.road.add_estimator_args).
