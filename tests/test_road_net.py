@@ -3,6 +3,8 @@ trains end to end from a recording and its road.json, and models.road reads reco
 from __future__ import annotations
 
 import json
+import os
+import pathlib
 import subprocess
 import sys
 from pathlib import Path
@@ -104,6 +106,28 @@ def test_a_file_that_is_not_a_road_net_is_refused_in_one_line(tmp_path):
 
 
 # --- the shipped RoadNet (checkpoints/road_net.pt, trained on centre frames of other recordings) ---
+
+
+class _RunsCodeWhenLoaded:
+    def __reduce__(self):
+        return (pathlib.Path.touch, (pathlib.Path(os.environ["ROAD_NET_PWNED"]),))
+
+
+def test_a_road_net_file_that_would_run_code_is_refused_and_nothing_runs(tmp_path, monkeypatch):
+    """`--road-net FILE` is a user's path: loading it reads data only (weights_only), so a file whose
+    unpickling would call a function is refused with one line and the function never runs."""
+    marker = tmp_path / "ran"
+    monkeypatch.setenv("ROAD_NET_PWNED", str(marker))
+    bad = tmp_path / "evil.pt"
+    torch.save({"kind": "road_net", "payload": _RunsCodeWhenLoaded()}, bad)
+    with pytest.raises(ValueError, match="refused"):
+        road_net.load_road_net(bad)
+    assert not marker.exists()
+    proc = subprocess.run([sys.executable, "-m", "models.road", str(FIX / "lake_w_10"), "--estimator", "net",
+                           "--road-net", str(bad), "--json", str(tmp_path / "o.json")],
+                          capture_output=True, text=True, timeout=120, env={**os.environ, "ROAD_NET_PWNED": str(marker)})
+    assert proc.returncode == 2 and "refused" in proc.stderr and "Traceback" not in proc.stderr
+    assert not marker.exists()
 
 @pytest.fixture(scope="module")
 def shipped():

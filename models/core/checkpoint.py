@@ -124,8 +124,10 @@ def _first_line(exc: BaseException) -> str:
     return _ANSI_RE.sub("", lines[0] if lines else type(exc).__name__).strip()
 
 
-def read_checkpoint_dict(path: str | Path) -> dict:
-    """Load and validate the raw checkpoint dict (weights_only=True: data, never code)."""
+def load_data_only(path: str | Path):
+    """torch.load a torch.save file as data only (weights_only=True, after the zip checks of
+    check_zip_entries): a file that would run code, or inflate without bound, is refused with one
+    CheckpointError line. Every checkpoint kind of the project (steering models, RoadNet) loads here."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -142,6 +144,13 @@ def read_checkpoint_dict(path: str | Path) -> dict:
             f"{_first_line(exc)}") from None
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError, struct.error) as exc:
         raise CheckpointError(f"{path} is not a readable checkpoint: {str(exc).splitlines()[0]}") from None
+    return payload
+
+
+def read_checkpoint_dict(path: str | Path) -> dict:
+    """Load (load_data_only) and validate the raw checkpoint dict of a steering model."""
+    path = Path(path)
+    payload = load_data_only(path)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} file")
     if payload.get("format_version") != CHECKPOINT_VERSION:

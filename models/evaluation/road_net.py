@@ -55,6 +55,7 @@ import torch
 import torch.nn as nn
 from torch.utils.data import DataLoader, Dataset
 
+from models.core.checkpoint import load_data_only, plain_data
 from models.core.laksnet import LAKSNET_PREPROCESS
 from models.core.preprocess import PreprocessSpec, crop_resize, to_input_tensor
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
@@ -182,7 +183,7 @@ def save_road_net(model: RoadNet, path: str | Path, provenance: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save({"kind": "road_net", "outputs": model.outputs, "state_dict": model.state_dict(),
-                "preprocess": dataclasses.asdict(ROAD_NET_PREPROCESS), "provenance": provenance}, tmp)
+                "preprocess": dataclasses.asdict(ROAD_NET_PREPROCESS), "provenance": plain_data(provenance)}, tmp)
     tmp.replace(path)
 
 
@@ -215,7 +216,7 @@ def load_road_net(path: str | Path | None = None, device: str = "cpu", mirror: b
     path = Path(path) if path is not None else DEFAULT_ROAD_NET
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no RoadNet checkpoint (train one: python -m models.road_net train ...)")
-    ck = torch.load(path, map_location=device, weights_only=False)
+    ck = load_data_only(path)      # data only: a file that would run code is refused, never run
     if not isinstance(ck, dict) or ck.get("kind") != "road_net":
         raise ValueError(f"{path} is not a RoadNet checkpoint (models.road_net)")
     if PreprocessSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in ck["preprocess"].items()}) != ROAD_NET_PREPROCESS:
