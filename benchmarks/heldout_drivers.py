@@ -354,8 +354,10 @@ def render(path: Path, out: Path, old_path: str | None) -> int:
     rows = [{**r, "label": r.get("label") or Path(r["checkpoint"]).name} for r in rows]
     speed = data["speed_mph"] if isinstance(data, dict) else rows[0].get("speed_mph")
     old = json.loads(Path(old_path).read_text()) if old_path and Path(old_path).exists() else []
-    guard = bool(data.get("road_jump_guard")) if isinstance(data, dict) else False
-    conf = data.get("road_min_confidence") if isinstance(data, dict) else None
+    # this script's file records its options at the top; a models.closedloop file in each entry's `run`
+    options = data if isinstance(data, dict) else rows[0].get("run") or {}
+    guard = bool(options.get("road_jump_guard"))
+    conf = options.get("road_min_confidence")
     out.with_suffix(".md").write_text(road_markdown(rows, old, speed, guard, conf))
     print(out.with_suffix(".md").read_text())
     return 0

@@ -198,15 +198,30 @@ def test_stored_closed_loop_results_render_as_the_held_out_tables(tmp_path):
     (tmp_path / "rows.json").write_text(json.dumps({"speed_mph": 10.0, "rows": [{**row, "label": "laksnet_try.pt"}]}))
     (tmp_path / "bad.json").write_text(json.dumps([{"checkpoint": "a.pt"}]))
     root = Path(__file__).resolve().parents[1]
-    texts = []
-    for name in ("list", "rows"):
-        proc = subprocess.run([sys.executable, "benchmarks/heldout_drivers.py", "--data", "x", "--render",
-                               str(tmp_path / f"{name}.json"), "--out", str(tmp_path / name), "--old", ""],
-                              cwd=root, capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 0, proc.stderr
-        texts.append((tmp_path / f"{name}.md").read_text())
+
+    def rendered(*names: str) -> list[str]:
+        texts = []
+        for name in names:
+            proc = subprocess.run([sys.executable, "benchmarks/heldout_drivers.py", "--data", "x", "--render",
+                                   str(tmp_path / f"{name}.json"), "--out", str(tmp_path / name), "--old", ""],
+                                  cwd=root, capture_output=True, text=True, timeout=120)
+            assert proc.returncode == 0, proc.stderr
+            texts.append((tmp_path / f"{name}.md").read_text())
+        return texts
+
+    texts = rendered("list", "rows")
     assert texts[0] == texts[1]
     assert "| laksnet_try.pt | lake | 1.00 | 2.0 | 1.0 | 2.0 | 1.0 | 0.0 |" in texts[0]
+    # the options a run was judged with reach the title, from either file's record of them
+    (tmp_path / "guarded_list.json").write_text(json.dumps([{**row, "run": {"road_jump_guard": True,
+                                                                         "road_min_confidence": 0.75}}]))
+    (tmp_path / "guarded_rows.json").write_text(json.dumps({"speed_mph": 10.0, "road_jump_guard": True,
+                                                            "road_min_confidence": 0.75,
+                                                            "rows": [{**row, "label": "laksnet_try.pt"}]}))
+    guarded = rendered("guarded_list", "guarded_rows")
+    assert guarded[0] == guarded[1]
+    assert "--road-jump-guard" in guarded[0] and "--road-min-confidence 0.75" in guarded[0]
+    assert "--road-jump-guard" not in texts[0]
     proc = subprocess.run([sys.executable, "benchmarks/heldout_drivers.py", "--data", "x", "--render",
                            str(tmp_path / "bad.json"), "--out", str(tmp_path / "bad")],
                           cwd=root, capture_output=True, text=True, timeout=120)
