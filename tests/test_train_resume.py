@@ -335,8 +335,9 @@ def _main_process_late(arg):
     """Both processes gather once; the main one comes `late_s` late, as it does after its selection closed loop."""
     from models.training.distributed import all_gather_objects, cleanup, init_distributed
 
-    timeout_s, late_s = arg
+    timeout_s, late_s, marks = arg
     ctx = init_distributed("cpu", timeout_s=timeout_s)
+    Path(marks, f"joined{ctx.rank}").touch()          # past the start-up: what follows is the wait
     try:
         if ctx.is_main:
             time.sleep(late_s)
@@ -345,15 +346,20 @@ def _main_process_late(arg):
         cleanup(ctx)
 
 
-def test_the_other_processes_wait_for_the_main_one_as_long_as_the_timeout_says():
+def test_the_other_processes_wait_for_the_main_one_as_long_as_the_timeout_says(tmp_path):
     """A 2-process run whose main process ran the epoch's selection loop alone for longer than the
     process group's timeout (5 min then) lost its other rank ('Timed out waiting ... for send') and
     then itself. The wait is the group's timeout: within it the gather completes, past it the run fails."""
     from models.training.distributed import LaunchError, launch_local
 
-    assert launch_local(_main_process_late, (60.0, 3.0), 2, timeout_s=120) == [0, 1]
+    ok, short = tmp_path / "ok", tmp_path / "short"
+    ok.mkdir()
+    short.mkdir()
+    assert launch_local(_main_process_late, (60.0, 3.0, str(ok)), 2, timeout_s=120) == [0, 1]
     with pytest.raises(LaunchError):
-        launch_local(_main_process_late, (3.0, 10.0), 2, timeout_s=120)
+        launch_local(_main_process_late, (3.0, 10.0, str(short)), 2, timeout_s=120)
+    # both processes had joined the group, so the run failed in the wait, not in its start-up
+    assert sorted(p.name for p in short.iterdir()) == ["joined0", "joined1"]
 
 
 def test_the_training_processes_get_the_configured_timeout(monkeypatch):
