@@ -8,6 +8,7 @@ import logging
 from pathlib import Path
 
 import pytest
+import torch
 
 from models.core.checkpoint import read_checkpoint_dict
 from models.evaluation.road import estimate_recording, write_json
@@ -35,9 +36,13 @@ def test_epochs_are_scored_at_10_mph_by_the_road_judge_and_the_best_is_kept(tmp_
     config = TrainConfig(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=2, batch_size=16, out=str(out),
                          seed=1, val_fraction=0.25, block_rows=5, guard_rows=1, augment=AugmentConfig(view_prob=0.5),
                          threads=1, progress=False, plot=False, loop_data=[str(p) for p in LOOP],
-                         loop_speed_mph=10.0, loop_road_json=road, loop_judge="road_centre")
+                         loop_speed_mph=10.0, loop_road_json=road, loop_judge="road_centre", keep_epochs=True)
     assert run_training(config).finished
     prov = read_checkpoint_dict(out)["provenance"]
+    # --keep-epochs keeps the files the loop drove; the best one holds the checkpoint's weights
+    assert sorted(p.name for p in tmp_path.glob("sel_epoch*.pt")) == ["sel_epoch01.pt", "sel_epoch02.pt"]
+    best = read_checkpoint_dict(tmp_path / f"sel_epoch{prov['best_epoch']:02d}.pt")["state_dict"]
+    assert all(torch.equal(best[k], v) for k, v in read_checkpoint_dict(out)["state_dict"].items())
     assert "road_centre judge" in prov["selected_by"] and "10 mph" in prov["selected_by"]
     scores = [h["closed_loop"] for h in prov["history"]]
     assert len(scores) == 2

@@ -76,6 +76,24 @@ def test_a_run_resumed_after_every_batch_gives_the_same_weights(tmp_path, uninte
     assert [r["epoch"] for r in read_curve(curve_path(out))] == [1, 2]
 
 
+def test_keep_epochs_keeps_each_epochs_weights_and_may_be_asked_for_on_resume(tmp_path, uninterrupted):
+    """--keep-epochs: every epoch's own weights in <out stem>_epochNN.pt, the run itself unchanged; a run
+    started without it may be resumed with it."""
+    out = tmp_path / "kept.pt"
+    first = run_training(_config(out, time_budget_min=1e-9))          # stopped after one batch
+    assert not first.finished
+    assert run_training(_config(out, keep_epochs=True, resume=str(first.state))).finished
+    assert _same(_weights(out), _weights(uninterrupted))               # the same run, the same best epoch
+    kept = sorted(p.name for p in tmp_path.glob("kept_epoch*.pt"))
+    assert kept == ["kept_epoch01.pt", "kept_epoch02.pt"]
+    ref_state = read_state_file(uninterrupted.with_name("ref.state.pt"))
+    assert _same(_weights(tmp_path / "kept_epoch02.pt"), ref_state["model"])     # the last epoch's weights
+    best = read_checkpoint_dict(out)["provenance"]["best_epoch"]
+    assert _same(_weights(tmp_path / f"kept_epoch{best:02d}.pt"), _weights(out))
+    assert not _same(_weights(tmp_path / "kept_epoch01.pt"), _weights(tmp_path / "kept_epoch02.pt"))
+    assert read_checkpoint_dict(tmp_path / "kept_epoch01.pt")["provenance"]["best_epoch"] == 1
+
+
 def _cli(out: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "models.train", "--data", str(FIX / "lake_a_40"), "--arch", "laksnet",
             "--epochs", "2", "--batch-size", "16", "--out", str(out), "--seed", "3", "--val-fraction", "0.25",

@@ -140,12 +140,13 @@ class TrainConfig:
     state_path: str | None = None            # default <out stem>.state.pt
     resume: str | None = None                # a state file to go on from
     plot: bool = True
+    keep_epochs: bool = False                # also keep every epoch's weights as <out stem>_epochNN.pt
 
 
 #: TrainConfig fields a resume may change; every other one must be what the state was written with.
 RESUME_MAY_CHANGE = ("epochs", "workers", "threads", "cache", "cache_dir", "device", "progress",
                      "time_limit_min", "time_budget_min", "state_every_min", "state_path", "resume", "plot", "out",
-                     "dist_timeout_min")
+                     "dist_timeout_min", "keep_epochs")
 
 #: Fields the data key checks instead (the same recordings under another path resume).
 _CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
@@ -768,6 +769,8 @@ class Trainer:
             if self.ctx.is_main:
                 log.info("epoch %d closed loop: %.2f interventions/min, autonomy %.1f %%", epoch,
                          loop_score["interventions_per_min"], loop_score["autonomy_pct"])
+        elif cfg.keep_epochs and self.ctx.is_main:       # with --loop-data, the loop's own file is kept
+            _save_epoch(self.out, self.model, cfg, self.spec, self.arch_args, self.provenance, run.history, epoch)
         if self.ctx.is_main:
             log.info("epoch %d/%d  train MSE %.5f  val MSE %s  (%.1f s)", epoch, cfg.epochs, train_loss,
                      "-" if val_loss is None else f"{val_loss:.5f}", run.history[-1]["seconds"])
@@ -1006,9 +1009,7 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
         from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop
         from models.evaluation.road import read_json
 
-        path = out.with_name(f"{out.stem}_epoch{epoch:02d}.pt")
-        _save(path, model, copy.deepcopy(model.state_dict()), config, spec, arch_args, provenance, history,
-              epoch, None, False, False)
+        path = _save_epoch(out, model, config, spec, arch_args, provenance, history, epoch)
         road = [read_json(p) for p in config.loop_road_json] or None
         judges = tuple(dict.fromkeys(("driver_path", config.loop_judge) + (("road_centre", "road_departure")
                                                                           if road else ())))
@@ -1016,7 +1017,8 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
                                     config=LoopConfig(speed_mph=config.loop_speed_mph,
                                                       side_views=config.loop_side_views),
                                     road=road, judges=judges)
-        path.unlink()
+        if not config.keep_epochs:
+            path.unlink()
         elapsed = sum(r["elapsed_s"] for r in rows)
         km = sum(r["distance_km"] for r in rows)
         interventions = sum(r["judges"][config.loop_judge]["interventions"] for r in rows)
@@ -1032,6 +1034,20 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
                       for r in rows}}
     # every process gets the main one's score: they must agree on the best epoch (and on saving it)
     return all_gather_objects(result, ctx)[0]
+
+
+def epoch_checkpoint_path(out: str | Path, epoch: int) -> Path:
+    """Where epoch `epoch`'s own weights go (the selection loop's file; kept with --keep-epochs)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}_epoch{epoch:02d}.pt")
+
+
+def _save_epoch(out, model, config, spec, arch_args, provenance, history, epoch) -> Path:
+    """The model as it is at the end of `epoch`, a checkpoint of its own (best_epoch: that epoch)."""
+    path = epoch_checkpoint_path(out, epoch)
+    _save(path, model, copy.deepcopy(model.state_dict()), config, spec, arch_args, provenance, history,
+          epoch, None, False, False)
+    return path
 
 
 def _save(out, model, state, config, spec, arch_args, provenance, history, best_epoch, best_val,
@@ -1188,7 +1204,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="STATE",
                    help="go on from a state file; its settings are used, only --epochs (constant lr), "
                         "--time-budget-min, --time-limit-min, --state-every-min, --threads, --workers, "
-                        "--device, --out, --state, --dist-timeout-min and cache options may be given anew")
+                        "--device, --out, --state, --dist-timeout-min, --keep-epochs and cache options may be given anew")
+    p.add_argument("--keep-epochs", action="store_true",
+                   help="also keep each epoch's own weights as <out stem>_epochNN.pt (--out keeps the best epoch's), "
+                        "to probe them later (models.feedback, models.closedloop); may be given on --resume")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -1219,7 +1238,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir, fast_step=not args.plain_step,
         progress=not args.no_progress, time_limit_min=args.time_limit_min, time_budget_min=args.time_budget_min,
         state_every_min=args.state_every_min, state_path=args.state, resume=args.resume,
-        dist_timeout_min=args.dist_timeout_min)
+        dist_timeout_min=args.dist_timeout_min, keep_epochs=args.keep_epochs)
 
 
 def resume_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> TrainConfig:
