@@ -55,6 +55,9 @@ def test_epochs_are_scored_at_10_mph_by_the_road_judge_and_the_best_is_kept(tmp_
             assert set(rec["per_km"]) == {"driver_path", "road_centre", "road_departure"}
         # the selecting count is the road-centre judge's, summed over the recordings
         assert s["interventions"] == sum(r["interventions"] for r in s["per_recording"].values())
+        # and of those, the rule's own (not the view running out, not the fallback where the road is unknown)
+        assert 0 <= s["rule_interventions"] <= s["interventions"]
+        assert s["rule_interventions"] == sum(r["rule_interventions"] for r in s["per_recording"].values())
     rates = [s["interventions_per_min"] for s in scores]
     assert prov["best_epoch"] == 1 + rates.index(min(rates))
     curve = read_curve(curve_path(out))
