@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.recipes_real import score_checkpoint  # noqa: E402
 from models.evaluation.autonomy import autonomy_pct  # noqa: E402
-from models.evaluation.closedloop import JUDGES, LoopConfig, evaluate_closed_loop  # noqa: E402
+from models.evaluation.closedloop import JUDGES, LoopConfig, evaluate_closed_loop, rule_count  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 
 ROAD_BASELINES = ("zero", "bias", "road_servo")
@@ -95,20 +95,13 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) 
     return read_json(path), seconds
 
 
-def _rule_count(judge: dict) -> int:
-    """A stored judge summary's interventions by its own rule (LoopResult.rule_interventions): not
-    the view running out, not the driver's rule where the road was unknown (0 of those in results
-    written before the loop counted them)."""
-    return judge["interventions"] - judge.get("view_limit_resets", 0) - judge.get("fallback_interventions", 0)
-
-
 def _rule_itself(rows: list[dict]) -> int | None:
     """The road-centre interventions where the road was known and the view followed, summed; None
     for results written before the loop counted the driver's-rule ones."""
     cen = [r["judges"]["road_centre"] for r in rows]
     if not all("fallback_interventions" in c for c in cen):
         return None
-    return sum(_rule_count(c) for c in cen)
+    return sum(rule_count(c) for c in cen)
 
 
 def _rule_itself_cell(row: dict) -> str:
@@ -127,7 +120,7 @@ def _edge_and_fallback(rows: list[dict], km: float, digits: int = 2) -> tuple[fl
     dep = [r["judges"]["road_departure"] for r in rows]
     known = all("fallback_interventions" in d for d in dep)
     fallback = sum(d.get("fallback_interventions", 0) for d in dep)
-    edge = sum(_rule_count(d) for d in dep)
+    edge = sum(rule_count(d) for d in dep)
     if not km:
         return 0.0, "n/a"
     return edge / km, f"{fallback / km:.{digits}f}" if known else "n/a"

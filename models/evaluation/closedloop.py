@@ -363,6 +363,13 @@ class LoopResult:
         return {k: d[k] for k in keys if k in d}
 
 
+def rule_count(judge: dict) -> int:
+    """A stored judge summary's interventions by its own rule (LoopResult.rule_interventions): not
+    the view running out, not the driver's rule where the road was unknown (0 of those in results
+    written before the loop counted them)."""
+    return judge["interventions"] - judge.get("view_limit_resets", 0) - judge.get("fallback_interventions", 0)
+
+
 @dataclass
 class _LoopCar:
     """The car in one drive: its rear axle's error from the driver's path (e m, psi rad), its

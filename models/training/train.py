@@ -1006,7 +1006,7 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
     all those recordings, and every judge's interventions per km per recording."""
     result = {}
     if ctx.is_main:
-        from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop
+        from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop, rule_count
         from models.evaluation.road import read_json
 
         path = _save_epoch(out, model, config, spec, arch_args, provenance, history, epoch)
@@ -1022,7 +1022,7 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
         elapsed = sum(r["elapsed_s"] for r in rows)
         km = sum(r["distance_km"] for r in rows)
         interventions = sum(r["judges"][config.loop_judge]["interventions"] for r in rows)
-        rule = sum(_rule_count(r["judges"][config.loop_judge]) for r in rows)
+        rule = sum(rule_count(r["judges"][config.loop_judge]) for r in rows)
         result = {"judge": config.loop_judge, "speed_mph": config.loop_speed_mph,
                   "interventions": interventions, "elapsed_s": round(elapsed, 2), "km": round(km, 3),
                   "interventions_per_min": interventions / (elapsed / 60.0) if elapsed > 0 else math.inf,
@@ -1035,17 +1035,11 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
                   "per_recording": {r["recording"]: {
                       "interventions": r["judges"][config.loop_judge]["interventions"],
                       "first_intervention_s": r["judges"][config.loop_judge]["first_intervention_s"],
-                      "rule_interventions": _rule_count(r["judges"][config.loop_judge]),
+                      "rule_interventions": rule_count(r["judges"][config.loop_judge]),
                       "per_km": {j: v["interventions_per_km"] for j, v in r["judges"].items()}}
                       for r in rows}}
     # every process gets the main one's score: they must agree on the best epoch (and on saving it)
     return all_gather_objects(result, ctx)[0]
-
-
-def _rule_count(judge: dict) -> int:
-    """A judge's interventions less the view running out and the driver's-path fallback where the road
-    was unknown (models.evaluation.closedloop.LoopResult.rule_interventions)."""
-    return judge["interventions"] - judge.get("view_limit_resets", 0) - judge.get("fallback_interventions", 0)
 
 
 def epoch_checkpoint_path(out: str | Path, epoch: int) -> Path:
