@@ -28,6 +28,9 @@ sys.path.insert(0, str(ROOT))
 from models.evaluation.closedloop import rule_count  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 
+TRACKS = ("lake", "jungle")
+HELD_SCORES = [(t, k) for t in TRACKS for k in ("all_per_km", "rule_per_km", "edge_per_km")]
+
 
 def _rows(paths: list[str]) -> list[dict]:
     rows = []
@@ -45,18 +48,19 @@ def _by_checkpoint(rows: list[dict]) -> dict[str, list[dict]]:
 
 
 def selection_scores(rows: list[dict]) -> dict:
-    """The selection loop's two scores over all its recordings (as models.train sums them)."""
+    """The selection loop's two scores over all its recordings (as models.train sums them), and the
+    same per track."""
     n = sum(r["judges"]["road_centre"]["interventions"] for r in rows)
     rule = sum(rule_count(r["judges"]["road_centre"]) for r in rows)
     minutes = sum(r["elapsed_s"] for r in rows) / 60.0
     km = sum(r["distance_km"] for r in rows)
-    return {"all_per_min": n / minutes, "rule_per_km": rule / km, "km": km}
+    return {"all_per_min": n / minutes, "rule_per_km": rule / km, "km": km, **track_scores(rows)}
 
 
-def heldout_scores(rows: list[dict]) -> dict:
+def track_scores(rows: list[dict]) -> dict:
     """Per track: road-centre per km (all), its rule itself per km, a wheel over a known edge per km."""
     out = {}
-    for track in ("lake", "jungle"):
+    for track in TRACKS:
         rs = [r for r in rows if track_of_recording(r["recording"]) == track]
         km = sum(r["distance_km"] for r in rs)
         if not km:
@@ -84,19 +88,36 @@ def spearman(a: list[float], b: list[float]) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+def _selection_keys(table: list[dict]) -> list[tuple]:
+    """The selection scores to correlate: the two of all recordings, then each track's all and rule."""
+    keys = [(None, "all_per_min"), (None, "rule_per_km")]
+    return keys + [(t, k) for t in TRACKS for k in ("all_per_km", "rule_per_km")
+                   if all(t in row["selection"] for row in table)]
+
+
+def _value(scores: dict, key: tuple) -> float | None:
+    track, name = key
+    part = scores if track is None else scores.get(track)
+    return None if part is None else part[name]
+
+
+def _name(key: tuple) -> str:
+    return key[1] if key[0] is None else f"{key[0]} {key[1]}"
+
+
 def compare(sel_rows: list[dict], held_rows: list[dict]) -> dict:
     sel, held = _by_checkpoint(sel_rows), _by_checkpoint(held_rows)
     names = [n for n in sel if n in held]
     missing = sorted(set(sel) ^ set(held))
-    table = [{"checkpoint": n, "selection": selection_scores(sel[n]), "heldout": heldout_scores(held[n])}
+    table = [{"checkpoint": n, "selection": selection_scores(sel[n]), "heldout": track_scores(held[n])}
              for n in names]
     corr = {}
-    for s_key in ("all_per_min", "rule_per_km"):
-        for track in ("lake", "jungle"):
-            for h_key in ("all_per_km", "rule_per_km", "edge_per_km"):
-                pairs = [(t["selection"][s_key], t["heldout"][track][h_key]) for t in table if track in t["heldout"]]
-                if len(pairs) >= 3:
-                    corr[f"{s_key} ~ {track} {h_key}"] = spearman(*zip(*pairs))
+    for s_key in _selection_keys(table):
+        for h_key in HELD_SCORES:
+            pairs = [(_value(t["selection"], s_key), _value(t["heldout"], h_key)) for t in table]
+            pairs = [p for p in pairs if p[1] is not None]
+            if len(pairs) >= 3:
+                corr.setdefault(_name(s_key), {})[_name(h_key)] = spearman(*zip(*pairs))
     return {"checkpoints": table, "spearman": corr, "unmatched": missing}
 
 
@@ -112,10 +133,14 @@ def markdown(result: dict) -> str:
             cells.append("n/a" if h is None else f"{h['all_per_km']:.1f} / {h['rule_per_km']:.1f} / {h['edge_per_km']:.2f}")
         out.append(f"| {t['checkpoint']} | {t['selection']['all_per_min']:.2f} | {t['selection']['rule_per_km']:.2f} | "
                    f"{cells[0]} | {cells[1]} |")
-    out += ["", f"Spearman's rank correlation over the {len(result['checkpoints'])} checkpoints "
-            "(+1: the selection score orders them as the held-out score does):", "",
-            "| selection score ~ held-out score | rho |", "| --- | --- |"]
-    out += [f"| {k} | {v:+.2f} |" for k, v in result["spearman"].items()]
+    heads = [_name(k) for k in HELD_SCORES]
+    out += ["", f"Spearman's rank correlation over the {len(result['checkpoints'])} checkpoints of each selection score "
+            "(rows) with each held-out score (columns); +1: it orders them as the held-out score does:", "",
+            "| selection score | " + " | ".join(f"held out: {h}" for h in heads) + " |",
+            "| --- |" + " --- |" * len(heads)]
+    for s_name, row in result["spearman"].items():
+        out.append(f"| {s_name} | " + " | ".join("n/a" if h not in row or row[h] != row[h] else f"{row[h]:+.2f}"
+                                                 for h in heads) + " |")
     if result["unmatched"]:
         out += ["", "In one file only (left out): " + ", ".join(result["unmatched"])]
     return "\n".join(out) + "\n"

@@ -39,9 +39,13 @@ def test_scores_count_the_rule_apart_from_the_view_and_the_fallback_and_rank_the
     assert c1["heldout"]["lake"] == pytest.approx({"km": 4.0, "all_per_km": 24 / 4, "rule_per_km": 20 / 4,
                                                    "edge_per_km": 1 / 4})
     assert c1["heldout"]["jungle"]["rule_per_km"] == pytest.approx(37.0)
-    assert result["spearman"]["all_per_min ~ lake all_per_km"] == pytest.approx(1.0)
-    assert result["spearman"]["all_per_min ~ lake edge_per_km"] == pytest.approx(1.0)
-    assert result["spearman"]["all_per_min ~ jungle rule_per_km"] == pytest.approx(-1.0)
+    assert c1["selection"]["lake"]["all_per_km"] == pytest.approx(11 / 2.0)      # the selection per track too
+    rho = result["spearman"]
+    assert rho["all_per_min"]["lake all_per_km"] == pytest.approx(1.0)
+    assert rho["all_per_min"]["lake edge_per_km"] == pytest.approx(1.0)
+    assert rho["all_per_min"]["jungle rule_per_km"] == pytest.approx(-1.0)
+    assert rho["lake all_per_km"]["lake all_per_km"] == pytest.approx(1.0)
+    assert "jungle all_per_km" not in rho               # no selection driver on the jungle here
 
 
 def test_the_command_writes_its_table_and_refuses_files_with_no_checkpoint_in_common(tmp_path):
