@@ -41,9 +41,10 @@ def _rows(paths: list[str]) -> list[dict]:
 
 
 def _by_checkpoint(rows: list[dict]) -> dict[str, list[dict]]:
+    """Results per checkpoint path (two files of one name in different folders stay apart)."""
     out: dict[str, list[dict]] = {}
     for r in rows:
-        out.setdefault(Path(r["checkpoint"]).name, []).append(r)
+        out.setdefault(r["checkpoint"], []).append(r)
     return out
 
 
@@ -109,8 +110,8 @@ def compare(sel_rows: list[dict], held_rows: list[dict]) -> dict:
     sel, held = _by_checkpoint(sel_rows), _by_checkpoint(held_rows)
     names = [n for n in sel if n in held]
     missing = sorted(set(sel) ^ set(held))
-    table = [{"checkpoint": n, "selection": selection_scores(sel[n]), "heldout": track_scores(held[n])}
-             for n in names]
+    table = [{"checkpoint": Path(n).name, "path": n, "selection": selection_scores(sel[n]),
+              "heldout": track_scores(held[n])} for n in names]
     corr = {}
     for s_key in _selection_keys(table):
         for h_key in HELD_SCORES:

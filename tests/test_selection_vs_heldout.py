@@ -46,6 +46,9 @@ def test_scores_count_the_rule_apart_from_the_view_and_the_fallback_and_rank_the
     assert rho["all_per_min"]["jungle rule_per_km"] == pytest.approx(-1.0)
     assert rho["lake all_per_km"]["lake all_per_km"] == pytest.approx(1.0)
     assert "jungle all_per_km" not in rho               # no selection driver on the jungle here
+    # two checkpoints of one file name in different folders are two checkpoints
+    twin = [dict(r, checkpoint=r["checkpoint"].replace("data/x/", "data/y/")) for r in sel + held if "c0.pt" in r["checkpoint"]]
+    assert len(compare(sel + twin[:1], held + twin[1:])["checkpoints"]) == 5
 
 
 def test_the_command_writes_its_table_and_refuses_files_with_no_checkpoint_in_common(tmp_path):
