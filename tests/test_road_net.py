@@ -105,9 +105,6 @@ def test_a_file_that_is_not_a_road_net_is_refused_in_one_line(tmp_path):
     assert proc.returncode == 2 and "not a RoadNet checkpoint" in proc.stderr and "Traceback" not in proc.stderr
 
 
-# --- the shipped RoadNet (checkpoints/road_net.pt, trained on centre frames of other recordings) ---
-
-
 class _RunsCodeWhenLoaded:
     def __reduce__(self):
         return (pathlib.Path.touch, (pathlib.Path(os.environ["ROAD_NET_PWNED"]),))
@@ -128,6 +125,9 @@ def test_a_road_net_file_that_would_run_code_is_refused_and_nothing_runs(tmp_pat
                           capture_output=True, text=True, timeout=120, env={**os.environ, "ROAD_NET_PWNED": str(marker)})
     assert proc.returncode == 2 and "refused" in proc.stderr and "Traceback" not in proc.stderr
     assert not marker.exists()
+
+
+# --- the shipped RoadNet (checkpoints/road_net.pt, trained on centre frames of other recordings) ---
 
 @pytest.fixture(scope="module")
 def shipped():

@@ -28,7 +28,7 @@ def test_scores_count_the_rule_apart_from_the_view_and_the_fallback_and_rank_the
     assert spearman([1, 2, 3], [30, 20, 10]) == pytest.approx(-1.0)
     assert spearman([1, 1, 2], [5, 6, 7]) == pytest.approx(0.866, abs=1e-3)      # ties share a rank
     sel = [_row(f"c{i}.pt", "04-Alexeyyy-sdr-training-data", 2.0, 10.0, (10 + i, 5, 1)) for i in range(4)]
-    # held out: the lake orders them as the selection's all-count does, the rule the other way round
+    # held out: the lake orders them as the selection's all-count does, the jungle's rule the other way round
     held = [_row(f"c{i}.pt", "01-davista123-training_data", 4.0, 20.0, (20 + 4 * i, 4 * i, 0), edge=i)
             for i in range(4)]
     held += [_row(f"c{i}.pt", "15-b-sh-track2_new", 1.0, 5.0, (40 - i, 0, 2)) for i in range(4)]

@@ -350,7 +350,7 @@ class LoopResult:
         followed: not the view running out, not the driver's 1 m rule where the road was unknown.
         On the road-departure judge, a wheel over a known edge; on the road-centre judge, "the rule
         itself" of the held-out tables."""
-        return self.interventions - self.view_limit_resets - self.fallback_interventions
+        return rule_count(vars(self))
 
     def judge_summary(self) -> dict:
         """The judge's numbers; with LoopConfig.trace_interventions also its intervention_events
@@ -364,9 +364,9 @@ class LoopResult:
 
 
 def rule_count(judge: dict) -> int:
-    """A stored judge summary's interventions by its own rule (LoopResult.rule_interventions): not
-    the view running out, not the driver's rule where the road was unknown (0 of those in results
-    written before the loop counted them)."""
+    """A judge's interventions by its own rule (LoopResult.rule_interventions; a stored judge
+    summary's too): not the view running out, not the driver's rule where the road was unknown (0 of
+    those in results written before the loop counted them)."""
     return judge["interventions"] - judge.get("view_limit_resets", 0) - judge.get("fallback_interventions", 0)
 
 
