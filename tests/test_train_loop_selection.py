@@ -107,3 +107,28 @@ def test_the_selection_loop_can_take_its_views_from_the_nearest_camera():
     on = TrainConfig(data=["x"], loop_data=["y"], loop_speed_mph=10.0, loop_side_views=True)
     off = TrainConfig(data=["x"], loop_data=["y"], loop_speed_mph=10.0)
     assert "nearest camera" in _loop_selection(on) and "nearest camera" not in _loop_selection(off)
+
+
+def test_two_loop_recordings_of_one_folder_name_are_scored_apart(tmp_path):
+    """Two drivers' recordings may both be called `track1`: the selection score files each under
+    its own path then, so neither's counts overwrite the other's (the totals are their sum)."""
+    import shutil
+
+    from models.training.train import loop_recording_keys
+
+    loop = []
+    for who in ("driver_a", "driver_b"):
+        shutil.copytree(FIX / "jungle_a_20", tmp_path / who / "track1")
+        loop.append(str(tmp_path / who / "track1"))
+    assert loop_recording_keys([str(p) for p in LOOP]) == [p.name for p in LOOP]
+    assert loop_recording_keys(loop) == loop
+    out = tmp_path / "same.pt"
+    config = TrainConfig(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=1, batch_size=16, out=str(out),
+                         seed=1, val_fraction=0.25, block_rows=5, guard_rows=1, threads=1, progress=False,
+                         plot=False, loop_data=loop, loop_speed_mph=10.0)
+    assert run_training(config).finished
+    s = read_checkpoint_dict(out)["provenance"]["history"][0]["closed_loop"]
+    assert list(s["per_recording"]) == loop
+    a, b = (s["per_recording"][p] for p in loop)
+    assert a == b     # the same frames driven by the same model
+    assert s["interventions"] == a["interventions"] + b["interventions"]

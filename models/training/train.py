@@ -1032,14 +1032,21 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
                   # view running out, not the driver's 1 m rule where the road was unknown): the model's
                   "rule_interventions": rule,
                   "rule_interventions_per_km": rule / km if km > 0 else math.inf,
-                  "per_recording": {r["recording"]: {
+                  "per_recording": {key: {
                       "interventions": r["judges"][config.loop_judge]["interventions"],
                       "first_intervention_s": r["judges"][config.loop_judge]["first_intervention_s"],
                       "rule_interventions": rule_count(r["judges"][config.loop_judge]),
                       "per_km": {j: v["interventions_per_km"] for j, v in r["judges"].items()}}
-                      for r in rows}}
+                      for key, r in zip(loop_recording_keys(config.loop_data), rows, strict=True)}}
     # every process gets the main one's score: they must agree on the best epoch (and on saving it)
     return all_gather_objects(result, ctx)[0]
+
+
+def loop_recording_keys(loop_data: list[str]) -> list[str]:
+    """The names the selection score files each --loop-data recording under, in order: its folder
+    name, or, where two recordings share one (two drivers' `track1`), the path as given."""
+    names = [Path(p).name for p in loop_data]
+    return names if len(set(names)) == len(names) else [str(p) for p in loop_data]
 
 
 def epoch_checkpoint_path(out: str | Path, epoch: int) -> Path:
