@@ -42,6 +42,11 @@ def test_tiny_training_run_loss_falls_and_checkpoint_has_provenance(tmp_path):
     assert p["val_zero_mse"] > 0 and p["train_samples"] == 3 * p["train_rows"]
     assert ck.arch == "laksnet" and ck.arch_args == {"dropout": 0.0}
     assert ck.preprocess == get_preprocess("laksnet")
+    # what a rerun that differs is compared by first: the CPU, torch's kernel level, the libraries
+    env = p["environment"]
+    assert env["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and env["cpu_model"]
+    assert env["packages"]["torch"] == torch.__version__.split("+")[0]
+    assert env["packages"]["numpy"] == np.__version__ and env["packages"]["opencv-python-headless"]
     png = loss_plot_path(out)
     assert png.name == "tiny_loss.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -53,6 +53,7 @@ import torch.nn as nn
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
+from models.core.environment import run_environment
 from models.recordings.data import balanced_tracks
 from models.training.augment import AugmentConfig
 from models.training.cache import default_cache_dir, fsync_dir, spec_key
@@ -423,6 +424,8 @@ def make_provenance(config: TrainConfig, data: TrainData, n_params: int, ctx: Di
                        ("val MSE" if data.val_ds is not None else "train MSE"),
         "parameters": n_params, "world_size": ctx.world_size, "device": str(device),
         "torch_version": str(torch.__version__),
+        # the machine and install of the session that wrote the file (models.core.environment)
+        "environment": run_environment(),
     })
     return prov
 
