@@ -6,7 +6,7 @@
 The road judges reset the car where its heading is more than `--heading-limit-rad` (0.2) from the
 recorded camera's: docs/closedloop.md calls the view beyond it "too invented". A view yawed by psi
 is a pure rotation of the recorded camera, exact for the whole scene (no parallax), except for the
-columns on one side that come from outside the recorded picture (f tan psi of them: 28 px of 320
+columns on one side that come from outside the recorded picture (f tan psi of them: 29 px of 320
 at 0.2 rad, 43 at 0.3), which the warp fills by repeating the frame's edge column. So the question
 is how much a policy's steering depends on those columns. For every `--every`-th centre frame of
 each recording and each checkpoint:
