@@ -132,3 +132,34 @@ def test_two_loop_recordings_of_one_folder_name_are_scored_apart(tmp_path):
     a, b = (s["per_recording"][p] for p in loop)
     assert a == b     # the same frames driven by the same model
     assert s["interventions"] == a["interventions"] + b["interventions"]
+
+
+def test_the_selection_loop_takes_the_heading_limit_it_is_given(tmp_path):
+    """--loop-heading-limit-rad reaches the loop: the epoch's score is what models.closedloop gives the
+    same file at that limit (a tight one, which resets the car where the default would not), and the
+    provenance says which limit selected it."""
+    from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop
+    from models.evaluation.road import read_json
+
+    road = _road_json(tmp_path)
+    out = tmp_path / "lim.pt"
+    config = TrainConfig(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=1, batch_size=16, out=str(out),
+                         seed=1, val_fraction=0.25, block_rows=5, guard_rows=1, threads=1, progress=False,
+                         plot=False, loop_data=[str(p) for p in LOOP], loop_speed_mph=10.0, loop_road_json=road,
+                         loop_judge="road_centre", loop_heading_limit_rad=0.02, keep_epochs=True)
+    assert run_training(config).finished
+    prov = read_checkpoint_dict(out)["provenance"]
+    assert "heading limit 0.02 rad" in prov["selected_by"]
+    score = prov["history"][0]["closed_loop"]["interventions"]
+
+    def loop_count(**limit) -> int:
+        rows = evaluate_closed_loop([tmp_path / "lim_epoch01.pt"], [str(p) for p in LOOP], baselines=(), threads=1,
+                                    config=LoopConfig(speed_mph=10.0, **limit), road=[read_json(p) for p in road],
+                                    judges=("driver_path", "road_centre", "road_departure"))
+        return sum(r["judges"]["road_centre"]["interventions"] for r in rows)
+
+    assert score == loop_count(heading_limit_rad=0.02)
+    assert score > loop_count()                     # the default 0.2 rad resets it less often
+    with pytest.raises(ValueError, match="--loop-heading-limit-rad 0.9"):
+        run_training(TrainConfig(data=[str(FIX / "lake_a_40")], out=str(tmp_path / "x.pt"), loop_data=[str(LOOP[0])],
+                                 loop_speed_mph=10.0, loop_heading_limit_rad=0.9, progress=False))

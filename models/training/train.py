@@ -122,6 +122,8 @@ class TrainConfig:
     loop_road_json: list[str] = field(default_factory=list)   # road truth per --loop-data (road judges)
     loop_judge: str = "driver_path"          # the judge whose interventions select the epoch
     loop_side_views: bool = False            # the selection loop warps the nearest recorded camera (--side-views)
+    loop_heading_limit_rad: float | None = None   # the selection loop's heading limit (--heading-limit-rad);
+                                             # None: the loop's own (0.2 rad)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     workers: int = 0
     threads: int | None = None
@@ -148,6 +150,9 @@ class TrainConfig:
 RESUME_MAY_CHANGE = ("epochs", "workers", "threads", "cache", "cache_dir", "device", "progress",
                      "time_limit_min", "time_budget_min", "state_every_min", "state_path", "resume", "plot", "out",
                      "dist_timeout_min", "keep_epochs")
+
+#: The largest heading limit the selection loop takes: at 0.5 rad a quarter of the view is made up (76 of 320 columns).
+MAX_LOOP_HEADING_LIMIT_RAD = 0.5
 
 #: Fields the data key checks instead (the same recordings under another path resume).
 _CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
@@ -985,7 +990,9 @@ def parse_fold(text: str, n_recordings: int) -> tuple[int, int]:
 def _loop_selection(config: TrainConfig) -> str:
     speed = "the recorded speed" if config.loop_speed_mph is None else f"{config.loop_speed_mph:g} mph"
     views = ", views from the nearest camera" if config.loop_side_views else ""
-    return f"closed-loop interventions per minute ({config.loop_judge} judge, {speed}{views})"
+    limit = (f", heading limit {config.loop_heading_limit_rad:g} rad"
+             if config.loop_heading_limit_rad is not None else "")
+    return f"closed-loop interventions per minute ({config.loop_judge} judge, {speed}{views}{limit})"
 
 
 def _check_loop_options(config: TrainConfig) -> None:
@@ -1001,6 +1008,9 @@ def _check_loop_options(config: TrainConfig) -> None:
                          "--loop-data recording, python -m models.road)")
     if config.loop_speed_mph is not None and not 0 < config.loop_speed_mph <= MAX_SPEED_MPH:
         raise ValueError(f"--loop-speed-mph {config.loop_speed_mph:g}: must be in (0, {MAX_SPEED_MPH:g}]")
+    if config.loop_heading_limit_rad is not None and not 0 < config.loop_heading_limit_rad <= MAX_LOOP_HEADING_LIMIT_RAD:
+        raise ValueError(f"--loop-heading-limit-rad {config.loop_heading_limit_rad:g}: must be in "
+                         f"(0, {MAX_LOOP_HEADING_LIMIT_RAD:g}] (the view's made-up border grows with it)")
 
 
 def _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx) -> dict:
@@ -1018,7 +1028,9 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
                                                                           if road else ())))
         rows = evaluate_closed_loop([path], config.loop_data, baselines=(), threads=config.threads or 1,
                                     config=LoopConfig(speed_mph=config.loop_speed_mph,
-                                                      side_views=config.loop_side_views),
+                                                      side_views=config.loop_side_views,
+                                                      **({"heading_limit_rad": config.loop_heading_limit_rad}
+                                                         if config.loop_heading_limit_rad is not None else {})),
                                     road=road, judges=judges)
         if not config.keep_epochs:
             path.unlink()
@@ -1167,6 +1179,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the judge whose interventions select the epoch: driver_path, road_centre or road_departure")
     p.add_argument("--loop-side-views", action="store_true",
                    help="the selection loop warps the view from the nearest recorded camera (left, centre, right)")
+    p.add_argument("--loop-heading-limit-rad", type=float, default=None,
+                   help="the selection loop's heading limit (models.closedloop --heading-limit-rad; default the "
+                        "loop's 0.2): 0.3 is measured in docs/closedloop.md, \"The view's heading limit, measured\"")
     p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
     p.add_argument("--view-lateral-m", type=float, default=a.view_lateral_m)
     p.add_argument("--view-yaw-rad", type=float, default=a.view_yaw_rad)
@@ -1249,7 +1264,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
         road_min_confidence=args.road_min_confidence, aux_pose_weight=args.aux_pose_weight,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
-        loop_judge=args.loop_judge, loop_side_views=args.loop_side_views, augment=aug,
+        loop_judge=args.loop_judge, loop_side_views=args.loop_side_views,
+        loop_heading_limit_rad=args.loop_heading_limit_rad, augment=aug,
         workers=args.workers, threads=args.threads, procs=args.procs, cache=not args.no_cache,
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir, fast_step=not args.plain_step,
         progress=not args.no_progress, time_limit_min=args.time_limit_min, time_budget_min=args.time_budget_min,
