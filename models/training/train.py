@@ -1019,7 +1019,7 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
     all those recordings, and every judge's interventions per km per recording."""
     result = {}
     if ctx.is_main:
-        from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop, rule_count
+        from models.evaluation.closedloop import HEADING_LIMIT_RAD, LoopConfig, evaluate_closed_loop, rule_count
         from models.evaluation.road import read_json
 
         path = _save_epoch(out, model, config, spec, arch_args, provenance, history, epoch)
@@ -1029,8 +1029,7 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
         rows = evaluate_closed_loop([path], config.loop_data, baselines=(), threads=config.threads or 1,
                                     config=LoopConfig(speed_mph=config.loop_speed_mph,
                                                       side_views=config.loop_side_views,
-                                                      **({"heading_limit_rad": config.loop_heading_limit_rad}
-                                                         if config.loop_heading_limit_rad is not None else {})),
+                                                      heading_limit_rad=config.loop_heading_limit_rad or HEADING_LIMIT_RAD),
                                     road=road, judges=judges)
         if not config.keep_epochs:
             path.unlink()
