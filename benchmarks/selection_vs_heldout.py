@@ -25,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.road_validation import write_results  # noqa: E402
 from models.evaluation.closedloop import rule_count  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 
@@ -162,10 +163,10 @@ def main(argv=None) -> int:
         print("selection_vs_heldout: no checkpoint is in both the selection and the held-out files", file=sys.stderr)
         return 2
     text = markdown(result)
-    print(text)
     if args.out:
-        Path(args.out).with_suffix(".md").write_text(text)
-        Path(args.out).with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+        write_results(Path(args.out), result, text)      # prints the table too
+    else:
+        print(text)
     return 0
 
 

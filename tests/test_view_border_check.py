@@ -13,7 +13,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.view_border_check import invented_columns, invented_side, main, with_border  # noqa: E402
 from models.core.preprocess import read_image  # noqa: E402
-from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
+from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer, view_homographies  # noqa: E402
 from models.recordings.drivelog import read_recording  # noqa: E402
 
 FIX = ROOT / "tests" / "fixtures"
@@ -29,6 +29,15 @@ def test_a_view_yawed_right_makes_up_its_right_columns_and_with_border_fills_the
     assert (filled[:, 320 - 29:] == rgb[:, 319:320]).all()
     black = with_border(rgb, 43, "left", black=True)
     assert (black[:, :43] == 0).all() and np.array_equal(black[:, 43:], rgb[:, 43:])
+
+
+def test_a_yaw_alone_is_one_homography_for_the_road_and_the_far_scene():
+    """What the check rests on: a view yawed in place has no parallax, so the road's and the far
+    scene's maps are the same rotation (a sideways move would make them differ)."""
+    road, far = view_homographies(UNITY_CAMERA, yaw_rad=0.3)
+    assert np.allclose(road, far, atol=1e-9)
+    road, far = view_homographies(UNITY_CAMERA, lateral_m=0.5)
+    assert not np.allclose(road, far, atol=1e-3)
 
 
 def test_the_made_up_columns_move_the_shipped_laksnet_far_less_than_the_yaw_does(tmp_path):
