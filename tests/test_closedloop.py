@@ -627,3 +627,15 @@ def test_the_speed_steps_advance_along_the_path_geometry(curve, loop10):
     assert np.allclose(st.turn_rad, th1 - th0)
     assert np.allclose(path.arc_m[st.end_frame] + st.end_delta_m - path.arc_m[st.frame] - st.delta_m,
                        st.v_mps * st.dt_s)
+
+
+def test_the_cli_refuses_a_heading_limit_beyond_what_the_views_can_show(capsys):
+    """models.closedloop --heading-limit-rad is bounded like the training loop's: past 0.5 rad a quarter
+    of the view is made up, and the loop would judge a car on it."""
+    from models.evaluation.closedloop import MAX_HEADING_LIMIT_RAD, main
+
+    for bad in ("0.9", "0", "-0.1"):
+        with pytest.raises(SystemExit) as exc:
+            main([str(FIX / "lake_a_40"), "--data", str(FIX / "lake_a_40"), "--heading-limit-rad", bad])
+        assert exc.value.code == 2
+        assert f"--heading-limit-rad {float(bad):g}: must be in (0, {MAX_HEADING_LIMIT_RAD:g}]" in capsys.readouterr().err

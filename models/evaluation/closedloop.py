@@ -85,6 +85,8 @@ log = logging.getLogger(__name__)
 
 OFFSET_LIMIT_M = INTERVENTION_OFFSET_M   # NVIDIA's intervention rule (models.evaluation.autonomy)
 HEADING_LIMIT_RAD = 0.2         # beyond it 9 % of the synthesized view is invented (see above)
+MAX_HEADING_LIMIT_RAD = 0.5     # the largest limit taken: at 0.5 rad a quarter of the view is made up (76 of 320
+                                # columns); 0.3 is measured in docs/closedloop.md, "The view's heading limit, measured"
 GAP_S = 1.0                     # a longer gap between frames starts a new segment
 DEFAULT_BIAS = 0.1              # the constant-bias baseline: 2.5 degrees of wrong trim
 VIEW_LIMIT_M = 2.0              # camera farther than this from the driver's path: the view is too invented
@@ -1086,6 +1088,9 @@ def main(argv=None) -> int:
         return 2
     if args.control_hz is not None and args.control_hz <= 0:
         p.error(f"--control-hz {args.control_hz}: must be > 0")
+    if not 0 < args.heading_limit_rad <= MAX_HEADING_LIMIT_RAD:
+        p.error(f"--heading-limit-rad {args.heading_limit_rad:g}: must be in (0, {MAX_HEADING_LIMIT_RAD:g}] "
+                "(the view's made-up border grows with it)")
     cfg = LoopConfig(offset_limit_m=args.offset_limit_m, heading_limit_rad=args.heading_limit_rad,
                      view_limit_m=args.view_limit_m, car=args.car, speed_mph=args.speed_mph,
                      control_period_s=1.0 / args.control_hz if args.control_hz else None, wheelbase_m=args.wheelbase_m,

@@ -151,9 +151,6 @@ RESUME_MAY_CHANGE = ("epochs", "workers", "threads", "cache", "cache_dir", "devi
                      "time_limit_min", "time_budget_min", "state_every_min", "state_path", "resume", "plot", "out",
                      "dist_timeout_min", "keep_epochs")
 
-#: The largest heading limit the selection loop takes: at 0.5 rad a quarter of the view is made up (76 of 320 columns).
-MAX_LOOP_HEADING_LIMIT_RAD = 0.5
-
 #: Fields the data key checks instead (the same recordings under another path resume).
 _CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
 
@@ -1008,9 +1005,10 @@ def _check_loop_options(config: TrainConfig) -> None:
                          "--loop-data recording, python -m models.road)")
     if config.loop_speed_mph is not None and not 0 < config.loop_speed_mph <= MAX_SPEED_MPH:
         raise ValueError(f"--loop-speed-mph {config.loop_speed_mph:g}: must be in (0, {MAX_SPEED_MPH:g}]")
-    if config.loop_heading_limit_rad is not None and not 0 < config.loop_heading_limit_rad <= MAX_LOOP_HEADING_LIMIT_RAD:
+    from models.evaluation.closedloop import MAX_HEADING_LIMIT_RAD
+    if config.loop_heading_limit_rad is not None and not 0 < config.loop_heading_limit_rad <= MAX_HEADING_LIMIT_RAD:
         raise ValueError(f"--loop-heading-limit-rad {config.loop_heading_limit_rad:g}: must be in "
-                         f"(0, {MAX_LOOP_HEADING_LIMIT_RAD:g}] (the view's made-up border grows with it)")
+                         f"(0, {MAX_HEADING_LIMIT_RAD:g}] (the view's made-up border grows with it)")
 
 
 def _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx) -> dict:
