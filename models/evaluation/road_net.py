@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import logging
 import math
 import sys
@@ -59,6 +60,7 @@ from models.core.checkpoint import load_data_only, plain_data
 from models.core.laksnet import LAKSNET_PREPROCESS
 from models.core.preprocess import PreprocessSpec, crop_resize, to_input_tensor
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+from models.evaluation.road_net_rig import RigDataset, rig_loss
 from models.recordings.data import balanced_tracks
 from models.training.augment import AugmentConfig, augment
 
@@ -270,40 +272,65 @@ def reading_weight(sd_offset_m: float) -> float:
 
 # --- training -------------------------------------------------------------------------------------
 
-def _epoch(model, loader, optimizer=None, scheduler=None) -> dict:
+def _epoch(model, loader, optimizer=None, scheduler=None, rig_batches=None, rig_weight: float = 0.0) -> dict:
+    """One pass over `loader`; with rig_batches (an endless iterator of RigDataset batches), each
+    training step also takes one rig batch, in the same forward pass, its loss weighed rig_weight."""
     training = optimizer is not None
     model.train(training)
-    n, loss_sum, abs_err = 0, 0.0, np.zeros(2)
+    n, loss_sum, abs_err, rig_sum = 0, 0.0, np.zeros(2), 0.0
     with torch.set_grad_enabled(training):
         for images, target in loader:
-            out = model(to_input_tensor(images, ROAD_NET_PREPROCESS))
-            loss = pose_loss(out, target)
+            k = target.shape[0]
+            if training and rig_batches is not None:
+                rig_images, rig_target = next(rig_batches)
+                both = torch.cat([images, rig_images.reshape(-1, *rig_images.shape[2:])])
+                out_all = model(to_input_tensor(both, ROAD_NET_PREPROCESS))
+                out, rig = out_all[:k], rig_loss(out_all[k:], rig_target)
+                loss = pose_loss(out, target) + rig_weight * rig
+                rig_sum += float(rig.detach()) * k
+            else:
+                out = model(to_input_tensor(images, ROAD_NET_PREPROCESS))
+                loss = pose_loss(out, target)
             if training:
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
                 if scheduler is not None:
                     scheduler.step()
-            k = target.shape[0]
             n += k
             loss_sum += float(loss.detach()) * k
             abs_err += (out[:, :2].detach() - target[:, :2]).abs().sum(0).double().numpy()
-    return {"loss": loss_sum / max(n, 1), "mae_offset_m": abs_err[0] / max(n, 1),
-            "mae_heading_rad": abs_err[1] / max(n, 1), "samples": n}
+    res = {"loss": loss_sum / max(n, 1), "mae_offset_m": abs_err[0] / max(n, 1),
+           "mae_heading_rad": abs_err[1] / max(n, 1), "samples": n}
+    if training and rig_batches is not None:
+        res["rig_loss"] = rig_sum / max(n, 1)
+    return res
+
+
+def _endless(dataset, batch_size: int, seed: int):
+    """Batches of `dataset`, reshuffled (and re-augmented: dataset.epoch) on every pass, forever."""
+    for rep in itertools.count():
+        dataset.epoch = rep
+        g = torch.Generator().manual_seed(seed * 1000 + rep)
+        yield from DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=g, drop_last=True)
 
 
 def train_road_net(data: list[str], road_json: list[str], out: str | Path, epochs: int = 4,
                    min_confidence: float = 0.8, rows_every: int = 2, batch_size: int = 128, lr: float = 1e-3,
                    seed: int = 0, val_fraction: float = 0.05, threads: int | None = None,
                    time_limit_min: float | None = None, augment_cfg: PoseAugment | None = None,
-                   side_cameras: bool = True, balance_tracks: bool = False) -> dict:
+                   side_cameras: bool = True, balance_tracks: bool = False, rig_weight: float = 0.0,
+                   rig_rows_every: int = 4, rig_batch_rows: int = 32) -> dict:
     """Train RoadNet on the confident road truth of `data` (one road.json per recording) and write
     the checkpoint; returns the per-epoch history. Validation: time blocks of the same recordings
     (models.training.dataset.split_by_time), without augmentation, against the teacher's readings.
     side_cameras=False trains on the centre frames only, so that the side cameras' known offsets
     stay a check the net never saw (benchmarks/road_validation.py). balance_tracks repeats the
     samples of the track with fewer of them (lake or jungle, models.recordings.data) until both
-    weigh about the same in an epoch (each repeat gets its own augmentation)."""
+    weigh about the same in an epoch (each repeat gets its own augmentation). rig_weight > 0 adds
+    the camera rig's loss (models.evaluation.road_net_rig): every rig_rows_every-th training row
+    with all three frames, truth or not (tracks balanced as above when balance_tracks), in batches
+    of rig_batch_rows rows beside each training batch."""
     from models.recordings.drivelog import read_recordings
     from models.training.dataset import make_samples, road_truth, split_by_time
     if threads:
@@ -312,10 +339,11 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
     t0 = time.perf_counter()
     recs = read_recordings(data)
     road = road_truth(recs, road_json, min_confidence)
-    train_rows, val_rows = [], []
+    train_rows, val_rows, all_train_rows = [], [], []
     for r in recs:
         tr, va = split_by_time(r.rows, val_fraction)
         train_rows += tr[::rows_every]
+        all_train_rows += tr
         val_rows += va
     kw = dict(road=road, road_unknown="drop", side_cameras=side_cameras)
     train_samples = make_samples(train_rows, **kw)
@@ -326,6 +354,14 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
     val_ds = RoadPoseDataset(make_samples(val_rows, **kw), road, ROAD_NET_PREPROCESS, None, seed)
     log.info("RoadNet: %d training samples, %d validation samples (confidence >= %.2f)",
              len(train_ds), len(val_ds), min_confidence)
+    rig_batches, rig_ds = None, None
+    if rig_weight > 0:
+        rig_train = all_train_rows[::rig_rows_every]
+        if balance_tracks:
+            rig_train = balanced_tracks(rig_train)
+        rig_ds = RigDataset(rig_train, ROAD_NET_PREPROCESS, augment_cfg or PoseAugment(), seed + 1)
+        log.info("camera rig: %d rows, weight %.2f, %d rows per step", len(rig_ds), rig_weight, rig_batch_rows)
+        rig_batches = _endless(rig_ds, rig_batch_rows, seed + 1)
     model = RoadNet()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     steps = epochs * math.ceil(len(train_ds) / batch_size)
@@ -337,7 +373,7 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
         train_ds.epoch = epoch
         g = torch.Generator().manual_seed(seed * 1000 + epoch)
         loader = DataLoader(train_ds, batch_size=batch_size, shuffle=True, generator=g, drop_last=True)
-        tr = _epoch(model, loader, optimizer, sched)
+        tr = _epoch(model, loader, optimizer, sched, rig_batches, rig_weight)
         va = _epoch(model, DataLoader(val_ds, batch_size=256)) if len(val_ds) else {}
         history.append({"epoch": epoch + 1, "train": tr, "val": va, "minutes": (time.perf_counter() - t0) / 60})
         log.info("epoch %d: train loss %.4f | val MAE offset %.3f m heading %.4f rad | %.1f min", epoch + 1,
@@ -349,6 +385,8 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
     prov = {"data": [str(d) for d in data], "road_json": [str(p) for p in road_json],
             "min_confidence": min_confidence, "rows_every": rows_every, "side_cameras": side_cameras,
             "balance_tracks": balance_tracks, "epochs": len(history),
+            **({"rig_weight": rig_weight, "rig_rows_every": rig_rows_every, "rig_batch_rows": rig_batch_rows,
+                "rig_rows": len(rig_ds)} if rig_ds is not None else {}),
             "batch_size": batch_size, "lr": lr, "seed": seed, "augment": (augment_cfg or PoseAugment()).to_dict(),
             "train_samples": len(train_ds), "val_samples": len(val_ds), "history": history}
     save_road_net(model, out, prov)
@@ -379,13 +417,20 @@ def main(argv: list[str] | None = None) -> int:
                    help="centre frames only: the side cameras stay an unseen check of the net")
     t.add_argument("--balance-tracks", action="store_true",
                    help="repeat the smaller track's samples so that lake and jungle weigh the same")
+    t.add_argument("--rig-weight", type=float, default=0.0,
+                   help="weight of the camera rig's loss: on rows with all three frames, truth or not, the "
+                        "left/right readings must be the centre's -0.806/+0.825 m, one heading "
+                        "(models.evaluation.road_net_rig; 0: off)")
+    t.add_argument("--rig-rows-every", type=int, default=4, help="the rig loss's rows: every N-th training row")
+    t.add_argument("--rig-batch-rows", type=int, default=32, help="rig rows beside each training batch")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         prov = train_road_net(args.data, args.road_json, args.out, args.epochs, args.min_confidence,
                               args.rows_every, args.batch_size, args.lr, args.seed, threads=args.threads,
                               time_limit_min=args.time_limit_min, side_cameras=not args.no_side_cameras,
-                              balance_tracks=args.balance_tracks)
+                              balance_tracks=args.balance_tracks, rig_weight=args.rig_weight,
+                              rig_rows_every=args.rig_rows_every, rig_batch_rows=args.rig_batch_rows)
     except (OSError, ValueError) as e:
         print(f"models.road_net: {e}", file=sys.stderr)
         return 2
