@@ -17,6 +17,7 @@ import torch
 from models.core.preprocess import crop_resize, read_image
 from models.evaluation import road, road_net
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+from models.evaluation.road_filter import ROAD_FILTERS
 from models.evaluation.road_net_rig import RigDataset, augment_rig, rig_loss, rig_rows, rig_targets
 from models.recordings.drivelog import read_recording
 from models.training.augment import AugmentConfig
@@ -105,3 +106,26 @@ def test_training_with_the_rig_loss_records_it_and_models_road_reads_with_the_ne
                            "--road-net", str(ckpt), "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert len(json.loads(out.read_text())) == len(read_recording(FIX / "lake_w_10").rows)
+
+
+def test_the_shipped_rig_net_reads_held_out_side_cameras_at_their_offsets():
+    """checkpoints/road_net_rig.pt (trained with the rig loss on other recordings): the fixtures'
+    left and right frames, each camera read and time-filtered on its own, sit the cameras' known
+    spacing from the centre one, closer than the 0.10 m / 0.25 m of issue 15's targets."""
+    ckpt = Path(__file__).parents[1] / "checkpoints" / "road_net_rig.pt"
+    net = road_net.load_road_net(ckpt, mirror=True)
+    assert net.provenance["rig_weight"] > 0
+    assert not {"lake_a", "lake_w_150"} & {Path(d).name for d in net.provenance["data"]}
+    errs = []
+    for rec in (FIX / "lake_a_40", FIX / "lake_w_10"):
+        rows = read_recording(rec).rows
+        est = {c: road.estimate_rows(rows, c, estimator="net", road_net=net,
+                                  road_filter=ROAD_FILTERS["curves"])
+               for c in ("center", "left", "right")}
+        for i in range(len(rows)):
+            for side in ("left", "right"):
+                if est["center"][i].known and est[side][i].known:
+                    errs.append(abs(est[side][i].offset_m - est["center"][i].offset_m
+                                    - UNITY_CAMERA.camera_offset_m(side)))
+    assert len(errs) >= 40
+    assert np.median(errs) < 0.10 and np.percentile(errs, 90) < 0.25

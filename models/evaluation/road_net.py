@@ -38,6 +38,10 @@ Read with its mirror image (--road-mirror, MirroredRoadNet) and smoothed by the 
 curving roads (--road-filter curves, models.evaluation.road_filter.ROAD_FILTERS), the same net
 reads the lake to 0.043 / 0.11 m at 79 % and the jungle to 0.10 / 0.34 m at 64 % (its two-lane
 recordings 15 and 16 to 0.08-0.09 / 0.22-0.23 m at 50-52 %).
+checkpoints/road_net_rig.pt adds the side cameras of its training rows and the camera rig's loss
+(--rig-weight, models.evaluation.road_net_rig); read the same way it reads the held-out lake to
+0.026 / 0.079 m at 85 % and every jungle row to 0.089 / 0.28 m at 61 % (0.081 / 0.252 m at 50 %
+with confidence >= 0.7). It is not the default, so the truth caches made with road_net.pt reproduce.
 """
 from __future__ import annotations
 
