@@ -34,6 +34,7 @@ from models.evaluation.camera import UNITY_CAMERA, ViewSynthesizer  # noqa: E402
 from models.recordings.data import PUBLIC_SOURCES, track_of_recording  # noqa: E402
 from models.core.preprocess import read_image  # noqa: E402
 from models.recordings.drivelog import read_recording  # noqa: E402
+from models.training.dataset import split_by_time  # noqa: E402
 
 HELDOUT = ["data/udacity/lake_a", "data/udacity/jungle_a_1200", "data/udacity/lake_w_150"] + [
     f"data/public/{s.name}" for s in PUBLIC_SOURCES if s.role == "heldout"]
@@ -66,6 +67,20 @@ def blocks(rows: list, block: int, count: int) -> list[list]:
 
 def side_rows(rec: str, every: int):
     return [r for r in read_recording(rec).rows[::every] if r.left is not None and r.right is not None]
+
+
+def val_block_runs(rec: str, val_fraction: float) -> list[list]:
+    """The runs of consecutive rows that split_by_time holds back for validation (rows with both
+    side frames), one run per block."""
+    rows = read_recording(rec).rows
+    _, val = split_by_time(rows, val_fraction)
+    runs: list[list] = []
+    for r in val:
+        if runs and r.row_index == runs[-1][-1].row_index + 1:
+            runs[-1].append(r)
+        else:
+            runs.append([r])
+    return [[r for r in run if r.left is not None and r.right is not None] for run in runs]
 
 
 def estimate_blocks(runs: list[list], camera: str, filtered: bool, estimator: dict) -> list:
@@ -221,11 +236,17 @@ def main() -> int:
     ap.add_argument("--every", type=int, default=1, help="use every N-th row (default 1)")
     ap.add_argument("--block", type=int, default=50, help="consecutive rows per block (default 50)")
     ap.add_argument("--blocks", type=int, default=6, help="blocks per recording (default 6; 0 = all rows)")
+    ap.add_argument("--val-blocks", type=float, metavar="FRACTION",
+                    help="read only the validation time blocks that training holds back from each recording "
+                         "(models.training.dataset.split_by_time at this fraction; 0.05 for models.road_net "
+                         "train): a selection set on training recordings, whose side cameras no net trained on")
     ap.add_argument("--synth-frames", type=int, default=20, help="frames per recording for the synthesized check")
     ap.add_argument("--out", default="benchmarks/results/road_validation")
     ap.add_argument("--readings", metavar="JSON", help="also write every raw per-frame reading here (to study the filter)")
     road.add_estimator_args(ap)
     args = ap.parse_args()
+    if args.synth_frames < 1:
+        ap.error("--synth-frames must be at least 1")
     estimator = road.estimator_from_args(args)
     filt_settings = road.road_filter_from_args(args)
     recs = args.recordings or [r for r in HELDOUT if (ROOT / r).is_dir()]
@@ -241,7 +262,8 @@ def main() -> int:
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}
     readings: dict = {}
     for rec in recs:
-        runs = blocks(side_rows(rec, args.every), args.block, args.blocks)
+        runs = (val_block_runs(rec, args.val_blocks) if args.val_blocks
+                else blocks(side_rows(rec, args.every), args.block, args.blocks))
         rows = [r for run in runs for r in run]
         raw = {c: estimate_blocks(runs, c, False, estimator) for c in ("center", "left", "right")}
         filt = {}
