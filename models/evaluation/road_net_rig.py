@@ -20,8 +20,6 @@ benchmarks/road_validation.py checks the held-out recordings' side cameras, whic
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import torch
 import torch.nn as nn
@@ -29,7 +27,7 @@ from torch.utils.data import Dataset
 
 from models.core.preprocess import PreprocessSpec
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
-from models.training.augment import augment
+from models.evaluation.road_net import HEADING_SCALE, photometric_augment
 
 RIG_CAMERAS = ("left", "center", "right")
 
@@ -54,9 +52,7 @@ def augment_rig(images: list[np.ndarray], cfg, rng: np.random.Generator, spec: P
         lat = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
         yaw = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
         images = [warp_model_image(img, spec, camera, lat, yaw) for img in images]
-    photometric = dataclasses.replace(cfg.photometric, flip_prob=0.0, view_prob=0.0)
-    frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
-    images = [augment(img, 0.0, photometric, rng, frame_to_model_x, spec.color_space, None)[0] for img in images]
+    images = [photometric_augment(img, cfg, rng, spec) for img in images]
     flipped = bool(cfg.flip_prob > 0 and rng.random() < cfg.flip_prob)
     if flipped:
         images = [np.ascontiguousarray(img[:, ::-1]) for img in images]
@@ -96,7 +92,6 @@ def rig_loss(out: torch.Tensor, target: torch.Tensor, huber_delta: float = 0.3) 
     """out: RoadNet outputs of B rows' images in (left, centre, right) order, (3B, >= 2);
     target: (B, 2) offset differences. Huber on the offset differences' errors and on the heading
     differences (x HEADING_SCALE)."""
-    from models.evaluation.road_net import HEADING_SCALE
     o = out[:, :2].reshape(-1, 3, 2)
     d_off = torch.stack([o[:, 0, 0] - o[:, 1, 0], o[:, 2, 0] - o[:, 1, 0]], dim=1)
     d_hdg = torch.stack([o[:, 0, 1] - o[:, 1, 1], o[:, 2, 1] - o[:, 1, 1]], dim=1) * HEADING_SCALE
