@@ -129,3 +129,23 @@ def test_the_shipped_rig_net_reads_held_out_side_cameras_at_their_offsets():
                                     - UNITY_CAMERA.camera_offset_m(side)))
     assert len(errs) >= 40
     assert np.median(errs) < 0.10 and np.percentile(errs, 90) < 0.25
+
+
+def test_too_few_rig_rows_for_one_batch_is_a_clear_error_not_a_stall(tmp_path):
+    """A rig batch is never short (drop_last), so a rig set smaller than one batch would make no
+    batch at all and the endless rig iterator would spin: refused before training, in one line."""
+    rec = FIX / "lake_a_40"
+    truth = tmp_path / "road.json"
+    road.write_json(road.estimate_recording(rec), read_recording(rec).rows, truth)
+    env = {**os.environ, "LAKSNET_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, "-m", "models.road_net", "train", "--data", str(rec),
+                           "--road-json", str(truth), "--out", str(tmp_path / "x.pt"), "--epochs", "1",
+                           "--min-confidence", "0.5", "--batch-size", "8", "--threads", "1",
+                           "--rig-weight", "1", "--rig-rows-every", "1", "--rig-batch-rows", "500"],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 2 and "fewer than one batch of 500" in proc.stderr
+    assert not (tmp_path / "x.pt").exists()
+    bad = subprocess.run([sys.executable, "-m", "models.road_net", "train", "--data", str(rec),
+                          "--road-json", str(truth), "--out", str(tmp_path / "y.pt"), "--rig-weight", "1",
+                          "--rig-rows-every", "0"], capture_output=True, text=True, timeout=300, env=env)
+    assert bad.returncode == 2 and "rig_rows_every >= 1" in bad.stderr

@@ -342,6 +342,9 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
     of rig_batch_rows rows beside each training batch."""
     from models.recordings.drivelog import read_recordings
     from models.training.dataset import make_samples, road_truth, split_by_time
+    if rig_weight < 0 or rig_rows_every < 1 or rig_batch_rows < 1:
+        raise ValueError(f"the rig loss needs rig_weight >= 0, rig_rows_every >= 1 and rig_batch_rows >= 1, "
+                         f"got {rig_weight}, {rig_rows_every}, {rig_batch_rows}")
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -370,6 +373,9 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
         if balance_tracks:
             rig_train = balanced_tracks(rig_train)
         rig_ds = RigDataset(rig_train, ROAD_NET_PREPROCESS, augment_cfg or PoseAugment(), seed + 1)
+        if len(rig_ds) < rig_batch_rows:     # a rig batch is never short: fewer rows would never make one
+            raise ValueError(f"the rig loss has {len(rig_ds)} rows with all three camera frames, fewer than "
+                             f"one batch of {rig_batch_rows} (--rig-batch-rows, --rig-rows-every)")
         log.info("camera rig: %d rows, weight %.2f, %d rows per step", len(rig_ds), rig_weight, rig_batch_rows)
         rig_batches = _endless(rig_ds, rig_batch_rows, seed + 1)
     model = RoadNet()
