@@ -65,11 +65,11 @@ def test_mirrored_real_frames_read_the_mirrored_spacing():
 def test_the_rig_loss_is_zero_on_the_rigs_geometry_and_pulls_a_wrong_spacing_back():
     tl, tr = rig_targets(False)
     good = torch.tensor([[0.3 + tl, 0.02], [0.3, 0.02], [0.3 + tr, 0.02]], requires_grad=True)
-    loss = rig_loss(good, torch.tensor([[tl, tr]]))
+    loss = rig_loss(good, torch.tensor([[tl, tr]]), road_net.HEADING_SCALE)
     assert float(loss.detach()) == pytest.approx(0.0, abs=1e-9)
     # the left reading too near the centre one, the right one yawed: the gradient moves both back
     bad = torch.tensor([[0.3 + tl / 2, 0.02], [0.3, 0.02], [0.3 + tr, 0.08]], requires_grad=True)
-    rig_loss(bad, torch.tensor([[tl, tr]])).backward()
+    rig_loss(bad, torch.tensor([[tl, tr]]), road_net.HEADING_SCALE).backward()
     assert bad.grad[0, 0] > 0          # descending moves the left reading further left
     assert bad.grad[2, 1] > 0          # and the right camera's heading back to the centre's
     assert bad.grad[1, 0] < 0          # the centre one moves toward the spacing as well

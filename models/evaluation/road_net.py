@@ -64,8 +64,9 @@ from models.core.checkpoint import load_data_only, plain_data
 from models.core.laksnet import LAKSNET_PREPROCESS
 from models.core.preprocess import PreprocessSpec, crop_resize, to_input_tensor
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
+from models.evaluation.road_net_rig import RigDataset, rig_loss
 from models.recordings.data import balanced_tracks
-from models.training.augment import AugmentConfig, augment
+from models.training.augment import AugmentConfig, photometric_only
 
 log = logging.getLogger(__name__)
 
@@ -121,18 +122,11 @@ def augment_pose(img: np.ndarray, offset_m: float, heading_rad: float, cfg: Pose
         yaw = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
         img = warp_model_image(img, spec, camera, lat, yaw)
         offset_m, heading_rad = offset_m + lat, heading_rad + yaw
-    img = photometric_augment(img, cfg, rng, spec)
+    img = photometric_only(img, cfg.photometric, rng, spec)
     if cfg.flip_prob > 0 and rng.random() < cfg.flip_prob:
         img = np.ascontiguousarray(img[:, ::-1])
         offset_m, heading_rad = -offset_m, -heading_rad - 2.0 * camera.yaw_rad
     return img, offset_m, heading_rad
-
-
-def photometric_augment(img: np.ndarray, cfg: PoseAugment, rng: np.random.Generator, spec: PreprocessSpec) -> np.ndarray:
-    """cfg's photometric draw on a model image (training's augment without its geometric parts)."""
-    photometric = dataclasses.replace(cfg.photometric, flip_prob=0.0, view_prob=0.0)
-    frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
-    return augment(img, 0.0, photometric, rng, frame_to_model_x, spec.color_space, None)[0]
 
 
 class RoadPoseDataset(Dataset):
@@ -283,7 +277,6 @@ def reading_weight(sd_offset_m: float) -> float:
 def _epoch(model, loader, optimizer=None, scheduler=None, rig_batches=None, rig_weight: float = 0.0) -> dict:
     """One pass over `loader`; with rig_batches (an endless iterator of RigDataset batches), each
     training step also takes one rig batch, in the same forward pass, its loss weighed rig_weight."""
-    from models.evaluation.road_net_rig import rig_loss     # the rig imports this module
     training = optimizer is not None
     model.train(training)
     n, loss_sum, abs_err, rig_sum = 0, 0.0, np.zeros(2), 0.0
@@ -294,7 +287,7 @@ def _epoch(model, loader, optimizer=None, scheduler=None, rig_batches=None, rig_
                 rig_images, rig_target = next(rig_batches)
                 both = torch.cat([images, rig_images.reshape(-1, *rig_images.shape[2:])])
                 out_all = model(to_input_tensor(both, ROAD_NET_PREPROCESS))
-                out, rig = out_all[:k], rig_loss(out_all[k:], rig_target)
+                out, rig = out_all[:k], rig_loss(out_all[k:], rig_target, HEADING_SCALE)
                 loss = pose_loss(out, target) + rig_weight * rig
                 rig_sum += float(rig.detach()) * k
             else:
@@ -368,7 +361,6 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
              len(train_ds), len(val_ds), min_confidence)
     rig_batches, rig_ds = None, None
     if rig_weight > 0:
-        from models.evaluation.road_net_rig import RigDataset
         rig_train = all_train_rows[::rig_rows_every]
         if balance_tracks:
             rig_train = balanced_tracks(rig_train)

@@ -27,7 +27,7 @@ from torch.utils.data import Dataset
 
 from models.core.preprocess import PreprocessSpec
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
-from models.evaluation.road_net import HEADING_SCALE, photometric_augment
+from models.training.augment import photometric_only
 
 RIG_CAMERAS = ("left", "center", "right")
 
@@ -52,7 +52,7 @@ def augment_rig(images: list[np.ndarray], cfg, rng: np.random.Generator, spec: P
         lat = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
         yaw = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
         images = [warp_model_image(img, spec, camera, lat, yaw) for img in images]
-    images = [photometric_augment(img, cfg, rng, spec) for img in images]
+    images = [photometric_only(img, cfg.photometric, rng, spec) for img in images]
     flipped = bool(cfg.flip_prob > 0 and rng.random() < cfg.flip_prob)
     if flipped:
         images = [np.ascontiguousarray(img[:, ::-1]) for img in images]
@@ -88,13 +88,13 @@ class RigDataset(Dataset):
                 torch.tensor(rig_targets(flipped), dtype=torch.float32))
 
 
-def rig_loss(out: torch.Tensor, target: torch.Tensor, huber_delta: float = 0.3) -> torch.Tensor:
+def rig_loss(out: torch.Tensor, target: torch.Tensor, heading_scale: float, huber_delta: float = 0.3) -> torch.Tensor:
     """out: RoadNet outputs of B rows' images in (left, centre, right) order, (3B, >= 2);
     target: (B, 2) offset differences. Huber on the offset differences' errors and on the heading
-    differences (x HEADING_SCALE)."""
+    differences x heading_scale (RoadNet's HEADING_SCALE: its loss weighs 1 m like 1/scale rad)."""
     o = out[:, :2].reshape(-1, 3, 2)
     d_off = torch.stack([o[:, 0, 0] - o[:, 1, 0], o[:, 2, 0] - o[:, 1, 0]], dim=1)
-    d_hdg = torch.stack([o[:, 0, 1] - o[:, 1, 1], o[:, 2, 1] - o[:, 1, 1]], dim=1) * HEADING_SCALE
+    d_hdg = torch.stack([o[:, 0, 1] - o[:, 1, 1], o[:, 2, 1] - o[:, 1, 1]], dim=1) * heading_scale
     zero = torch.zeros_like(d_hdg)
     return (nn.functional.huber_loss(d_off, target, delta=huber_delta)
             + nn.functional.huber_loss(d_hdg, zero, delta=huber_delta))

@@ -199,6 +199,13 @@ def augment(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random
     return img, steering
 
 
+def photometric_only(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator, spec) -> np.ndarray:
+    """cfg's photometric draw on a model image of `spec` (augment without its flip and views)."""
+    photometric = dataclasses.replace(cfg, flip_prob=0.0, view_prob=0.0)
+    frame_to_model_x = spec.input_hw[1] / (spec.crop_right - spec.crop_left)
+    return augment(img, 0.0, photometric, rng, frame_to_model_x, spec.color_space, None)[0]
+
+
 def augment_with_pose(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random.Generator,
                       frame_to_model_x: float = 1.0, color_space: str = "rgb", spec=None,
                       anchor: Anchor | None = None) -> tuple[np.ndarray, float, ViewPose | None]:
