@@ -225,8 +225,10 @@ def markdown(res: dict) -> str:
                f"smoothed: {s['filtered']['pairs']} read back, median {f(s['filtered']['median_abs_m'])} m, "
                f"p90 {f(s['filtered']['p90_abs_m'])} m, mean signed {f(s['filtered']['mean_signed_m'])} m.")
     out.append("")
-    out.append(f"{res['blocks']} blocks of {res['block']} consecutive rows per recording (every {res['every']}. row); "
-               f"{res['seconds']:.0f} s; command: `{res['command']}`")
+    rows = (f"the time blocks training holds back at a validation fraction of {res['val_blocks']:g} (split_by_time)"
+            if res.get("val_blocks") else
+            f"{res['blocks']} blocks of {res['block']} consecutive rows per recording (every {res['every']}. row)")
+    out.append(f"{rows[0].upper()}{rows[1:]}; {res['seconds']:.0f} s; command: `{res['command']}`")
     return "\n".join(out) + "\n"
 
 
@@ -237,7 +239,8 @@ def main() -> int:
     ap.add_argument("--block", type=int, default=50, help="consecutive rows per block (default 50)")
     ap.add_argument("--blocks", type=int, default=6, help="blocks per recording (default 6; 0 = all rows)")
     ap.add_argument("--val-blocks", type=float, metavar="FRACTION",
-                    help="read only the validation time blocks that training holds back from each recording "
+                    help="instead of --block/--blocks/--every, "
+                         "read only the validation time blocks that training holds back from each recording "
                          "(models.training.dataset.split_by_time at this fraction; 0.05 for models.road_net "
                          "train): a selection set on training recordings, whose side cameras no net trained on")
     ap.add_argument("--synth-frames", type=int, default=20, help="frames per recording for the synthesized check")
@@ -258,7 +261,7 @@ def main() -> int:
         args.blocks, args.block = 1, 10 ** 9
     res = {"estimator": args.estimator, "road_net": args.road_net if args.estimator == "net" else None,
            "road_mirror": bool(args.road_mirror and args.estimator == "net"), "road_filter": args.road_filter,
-           "every": args.every, "block": args.block, "blocks": args.blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
+           "every": args.every, "block": args.block, "blocks": args.blocks, "val_blocks": args.val_blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}
     readings: dict = {}
     for rec in recs:

@@ -40,6 +40,8 @@ def test_the_check_runs_on_the_val_blocks_and_refuses_no_synthesized_frames(tmp_
     res = json.loads(out.with_suffix(".json").read_text())
     _, val = split_by_time(read_recording(FIX / "lake_a_40").rows, 0.25)
     assert res["recordings"][0]["filtered"]["rows"] == len(val)
+    assert res["val_blocks"] == 0.25
+    assert "The time blocks training holds back at a validation fraction of 0.25" in out.with_suffix(".md").read_text()
     bad = subprocess.run([sys.executable, "benchmarks/road_validation.py", str(FIX / "lake_a_40"),
                           "--synth-frames", "0", "--out", str(tmp_path / "x")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)

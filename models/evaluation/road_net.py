@@ -309,12 +309,19 @@ def _epoch(model, loader, optimizer=None, scheduler=None, rig_batches=None, rig_
     return res
 
 
-def _endless(dataset, batch_size: int, seed: int):
-    """Batches of `dataset`, reshuffled (and re-augmented: dataset.epoch) on every pass, forever."""
-    for rep in itertools.count():
-        dataset.epoch = rep
-        g = torch.Generator().manual_seed(seed * 1000 + rep)
-        yield from DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=g, drop_last=True)
+def _endless(dataset, batch_size: int, seed: int, what: str):
+    """Full batches of `dataset`, reshuffled (and re-augmented: dataset.epoch) on every pass, forever.
+    A dataset smaller than one batch would make none, and the iterator would spin without end:
+    refused here, before the first batch, naming `what` the rows are."""
+    if len(dataset) < batch_size:
+        raise ValueError(f"{what}: {len(dataset)} rows, fewer than one batch of {batch_size}")
+
+    def batches():
+        for rep in itertools.count():
+            dataset.epoch = rep
+            g = torch.Generator().manual_seed(seed * 1000 + rep)
+            yield from DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=g, drop_last=True)
+    return batches()
 
 
 def train_road_net(data: list[str], road_json: list[str], out: str | Path, epochs: int = 4,
@@ -354,8 +361,8 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
     train_samples = make_samples(train_rows, **kw)
     if balance_tracks:
         train_samples = balanced_by_track(train_samples, road)
-    train_ds = RoadPoseDataset(train_samples, road, ROAD_NET_PREPROCESS,
-                               augment_cfg or PoseAugment(), seed)
+    aug = augment_cfg or PoseAugment()
+    train_ds = RoadPoseDataset(train_samples, road, ROAD_NET_PREPROCESS, aug, seed)
     val_ds = RoadPoseDataset(make_samples(val_rows, **kw), road, ROAD_NET_PREPROCESS, None, seed)
     log.info("RoadNet: %d training samples, %d validation samples (confidence >= %.2f)",
              len(train_ds), len(val_ds), min_confidence)
@@ -364,12 +371,10 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
         rig_train = all_train_rows[::rig_rows_every]
         if balance_tracks:
             rig_train = balanced_tracks(rig_train)
-        rig_ds = RigDataset(rig_train, ROAD_NET_PREPROCESS, augment_cfg or PoseAugment(), seed + 1)
-        if len(rig_ds) < rig_batch_rows:     # a rig batch is never short: fewer rows would never make one
-            raise ValueError(f"the rig loss has {len(rig_ds)} rows with all three camera frames, fewer than "
-                             f"one batch of {rig_batch_rows} (--rig-batch-rows, --rig-rows-every)")
+        rig_ds = RigDataset(rig_train, ROAD_NET_PREPROCESS, aug, seed + 1)
+        rig_batches = _endless(rig_ds, rig_batch_rows, seed + 1, "the rig loss's rows with all three camera "
+                               "frames (--rig-rows-every, --rig-batch-rows)")
         log.info("camera rig: %d rows, weight %.2f, %d rows per step", len(rig_ds), rig_weight, rig_batch_rows)
-        rig_batches = _endless(rig_ds, rig_batch_rows, seed + 1)
     model = RoadNet()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     steps = epochs * math.ceil(len(train_ds) / batch_size)
@@ -395,7 +400,7 @@ def train_road_net(data: list[str], road_json: list[str], out: str | Path, epoch
             "balance_tracks": balance_tracks, "epochs": len(history),
             **({"rig_weight": rig_weight, "rig_rows_every": rig_rows_every, "rig_batch_rows": rig_batch_rows,
                 "rig_rows": len(rig_ds)} if rig_ds is not None else {}),
-            "batch_size": batch_size, "lr": lr, "seed": seed, "augment": (augment_cfg or PoseAugment()).to_dict(),
+            "batch_size": batch_size, "lr": lr, "seed": seed, "augment": aug.to_dict(),
             "train_samples": len(train_ds), "val_samples": len(val_ds), "history": history}
     save_road_net(model, out, prov)
     return prov

@@ -14,7 +14,7 @@ about each camera leaves each camera's offset and adds the same angle to each he
 own photometric augmentation, and the same mirror flip, which turns the offsets' differences'
 signs (a mirrored left camera stands 0.806 m right of the mirrored centre one) and keeps the
 headings equal. The loss is a Huber loss on the two differences (m) and the two heading
-differences (x HEADING_SCALE), the supervised loss's delta.
+differences (x RoadNet's HEADING_SCALE, passed in), with the supervised loss's delta.
 
 benchmarks/road_validation.py checks the held-out recordings' side cameras, which this never sees.
 """
@@ -29,12 +29,9 @@ from models.core.preprocess import PreprocessSpec
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
 from models.training.augment import photometric_only
 
-RIG_CAMERAS = ("left", "center", "right")
-
-
 def rig_rows(rows) -> list:
-    """The rows that have all three camera frames."""
-    return [r for r in rows if r.left is not None and r.center is not None and r.right is not None]
+    """The rows that have both side frames (every row has its centre one)."""
+    return [r for r in rows if r.left is not None and r.right is not None]
 
 
 def rig_targets(flipped: bool, camera=UNITY_CAMERA) -> tuple[float, float]:
