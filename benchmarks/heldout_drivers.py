@@ -37,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.recipes_real import score_checkpoint  # noqa: E402
 from models.evaluation.autonomy import autonomy_pct  # noqa: E402
 from models.evaluation.closedloop import JUDGES, LoopConfig, evaluate_closed_loop, rule_count  # noqa: E402
+from models.evaluation.road import road_net_named  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 
 ROAD_BASELINES = ("zero", "bias", "road_servo")
@@ -327,7 +328,7 @@ def road_judges(args, estimator: dict) -> int:
                                                         "road_jump_guard": args.road_jump_guard,
                                                         "road_min_confidence": args.road_min_confidence,
                                                         "road_dir": args.road_dir,
-                                                        "road_estimator": {"estimator": args.estimator, "road_net": args.road_net,
+                                                        "road_estimator": {"estimator": args.estimator, "road_net": road_net_named(args),
                                                                            "road_mirror": args.road_mirror,
                                                                            "road_filter": args.road_filter},
                                                         "road_estimate_s": timing,

@@ -259,7 +259,7 @@ def main() -> int:
     t0 = time.perf_counter()
     if args.blocks <= 0:
         args.blocks, args.block = 1, 10 ** 9
-    res = {"estimator": args.estimator, "road_net": args.road_net if args.estimator == "net" else None,
+    res = {"estimator": args.estimator, "road_net": road.road_net_named(args) if args.estimator == "net" else None,
            "road_mirror": bool(args.road_mirror and args.estimator == "net"), "road_filter": args.road_filter,
            "every": args.every, "block": args.block, "blocks": args.blocks, "val_blocks": args.val_blocks, "command": "benchmarks/road_validation.py " + " ".join(sys.argv[1:]),
            "camera": UNITY_CAMERA.to_dict(), "recordings": []}

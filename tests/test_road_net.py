@@ -221,6 +221,36 @@ def test_models_road_reads_with_the_mirrored_net_and_the_side_cameras_still_agre
     assert proc.returncode == 2 and "--road-mirror reads frames with RoadNet" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_an_ensemble_reads_the_members_mean_and_is_unsure_where_they_disagree(shipped, tmp_path):
+    """--road-net A B: the offset, heading and width are the members' mean; the sd is the deep
+    ensemble's, sqrt(mean member variance + variance of the members' means), so two members that
+    disagree make a reading less sure than either; one net twice reads as that net; a one-path list
+    is the plain net; and python -m models.road reads a recording with two nets."""
+    ckpts = [road_net.DEFAULT_ROAD_NET, road_net.DEFAULT_ROAD_NET.with_name("road_net_rig.pt")]
+    ens = road_net.load_road_net(ckpts)
+    rig = road_net.load_road_net(ckpts[1])
+    assert isinstance(ens, road_net.EnsembleRoadNet) and len(ens.provenance["ensemble"]) == 2
+    assert isinstance(road_net.load_road_net([ckpts[0]]), road_net.RoadNet)
+    spec = road_net.ROAD_NET_PREPROCESS
+    imgs = np.stack([crop_resize(read_image(r.center), spec) for r in read_recording(FIX / "lake_a_40").rows[:12]])
+    a, b = road_net.predict_model_images(shipped, imgs), road_net.predict_model_images(rig, imgs)
+    e = road_net.predict_model_images(ens, imgs)
+    np.testing.assert_allclose(e[:, [0, 1, 4]], (a[:, [0, 1, 4]] + b[:, [0, 1, 4]]) / 2, atol=1e-5)
+    spread = (a[:, 0] - b[:, 0]) / 2
+    np.testing.assert_allclose(e[:, 2], np.sqrt((a[:, 2] ** 2 + b[:, 2] ** 2) / 2 + spread ** 2), rtol=1e-4)
+    assert np.abs(spread).max() > 1e-3                      # the two nets do differ on these frames
+    twice = road_net.predict_model_images(road_net.load_road_net([ckpts[0], ckpts[0]]), imgs)
+    np.testing.assert_allclose(twice, a, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="at least two"):
+        road_net.EnsembleRoadNet([shipped])
+    out = tmp_path / "ens.json"
+    proc = subprocess.run([sys.executable, "-m", "models.road", str(FIX / "lake_w_10"), "--estimator", "net",
+                           "--road-net", *map(str, ckpts), "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(out.read_text())
+    assert len(rows) == len(read_recording(FIX / "lake_w_10").rows) and any(r["offset_m"] is not None for r in rows)
+
+
 def test_the_held_out_truth_cache_is_made_with_the_reader_and_filter_asked_for(tmp_path):
     """benchmarks/heldout_drivers.py's road truth (--road-estimator net --road-mirror --road-filter
     curves): the cached estimate is the mirror-read, curve-filtered one, not the default."""

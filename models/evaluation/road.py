@@ -2,7 +2,7 @@
 relative to the road and the road's width, read from one recorded frame (or a whole recording).
 
     python -m models.road REC [REC ...] [--camera center|left|right] --json OUT
-        [--estimator lines|net] [--road-net CKPT] [--road-mirror] [--road-filter straight|curves]
+        [--estimator lines|net] [--road-net CKPT [CKPT ...]] [--road-mirror] [--road-filter straight|curves]
 
 How a frame is read (`estimate_frame`):
 1. Painted lines and curbs are picked out by colour: yellow edge lines (lake, and the
@@ -488,8 +488,9 @@ def add_estimator_args(ap: argparse.ArgumentParser, flag: str = "--estimator") -
     """The command-line choice of estimator (`flag`, dest "estimator") and --road-net CKPT."""
     ap.add_argument(flag, dest="estimator", choices=ESTIMATORS, default="lines",
                     help="lines: painted lines and curbs (default); net: the learned RoadNet (models.road_net)")
-    ap.add_argument("--road-net", metavar="CKPT", help="RoadNet checkpoint for the net estimator "
-                    "(default checkpoints/road_net.pt)")
+    ap.add_argument("--road-net", metavar="CKPT", nargs="+", help="RoadNet checkpoint for the net estimator "
+                    "(default checkpoints/road_net.pt); several: read as one ensemble (their mean, unsure "
+                    "where they disagree: models.evaluation.road_net.EnsembleRoadNet)")
     ap.add_argument("--road-filter", choices=sorted(ROAD_FILTERS), default="straight",
                     help="the time filter's settings (models.evaluation.road_filter.ROAD_FILTERS): straight, "
                          "the settings of record (default), or curves, for roads that bend (the jungle)")
@@ -507,6 +508,15 @@ def estimator_from_args(args) -> dict:
         return {"estimator": "lines", "road_net": None}
     from models.evaluation.road_net import load_road_net
     return {"estimator": "net", "road_net": load_road_net(args.road_net, mirror=getattr(args, "road_mirror", False))}
+
+
+def road_net_named(args):
+    """The RoadNet checkpoint(s) --road-net names, as a run's record keeps them: None (the default
+    one), one path, or a list of an ensemble's paths."""
+    names = getattr(args, "road_net", None)
+    if isinstance(names, list) and len(names) == 1:
+        return names[0]
+    return names
 
 
 def estimate_keywords_from_args(args) -> dict:

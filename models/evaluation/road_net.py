@@ -214,9 +214,42 @@ class MirroredRoadNet(nn.Module):
         return out
 
 
-def load_road_net(path: str | Path | None = None, device: str = "cpu", mirror: bool = False) -> RoadNet:
+class EnsembleRoadNet(nn.Module):
+    """Several RoadNets read as one: the mean of their offsets, headings and road widths, and as sd
+    the spread a deep ensemble predicts, sqrt(mean of the members' variances + variance of their
+    means), so that members which disagree make an unsure reading (a low confidence, or unknown in
+    read_frames_net) even where each is sure of itself. Its outputs are RoadNet's, so every reader
+    of RoadNet reads it unchanged; it costs one pass per member (two with the mirror read).
+    benchmarks/road_validation.py --road-net A B measures what it buys."""
+
+    def __init__(self, nets: list[nn.Module]):
+        super().__init__()
+        if len(nets) < 2:
+            raise ValueError(f"an ensemble needs at least two RoadNets, got {len(nets)}")
+        if len({n.outputs for n in nets}) != 1:
+            raise ValueError("the ensemble's RoadNets must have the same outputs (road width or not)")
+        self.nets, self.outputs = nn.ModuleList(nets), nets[0].outputs
+        self.provenance = {"ensemble": [getattr(n, "provenance", {}) for n in nets]}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        outs = torch.stack([n(x) for n in self.nets])            # (members, N, outputs)
+        out = outs.mean(0)
+        scale = torch.tensor([1.0, HEADING_SCALE], device=x.device)
+        mu = outs[:, :, :2] * scale                                 # the sd's units: m and rad x HEADING_SCALE
+        var = torch.exp(2 * outs[:, :, 2:4].clamp(MIN_LOG_SD, MAX_LOG_SD)).mean(0) + mu.var(0, unbiased=False)
+        out[:, 2:4] = 0.5 * torch.log(var)
+        return out
+
+
+def load_road_net(path=None, device: str = "cpu", mirror: bool = False) -> nn.Module:
     """The RoadNet checkpoint at `path` (default checkpoints/road_net.pt), in eval mode; mirror: read
-    through MirroredRoadNet (every image and its mirror image, averaged)."""
+    through MirroredRoadNet (every image and its mirror image, averaged). A list of several paths
+    loads each (each mirrored when mirror) and reads them as one EnsembleRoadNet."""
+    if isinstance(path, (list, tuple)):
+        if len(path) == 1:
+            path = path[0]
+        else:
+            return EnsembleRoadNet([load_road_net(p, device, mirror) for p in path]).eval()
     path = Path(path) if path is not None else DEFAULT_ROAD_NET
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no RoadNet checkpoint (train one: python -m models.road_net train ...)")
