@@ -221,6 +221,27 @@ def test_models_road_reads_with_the_mirrored_net_and_the_side_cameras_still_agre
     assert proc.returncode == 2 and "--road-mirror reads frames with RoadNet" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_the_rig_reader_reads_a_held_out_jungle_drivers_side_cameras_to_issue_15s_targets():
+    """checkpoints/road_net_rig10.pt, read as docs/closedloop.md reads it (mirror, curves filter),
+    on 40 consecutive rows of a jungle driver no RoadNet trained on or was chosen by
+    (tests/fixtures/jungle_b_40: rows 400-439 of 15-b-sh-track2_new, each camera read and filtered on
+    its own): the centre is known on at least half the rows and left - centre / right - centre read
+    the prefab's -0.806 / +0.825 m to a median <= 0.10 m and a p90 <= 0.25 m."""
+    from dataclasses import replace
+    from models.evaluation.road_filter import ROAD_FILTERS
+    net = road_net.load_road_net(road_net.DEFAULT_ROAD_NET.with_name("road_net_rig10.pt"), mirror=True)
+    trained_on = {Path(d).name for d in net.net.provenance["data"]}
+    assert "15-b-sh-track2_new" not in trained_on and net.net.provenance["rig_weight"] > 0
+    rows = read_recording(FIX / "jungle_b_40").rows
+    filt = replace(ROAD_FILTERS["curves"], wheelbase_m=road.UNITY_WHEELBASE_M)
+    est = {c: road.estimate_rows(rows, c, estimator="net", road_net=net, road_filter=filt)
+           for c in ("center", "left", "right")}
+    errs = [abs(est[side][i].offset_m - est["center"][i].offset_m - UNITY_CAMERA.camera_offset_m(side))
+            for i in range(len(rows)) for side in ("left", "right") if est["center"][i].known and est[side][i].known]
+    assert np.mean([p.known for p in est["center"]]) >= 0.5 and len(errs) >= 40
+    assert np.median(errs) <= 0.10 and np.percentile(errs, 90) <= 0.25, (np.median(errs), np.percentile(errs, 90))
+
+
 def test_an_ensemble_reads_the_members_mean_and_is_unsure_where_they_disagree(shipped, tmp_path):
     """--road-net A B: the offset, heading and width are the members' mean; the sd is the deep
     ensemble's, sqrt(mean member variance + variance of the members' means), so two members that
