@@ -241,7 +241,7 @@ class EnsembleRoadNet(nn.Module):
         return out
 
 
-def load_road_net(path=None, device: str = "cpu", mirror: bool = False) -> nn.Module:
+def load_road_net(path: str | Path | list | tuple | None = None, device: str = "cpu", mirror: bool = False) -> nn.Module:
     """The RoadNet checkpoint at `path` (default checkpoints/road_net.pt), in eval mode; mirror: read
     through MirroredRoadNet (every image and its mirror image, averaged). A list of several paths
     loads each (each mirrored when mirror) and reads them as one EnsembleRoadNet."""
