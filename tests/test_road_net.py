@@ -227,13 +227,11 @@ def test_the_rig_reader_reads_a_held_out_jungle_drivers_side_cameras_to_issue_15
     (tests/fixtures/jungle_b_40: rows 400-439 of 15-b-sh-track2_new, each camera read and filtered on
     its own): the centre is known on at least half the rows and left - centre / right - centre read
     the prefab's -0.806 / +0.825 m to a median <= 0.10 m and a p90 <= 0.25 m."""
-    import argparse
     net = road_net.load_road_net(road_net.DEFAULT_ROAD_NET.with_name("road_net_rig10.pt"), mirror=True)
     trained_on = {Path(d).name for d in net.net.provenance["data"]}
     assert "15-b-sh-track2_new" not in trained_on and net.net.provenance["rig_weight"] > 0
     rows = read_recording(FIX / "jungle_b_40").rows
-    filt = road.road_filter_from_args(argparse.Namespace(road_filter="curves"))     # --road-filter curves
-    est = {c: road.estimate_rows(rows, c, estimator="net", road_net=net, road_filter=filt)
+    est = {c: road.estimate_rows(rows, c, estimator="net", road_net=net, road_filter=road.road_filter_named("curves"))
            for c in ("center", "left", "right")}
     errs = [abs(est[side][i].offset_m - est["center"][i].offset_m - UNITY_CAMERA.camera_offset_m(side))
             for i in range(len(rows)) for side in ("left", "right") if est["center"][i].known and est[side][i].known]

@@ -17,7 +17,6 @@ import torch
 from models.core.preprocess import crop_resize, read_image
 from models.evaluation import road, road_net
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
-from models.evaluation.road_filter import ROAD_FILTERS
 from models.evaluation.road_net_rig import RigDataset, augment_rig, rig_loss, rig_rows, rig_targets
 from models.recordings.drivelog import read_recording
 from models.training.augment import AugmentConfig
@@ -120,7 +119,7 @@ def test_the_shipped_rig_net_reads_held_out_side_cameras_at_their_offsets():
     for rec in (FIX / "lake_a_40", FIX / "lake_w_10"):
         rows = read_recording(rec).rows
         est = {c: road.estimate_rows(rows, c, estimator="net", road_net=net,
-                                  road_filter=ROAD_FILTERS["curves"])
+                                  road_filter=road.road_filter_named("curves"))
                for c in ("center", "left", "right")}
         for i in range(len(rows)):
             for side in ("left", "right"):

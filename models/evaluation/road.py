@@ -525,10 +525,15 @@ def estimate_keywords_from_args(args) -> dict:
     return {**estimator_from_args(args), "road_filter": road_filter_from_args(args)}
 
 
+def road_filter_named(name: str = "straight") -> RoadFilter:
+    """The time filter `--road-filter NAME` means (models.evaluation.road_filter.ROAD_FILTERS), on
+    the Unity car's wheelbase (as smooth's default)."""
+    return replace(ROAD_FILTERS[name], wheelbase_m=UNITY_WHEELBASE_M)
+
+
 def road_filter_from_args(args) -> RoadFilter:
-    """The time filter named by add_estimator_args' --road-filter (straight where a parser has none),
-    on the Unity car's wheelbase (as smooth's default)."""
-    return replace(ROAD_FILTERS[getattr(args, "road_filter", "straight")], wheelbase_m=UNITY_WHEELBASE_M)
+    """The time filter named by add_estimator_args' --road-filter (straight where a parser has none)."""
+    return road_filter_named(getattr(args, "road_filter", "straight"))
 
 
 def read_frames_by(frames, estimator: str = "lines", road_net=None,

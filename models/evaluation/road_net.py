@@ -41,7 +41,10 @@ recordings 15 and 16 to 0.08-0.09 / 0.22-0.23 m at 50-52 %).
 checkpoints/road_net_rig.pt adds the side cameras of its training rows and the camera rig's loss
 (--rig-weight, models.evaluation.road_net_rig); read the same way it reads the held-out lake to
 0.026 / 0.079 m at 85 % and every jungle row to 0.089 / 0.28 m at 61 % (0.081 / 0.252 m at 50 %
-with confidence >= 0.7). It is not the default, so the truth caches made with road_net.pt reproduce.
+with confidence >= 0.7). checkpoints/road_net_rig10.pt is the same recipe trained 10 epochs: every
+held-out lake row to 0.021 / 0.061 m at 89 %, the jungle's two held-out drivers to 0.051 / 0.223 m
+at 61 % (docs/closedloop.md, "RoadNet taught by the camera rig"). Neither is the default, so the
+truth caches made with road_net.pt reproduce. Several checkpoints read as one: EnsembleRoadNet.
 """
 from __future__ import annotations
 

@@ -29,6 +29,7 @@ from models.core.preprocess import PreprocessSpec
 from models.evaluation.camera import UNITY_CAMERA, warp_model_image
 from models.training.augment import photometric_only
 
+
 def rig_rows(rows) -> list:
     """The rows that have both side frames (every row has its centre one)."""
     return [r for r in rows if r.left is not None and r.right is not None]
