@@ -201,9 +201,9 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
 
 # --- the Unity car, the server's speed, the road judges ------------------------------------------
 
-from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
+from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNKNOWN_ROAD, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
                                RecordingFrames, RoadTruth, _LoopCar, reference_policy, road_servo_policy)
-from models.core.vehicle import SteeringActuator  # noqa: E402
+from models.core.vehicle import SteeringActuator, corrective_steering  # noqa: E402
 
 JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames",
               "view_limit_resets", "view_heading_resets"}
@@ -492,6 +492,33 @@ def test_where_the_road_is_unknown_a_departure_is_the_drivers_rule_and_is_counte
     assert partly.interventions - partly.view_limit_resets - partly.fallback_interventions == \
         everywhere.interventions - everywhere.view_limit_resets == 0
     assert partly.judge_summary()["fallback_interventions"] == partly.fallback_interventions
+
+
+def test_with_unknown_road_unjudged_a_road_centred_car_is_not_judged_by_the_drivers_path_where_the_road_is_unknown():
+    """--unknown-road unjudged: the driver drives 1.5 m left of the road centre and a car holds the
+    centre (1.5 m right of the driver). Where the road truth is unknown the road judge of record
+    falls back to the driver's 1 m rule and resets it again and again; unjudged, it is not judged
+    there, and a car that swerves away is still put back where the view cannot follow it."""
+    ref = prepare_reference(FIX / "jungle_curve_120")
+    half = _truth(ref, -1.5, width_m=8.0)
+    half.offset_m[:60] = np.nan               # unknown first: the car starts on the driver's path
+
+    def run(mode, steer_past_m):
+        loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, unknown_road=mode, trace_interventions=True))
+
+        def hold(view, row):
+            e, psi = loop.rear_pose
+            return corrective_steering(loop.step_steering, e - steer_past_m(row), psi, loop.wheelbase_m, 10.0)
+        return loop.drive(hold, ref, "centre", views=False, judge="road_centre", road=half)
+
+    centre = lambda row: 1.5  # noqa: E731
+    driver, unjudged = run("driver_path", centre), run("unjudged", centre)
+    assert driver.fallback_interventions > 0 and driver.interventions == driver.fallback_interventions
+    assert unjudged.interventions == 0 and unjudged.fallback_frames >= 55
+    away = [e for e in run("unjudged", lambda row: 3.5).intervention_events if e["frame"] < 60]
+    assert away and all(e["kind"] == "view" for e in away)     # 3.5 m out: past the 2 m view limit
+    with pytest.raises(ValueError, match="unknown_road"):
+        LoopConfig(unknown_road="skip")
 
 
 def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):

@@ -42,7 +42,9 @@ Judges, each its own run (an intervention puts the car back, so the runs diverge
   models.evaluation.road, or `--road-json`).
 - `road_departure`: a wheel over the road's edge: |offset of an axle from the centre| > road
   width / 2 - 1.0 m (the Unity car's track is +-1.0 m).
-Frames without road truth fall back to the driver's path and are counted. The road judges also
+Frames without road truth fall back to the driver's path and are counted; with
+`--unknown-road unjudged` they are not judged at all (only the view limit below resets the car
+there), so that a road-centred car is not judged by where a wandering driver was. The road judges also
 reset the car where the view cannot follow (heading error > 0.2 rad or the camera more than
 2 m from the driver's path), counted as interventions and reported apart. They start the car,
 and put it back, on the road centre (at most 0.8 m from the driver's path, for the view); where
@@ -110,6 +112,9 @@ UNITY_HALF_TRACK_M = 1.0        # a wheel's distance from the car's centre line
 CARS = ("unity", "builtin")
 
 JUDGES = ("driver_path", "road_centre", "road_departure")
+# Where a road judge has no road truth: judge the car by the driver's 1 m rule (of record), or
+# not at all (the view limit still resets it: docs/closedloop.md, "What the road judges count").
+UNKNOWN_ROAD = ("driver_path", "unjudged")
 
 # A policy sees the synthesized view (160x320x3 uint8 RGB) and the recorded row, and steers.
 Policy = Callable[[np.ndarray, RecordingRow], float]
@@ -133,6 +138,11 @@ class LoopConfig:
     road_jump_guard: bool = False         # the rows around a jump of the truth no car could make count as unknown
     side_views: bool = False              # warp the nearest recorded camera (left, center, right), not always the center
     trace_interventions: bool = False     # each counted intervention's circumstances in LoopResult.intervention_events
+    unknown_road: str = "driver_path"     # a road judge without truth: the driver's rule, or "unjudged" (UNKNOWN_ROAD)
+
+    def __post_init__(self):
+        if self.unknown_road not in UNKNOWN_ROAD:
+            raise ValueError(f"unknown_road {self.unknown_road!r}: use one of {', '.join(UNKNOWN_ROAD)}")
 
 
 @dataclass
@@ -600,9 +610,12 @@ class ClosedLoop:
 
     def _violations(self, judge: str, road: RoadTruth | None, row: RecordingRow, k: int, delta_m: float,
                     e: float, psi: float) -> tuple[bool, bool, bool]:
-        """(the judge's rule is broken, the view cannot follow, the judge fell back to the driver's path)."""
+        """(the judge's rule is broken, the view cannot follow, the judge fell back: to the driver's
+        path, or with unknown_road "unjudged" to no rule at all)."""
         cfg = self.config
         if not self._has_truth(judge, road, k):
+            if judge != "driver_path" and cfg.unknown_road == "unjudged":
+                return False, not self.view_follows(row, e, psi), True
             off = e + self.centre_m * math.sin(psi)
             return abs(off) > cfg.offset_limit_m or abs(psi) > cfg.heading_limit_rad, False, judge != "driver_path"
         view = not self.view_follows(row, e, psi)
@@ -1064,6 +1077,9 @@ def main(argv=None) -> int:
                    help="road truth less confident than this counts as unknown")
     p.add_argument("--road-jump-guard", action="store_true",
                    help="the rows around a jump of the road truth that no car could make count as unknown")
+    p.add_argument("--unknown-road", default="driver_path", choices=UNKNOWN_ROAD,
+                   help="a road judge where the road truth is unknown: the driver's 1 m rule (default, of record), "
+                        "or unjudged (only the view limit resets the car there)")
     p.add_argument("--trace-interventions", action="store_true",
                    help="in --json, each judge's intervention_events: frame, kind, the car's and the driver's "
                         "offsets from the road centre, the rule's limit")
@@ -1095,7 +1111,8 @@ def main(argv=None) -> int:
                      view_limit_m=args.view_limit_m, car=args.car, speed_mph=args.speed_mph,
                      control_period_s=1.0 / args.control_hz if args.control_hz else None, wheelbase_m=args.wheelbase_m,
                      max_rows=args.max_rows, road_min_confidence=args.road_min_confidence, side_views=args.side_views,
-                     road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions)
+                     road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions,
+                     unknown_road=args.unknown_road)
 
     def compute():
         road = load_road(args.data, args.road_json, args.road_estimate)
