@@ -182,6 +182,38 @@ def test_views_of_an_anchored_image_are_labelled_toward_the_road_centre():
     assert driver_label == pytest.approx(corrective_steering(0.05, lat, yaw, UNITY_WHEELBASE_M, 10.0), abs=1e-6)
 
 
+def test_views_drawn_around_the_road_centre_show_a_lane_driver_s_frames_from_the_centre():
+    """--view-around road: a driver 2.35 m right of the centre line (the jungle's lane drivers'
+    median) gives views whose poses are drawn within 1 m / 0.1 rad of the centre and taken as far
+    as the 2 m / 0.3 rad warp allows, labelled toward the centre; drawn around the recorded pose
+    they never come within 1.35 m of it. Without road truth the draw stays around the recorded pose."""
+    from models.training.augment import augment_with_pose
+    spec = get_preprocess("laksnet")
+    img = np.full((*spec.input_hw, 3), 100, np.uint8)
+    base = {**AugmentConfig.none().to_dict(), "view_prob": 1.0}
+    road, recorded = AugmentConfig(**{**base, "view_around": "road"}), AugmentConfig(**base)
+    anchor = Anchor(0.05, 2.35, 0.05)
+    poses, near_centre = [], 0
+    for seed in range(200):
+        _, label, pose = augment_with_pose(img, 0.0, road, np.random.default_rng(seed), spec=spec, anchor=anchor)
+        warp_m, warp_rad = pose.lateral_m - anchor.lateral_m, pose.yaw_rad - anchor.yaw_rad
+        assert abs(warp_m) <= 2.0 + 1e-9 and abs(warp_rad) <= 0.3 + 1e-9
+        assert label == pytest.approx(float(np.clip(anchored_steering(anchor, warp_m, warp_rad, 10.0), -1, 1)), abs=1e-6)
+        # drawn in [-1, 1] m of the centre; the 2 m warp reaches no closer than 0.35 m
+        assert 0.35 - 1e-9 <= pose.lateral_m <= 1.0 + 1e-9 and abs(pose.yaw_rad) <= 0.1 + 1e-9
+        near_centre += pose.lateral_m < 0.36
+        rng = np.random.default_rng(seed)
+        _, _, around = augment_with_pose(img, 0.0, recorded, rng, spec=spec, anchor=anchor)
+        poses.append(around.lateral_m)
+    assert 100 < near_centre < 170                        # two thirds of the draws ask for more than 2 m
+    assert min(poses) >= 2.35 - 1.0 - 1e-9                # the recorded draw never comes within 1.35 m
+    _, label_none, _ = augment_with_pose(img, 0.05, road, np.random.default_rng(5), spec=spec)
+    _, label_rec, _ = augment_with_pose(img, 0.05, recorded, np.random.default_rng(5), spec=spec)
+    assert label_none == label_rec                        # no anchor: around the recorded pose
+    with pytest.raises(ValueError, match="view_around"):
+        AugmentConfig(view_around="centre")
+
+
 def test_road_json_of_another_recording_is_refused(tmp_path):
     rec = read_recording(FIX / "lake_w_10")
     bad = [{"image": "center_1999.jpg", "offset_m": 0.1, "heading_rad": 0.0, "road_width_m": 8, "confidence": 1}
@@ -211,9 +243,10 @@ def test_tiny_training_run_with_road_anchored_labels(tmp_path):
               "--epochs", "1", "--no-progress", "--threads", "1", "--cache-dir", "memory", "--val-fraction", "0",
               "--side-labels", "geometric", "--batch-size", "16"]
     out = tmp_path / "road.pt"
-    assert train_main(common + ["--out", str(out)]) == 0
+    assert train_main(common + ["--out", str(out), "--view-around", "road"]) == 0
     p = load_checkpoint(out).provenance
     assert p["label_anchor"] == "road" and p["road_unknown"] == "driver" and p["road_json"] == [str(road)]
+    assert p["augment"]["view_around"] == "road" and p["augment"]["view_max_lateral_m"] == 2.0
     assert p["road_truth_samples"] == 3 * known and p["train_samples"] == 3 * 40
     assert math.isfinite(p["final_train_loss"])
     out2 = tmp_path / "drop.pt"

@@ -14,6 +14,12 @@ new uint8 image plus the adjusted steering. Geometric amounts are given in pixel
   on the road, models.training.dataset), the view's pose is added to the frame's own pose relative to
   the road centre and the label brings the car back to the road's centre line instead:
   corrective_steering(feedforward, view lateral + frame lateral, view yaw + frame yaw).
+  `view_around`: "recorded" (default) draws the view's shift and yaw around the recorded pose;
+  "road" draws the view's pose on the road, within +-`view_lateral_m` / +-`view_yaw_rad` of the
+  road's centre line, where the anchor gives the frame's own pose (elsewhere around the recorded
+  pose): the poses a road-centred car drives in, which a driver 2 m off the centre (the jungle's
+  lane drivers) never shows. The warp that takes is clipped to +-`view_max_lateral_m` /
+  +-`view_max_yaw_rad`, the real-frame closed loop's view and heading limits.
 - flip: mirror left/right, steering -> -steering (probability `flip_prob`).
 - rotation / shift (the older pixel augmentations, off by default): rotation uniform in
   +-`rotation_deg` around the image center, steering unchanged; horizontal translation uniform
@@ -37,6 +43,9 @@ from models.evaluation.camera import UNITY_CAMERA, UNITY_WHEELBASE_M, warp_model
 from models.core.vehicle import corrective_steering
 
 
+VIEW_AROUND = ("recorded", "road")
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     flip_prob: float = 0.5
@@ -55,6 +64,13 @@ class AugmentConfig:
     blur_sigma_px: float = 1.5
     jpeg_prob: float = 0.3
     jpeg_quality_min: int = 25
+    view_around: str = "recorded"          # or "road": views drawn around the road's centre line (anchored frames)
+    view_max_lateral_m: float = 2.0        # view_around "road": the largest warp (the closed loop's view limit)
+    view_max_yaw_rad: float = 0.3          # and turn (the closed loop's measured heading limit)
+
+    def __post_init__(self):
+        if self.view_around not in VIEW_AROUND:
+            raise ValueError(f"view_around {self.view_around!r}: use one of {', '.join(VIEW_AROUND)}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -217,6 +233,9 @@ def augment_with_pose(img: np.ndarray, steering: float, cfg: AugmentConfig, rng:
     if cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
         lateral_m = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
         yaw_rad = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
+        if cfg.view_around == "road" and anchor is not None:     # the drawn pose is the road's, not the warp
+            lateral_m = float(np.clip(lateral_m - anchor.lateral_m, -cfg.view_max_lateral_m, cfg.view_max_lateral_m))
+            yaw_rad = float(np.clip(yaw_rad - anchor.yaw_rad, -cfg.view_max_yaw_rad, cfg.view_max_yaw_rad))
         img, steering = viewpoint(img, steering, spec, lateral_m, yaw_rad, cfg.return_distance_m, anchor=anchor)
         if pose is not None:
             pose = ViewPose(pose.lateral_m + lateral_m, pose.yaw_rad + yaw_rad)

@@ -55,7 +55,7 @@ from tqdm import tqdm
 
 from models.core.environment import run_environment
 from models.recordings.data import balanced_tracks
-from models.training.augment import AugmentConfig
+from models.training.augment import VIEW_AROUND, AugmentConfig
 from models.training.cache import default_cache_dir, fsync_dir, spec_key
 from models.core.checkpoint import save_checkpoint
 from models.core.vehicle import MAX_SPEED_MPH
@@ -1182,6 +1182,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
     p.add_argument("--view-lateral-m", type=float, default=a.view_lateral_m)
     p.add_argument("--view-yaw-rad", type=float, default=a.view_yaw_rad)
+    p.add_argument("--view-around", choices=VIEW_AROUND, default=a.view_around,
+                   help="recorded: views within --view-lateral-m / --view-yaw-rad of the recorded pose; road: of the "
+                        "road's centre line, where road-anchored labels know the frame's pose")
+    p.add_argument("--view-max-lateral-m", type=float, default=a.view_max_lateral_m,
+                   help="--view-around road: the largest sideways warp (the closed loop's view limit)")
+    p.add_argument("--view-max-yaw-rad", type=float, default=a.view_max_yaw_rad,
+                   help="--view-around road: the largest turn of the view (the closed loop's heading limit)")
     p.add_argument("--return-distance-m", type=float, default=a.return_distance_m,
                    help="corrective steering returns the car to the path within this distance")
     p.add_argument("--contrast", type=float, default=a.contrast)
@@ -1247,7 +1254,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         steering_per_shift_px=args.steering_per_shift_px, brightness=args.brightness,
         shadow_prob=args.shadow_prob, view_prob=args.view_prob, view_lateral_m=args.view_lateral_m,
         view_yaw_rad=args.view_yaw_rad, return_distance_m=args.return_distance_m, contrast=args.contrast,
-        saturation=args.saturation, blur_prob=args.blur_prob, jpeg_prob=args.jpeg_prob)
+        saturation=args.saturation, blur_prob=args.blur_prob, jpeg_prob=args.jpeg_prob, view_around=args.view_around,
+        view_max_lateral_m=args.view_max_lateral_m, view_max_yaw_rad=args.view_max_yaw_rad)
     return TrainConfig(
         data=args.data or [], arch=args.arch, arch_args=dict(args.arch_arg), weights_path=args.weights_path,
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
