@@ -212,6 +212,8 @@ def test_views_drawn_around_the_road_centre_show_a_lane_driver_s_frames_from_the
     assert label_none == label_rec                        # no anchor: around the recorded pose
     with pytest.raises(ValueError, match="view_around"):
         AugmentConfig(view_around="centre")
+    with pytest.raises(ValueError, match="must be > 0"):
+        AugmentConfig(view_max_lateral_m=-2.0)
 
 
 def test_road_json_of_another_recording_is_refused(tmp_path):

@@ -113,7 +113,7 @@ CARS = ("unity", "builtin")
 
 JUDGES = ("driver_path", "road_centre", "road_departure")
 # Where a road judge has no road truth: judge the car by the driver's 1 m rule (of record), or
-# not at all (the view limit still resets it: docs/closedloop.md, "What the road judges count").
+# not at all (the view limit still resets it: docs/closedloop.md, "What the lake's remaining interventions are").
 UNKNOWN_ROAD = ("driver_path", "unjudged")
 
 # A policy sees the synthesized view (160x320x3 uint8 RGB) and the recorded row, and steers.

@@ -71,6 +71,9 @@ class AugmentConfig:
     def __post_init__(self):
         if self.view_around not in VIEW_AROUND:
             raise ValueError(f"view_around {self.view_around!r}: use one of {', '.join(VIEW_AROUND)}")
+        if not (self.view_max_lateral_m > 0 and self.view_max_yaw_rad > 0):
+            raise ValueError(f"view_max_lateral_m {self.view_max_lateral_m:g} and view_max_yaw_rad "
+                             f"{self.view_max_yaw_rad:g}: both must be > 0")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
