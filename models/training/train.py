@@ -357,6 +357,9 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
     if config.aux_pose_weight > 0 and config.label_anchor != "road":
         raise ValueError("--aux-pose-weight needs --label-anchor road: the pose head learns each view's "
                          "pose relative to the road centre, which only the road truth gives")
+    if config.augment.view_around == "road" and config.label_anchor != "road":
+        raise ValueError("--view-around road needs --label-anchor road: the views are drawn around the road "
+                         "centre, which only the road truth places")
     road = road_truth(read_recordings(config.data), config.road_json,
                       config.road_min_confidence) if config.label_anchor == "road" else None
     train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
