@@ -168,6 +168,30 @@ def test_a_driver_right_of_centre_gets_a_left_pulling_road_label_and_not_a_drive
         make_samples(rows, road=road, road_unknown="guess")
 
 
+def test_frames_without_road_truth_can_be_left_out_on_one_track_only():
+    """--road-unknown-track jungle=drop: a jungle recording's frames without truth go, a lake
+    recording's keep their driver labels, and the frames with truth of both stay."""
+    from models.training.dataset import RoadPose
+    from models.training.train import parse_track_policies
+    rows = [_row(0.1, 0, "lake_x"), _row(0.1, 1, "lake_x"), _row(0.1, 0, "jungle_x"), _row(0.1, 1, "jungle_x")]
+    road = {("lake_x", 0): RoadPose(0.5, 0.0, 7.0), ("lake_x", 1): None,
+            ("jungle_x", 0): RoadPose(2.0, 0.0, 9.0), ("jungle_x", 1): None}
+    kept = {(s.recording, s.row_index) for s in make_samples(
+        rows, side_offset_m=0.9, return_distance_m=7.0, road=road, road_unknown="driver",
+        road_unknown_by_recording={"jungle_x": "drop"})}
+    assert kept == {("lake_x", 0), ("lake_x", 1), ("jungle_x", 0)}
+    # and the other way round: everything dropped but the lake recording's unknown frames
+    kept = {(s.recording, s.row_index) for s in make_samples(
+        rows, road=road, road_unknown="drop", road_unknown_by_recording={"lake_x": "driver"})}
+    assert kept == {("lake_x", 0), ("lake_x", 1), ("jungle_x", 0)}
+    with pytest.raises(ValueError, match="road_unknown"):
+        make_samples(rows, road=road, road_unknown_by_recording={"jungle_x": "guess"})
+    assert parse_track_policies(["jungle=drop", "lake=driver"]) == {"jungle": "drop", "lake": "driver"}
+    for bad in (["jungle"], ["jungle=guess"], ["=drop"], ["jungle=drop", "jungle=driver"]):
+        with pytest.raises(ValueError, match="--road-unknown-track"):
+            parse_track_policies(bad)
+
+
 def test_views_of_an_anchored_image_are_labelled_toward_the_road_centre():
     spec = get_preprocess("laksnet")
     img = np.full((*spec.input_hw, 3), 100, np.uint8)
@@ -258,6 +282,13 @@ def test_tiny_training_run_with_road_anchored_labels(tmp_path):
     assert train_main(common + ["--road-unknown", "drop", "--out", str(out2)]) == 0
     p2 = load_checkpoint(out2).provenance
     assert p2["train_samples"] == p2["road_truth_samples"] == 3 * known
+    # the same, asked for the fixture's track only (lake_a_40 is a lake recording)
+    out_track = tmp_path / "drop_lake.pt"
+    assert train_main(common + ["--road-unknown-track", "lake=drop", "--out", str(out_track)]) == 0
+    p_track = load_checkpoint(out_track).provenance
+    assert p_track["road_unknown_track"] == {"lake": "drop"} and p_track["road_unknown"] == "driver"
+    assert p_track["train_samples"] == p_track["road_truth_samples"] == 3 * known
+    assert train_main(common + ["--road-unknown-track", "moon=drop", "--out", str(tmp_path / "moon.pt")]) == 2
     # poses below --road-min-confidence (the fixture's are all 0.9) count as unknown: driver labels
     out3 = tmp_path / "confident.pt"
     assert train_main(common + ["--road-min-confidence", "0.95", "--out", str(out3)]) == 0

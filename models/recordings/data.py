@@ -119,6 +119,9 @@ SOURCES_BY_NAME = {s.name: s for s in PUBLIC_SOURCES}
 HELDOUT_DRIVERS = tuple(sorted({s.driver for s in PUBLIC_SOURCES if s.role == "heldout"}))
 
 
+TRACKS = ("lake", "jungle")   # the Unity simulator's two tracks, as track_of_recording names them
+
+
 def track_of_recording(name: str) -> str:
     """'lake' or 'jungle': a public recording's track (PUBLIC_SOURCES), else by its name."""
     src = SOURCES_BY_NAME.get(name)

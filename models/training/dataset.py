@@ -191,7 +191,8 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
                  seed: int = 0, side_offset_m: float | None = None,
                  return_distance_m: float | None = None,
                  road: dict[tuple[str, int], RoadPose | None] | None = None,
-                 road_unknown: str = "driver") -> list[Sample]:
+                 road_unknown: str = "driver",
+                 road_unknown_by_recording: dict[str, str] | None = None) -> list[Sample]:
     """Samples for rows: the center image, plus left/right with +-correction when asked.
 
     With side_offset_m and return_distance_m the side labels are geometric instead: the
@@ -203,13 +204,16 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
     centre line (see the module docstring; side cameras at side_offset_m, default the calibrated
     camera's, returning within return_distance_m, default the augmentation's) and carry their
     Anchor for the views; rows without are labelled as today (road_unknown="driver") or left out
-    ("drop").
+    ("drop"). road_unknown_by_recording overrides that policy for the recordings it names
+    (`models.train --road-unknown-track jungle=drop` builds it from each recording's track).
 
     keep_zero_fraction < 1 drops that share of rows whose recorded steering is exactly 0
     (65-77 % of keyboard-driven rows), chosen reproducibly from `seed`.
     """
-    if road_unknown not in ROAD_UNKNOWN_POLICIES:
-        raise ValueError(f"road_unknown must be one of {ROAD_UNKNOWN_POLICIES}, got {road_unknown!r}")
+    by_recording = dict(road_unknown_by_recording or {})
+    for policy in (road_unknown, *by_recording.values()):
+        if policy not in ROAD_UNKNOWN_POLICIES:
+            raise ValueError(f"road_unknown must be one of {ROAD_UNKNOWN_POLICIES}, got {policy!r}")
     rng = np.random.default_rng(seed)
     out: list[Sample] = []
     anchor_side_m = side_offset_m if side_offset_m is not None else UNITY_CAMERA.side_offset_m
@@ -218,7 +222,7 @@ def make_samples(rows: list[RecordingRow], steering_correction: float = 0.0,
         if r.steering == 0.0 and keep_zero_fraction < 1.0 and rng.random() >= keep_zero_fraction:
             continue
         pose = road.get((r.recording, r.row_index)) if road is not None else None
-        if road is not None and pose is None and road_unknown == "drop":
+        if road is not None and pose is None and by_recording.get(r.recording, road_unknown) == "drop":
             continue
         if pose is not None:
             for cam, path, shift in (("center", r.center, 0.0), ("left", r.left, -anchor_side_m),

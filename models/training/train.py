@@ -54,12 +54,12 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from models.core.environment import run_environment
-from models.recordings.data import balanced_tracks
+from models.recordings.data import TRACKS, balanced_tracks, track_of_recording
 from models.training.augment import VIEW_AROUND, AugmentConfig
 from models.training.cache import default_cache_dir, fsync_dir, spec_key
 from models.core.checkpoint import save_checkpoint
 from models.core.vehicle import MAX_SPEED_MPH
-from models.training.dataset import LABEL_ANCHORS, SteeringDataset, make_samples, road_truth, smooth_rows, split_by_time
+from models.training.dataset import LABEL_ANCHORS, ROAD_UNKNOWN_POLICIES, SteeringDataset, make_samples, road_truth, smooth_rows, split_by_time
 from models.training.distributed import (DistContext, LaunchError, all_gather_objects, all_reduce_sum, barrier,
                                          cleanup, init_distributed, launch_local)
 from models.training.learning_curve import curve_path, plot_curve, write_curve
@@ -113,6 +113,8 @@ class TrainConfig:
     label_anchor: str = "driver"             # "road": corrective labels toward the road centre (REC/road.json)
     road_json: list[str] = field(default_factory=list)   # one road truth file per --data (default REC/road.json)
     road_unknown: str = "driver"             # frames without road truth: "driver" labels, or "drop"
+    road_unknown_track: dict[str, str] = field(default_factory=dict)   # per track ("jungle": "drop"),
+                                             # overriding road_unknown for that track's recordings
     road_min_confidence: float = 0.0         # road poses less confident than this count as unknown
     aux_pose_weight: float = 0.0             # >0: a training-only head also predicts each view's road pose
                                              # (models.training.pose_head), its loss weighted by this
@@ -360,12 +362,21 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
     if config.augment.view_around == "road" and config.label_anchor != "road":
         raise ValueError("--view-around road needs --label-anchor road: the views are drawn around the road "
                          "centre, which only the road truth places")
+    if config.road_unknown_track and config.label_anchor != "road":
+        raise ValueError("--road-unknown-track needs --label-anchor road: it says what becomes of the frames "
+                         "without road truth, and only road-anchored labels ask that")
+    unknown_tracks = set(config.road_unknown_track) - set(TRACKS)
+    if unknown_tracks:
+        raise ValueError(f"--road-unknown-track: no track {sorted(unknown_tracks)} (tracks: {', '.join(TRACKS)})")
     road = road_truth(read_recordings(config.data), config.road_json,
                       config.road_min_confidence) if config.label_anchor == "road" else None
+    unknown_by_recording = {r.name: config.road_unknown_track[track_of_recording(r.name)]
+                            for r in recs if track_of_recording(r.name) in config.road_unknown_track}
     train_samples = make_samples(train_rows, config.steering_correction, config.side_cameras,
                                  config.keep_zero_fraction, config.seed, side_offset_m=side_offset,
                                  return_distance_m=config.augment.return_distance_m if road is not None
-                                 else side_distance, road=road, road_unknown=config.road_unknown)
+                                 else side_distance, road=road, road_unknown=config.road_unknown,
+                                 road_unknown_by_recording=unknown_by_recording)
     if config.balance_tracks:
         train_samples = balanced_tracks(train_samples)
     val_samples = make_samples(val_rows, side_cameras=False)
@@ -974,6 +985,21 @@ def loss_plot_path(out: str | Path) -> Path:
     return out.with_name(out.stem + "_loss.png")
 
 
+def parse_track_policies(items: list[str]) -> dict[str, str]:
+    """["jungle=drop", ...] (--road-unknown-track) -> {"jungle": "drop"}; a malformed item, an
+    unknown policy or a track named twice is a ValueError that says which."""
+    out: dict[str, str] = {}
+    for item in items:
+        track, sep, policy = item.partition("=")
+        if not sep or not track or policy not in ROAD_UNKNOWN_POLICIES:
+            raise ValueError(f"--road-unknown-track {item!r}: expected TRACK=POLICY, POLICY one of "
+                             f"{', '.join(ROAD_UNKNOWN_POLICIES)}")
+        if track in out:
+            raise ValueError(f"--road-unknown-track: track {track!r} given twice")
+        out[track] = policy
+    return out
+
+
 def parse_fold(text: str, n_recordings: int) -> tuple[int, int]:
     """'I/K' -> (I, K), checked against the number of recordings."""
     try:
@@ -1162,8 +1188,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "road's centre line where a frame's road pose is known (REC/road.json or --road-json)")
     p.add_argument("--road-json", nargs="+", default=[], metavar="JSON",
                    help="road truth per --data recording, in order (default: REC/road.json)")
-    p.add_argument("--road-unknown", choices=("driver", "drop"), default=d.road_unknown,
+    p.add_argument("--road-unknown", choices=ROAD_UNKNOWN_POLICIES, default=d.road_unknown,
                    help="with --label-anchor road: frames without road truth keep driver labels, or are left out")
+    p.add_argument("--road-unknown-track", action="append", default=[], metavar="TRACK=POLICY",
+                   help="with --label-anchor road: --road-unknown for one track's recordings only "
+                        "(e.g. jungle=drop); repeatable")
     p.add_argument("--road-min-confidence", type=float, default=d.road_min_confidence,
                    help="with --label-anchor road: road poses below this confidence (0..1) count as unknown")
     p.add_argument("--aux-pose-weight", type=float, default=d.aux_pose_weight,
@@ -1270,6 +1299,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         side_cameras=not args.no_side_cameras, keep_zero_fraction=args.keep_zero_fraction, balance_tracks=args.balance_tracks,
         label_smooth_window=args.label_smooth_window, side_labels=args.side_labels, rows_every=args.rows_every,
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
+        road_unknown_track=parse_track_policies(args.road_unknown_track),
         road_min_confidence=args.road_min_confidence, aux_pose_weight=args.aux_pose_weight,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
         loop_judge=args.loop_judge, loop_side_views=args.loop_side_views,
