@@ -35,6 +35,15 @@ JUDGE = "road_centre"
 KINDS = ("rule", "fallback", "view")
 
 
+def is_heading_reset(event: dict, heading_limit_rad: float) -> bool:
+    """A traced view reset passed the heading limit (not the offset one): the loop's own `view_limit`
+    where the trace has it; traces made before that field, by the traced heading (rounded to 3
+    decimals, so within 1e-3 of the limit counts)."""
+    if "view_limit" in event:
+        return event["view_limit"] == "heading"
+    return abs(event["car_heading_rad"]) > heading_limit_rad - 1e-3
+
+
 def causes(results: list[dict], road_dir: Path, heading_limit_rad: float, skip=("zero",)) -> list[dict]:
     """One row per policy and recording of `results` (closedloop's --json list, with traces)."""
     truths: dict[str, list[dict]] = {}
@@ -50,7 +59,7 @@ def causes(results: list[dict], road_dir: Path, heading_limit_rad: float, skip=(
         events = judge.get("intervention_events") or []         # a traced run leaves an empty list out
         kinds = Counter(e["kind"] for e in events)
         views = [e for e in events if e["kind"] == "view"]
-        heading = [e for e in views if abs(e["car_heading_rad"]) > heading_limit_rad - 1e-3]
+        heading = [e for e in views if is_heading_reset(e, heading_limit_rad)]
         if r["recording"] not in truths:
             truths[r["recording"]] = read_json(road_dir / f"{r['recording']}.json")
         truth = truths[r["recording"]]

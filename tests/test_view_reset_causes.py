@@ -66,3 +66,18 @@ def test_on_a_real_loop_run_its_counts_are_the_loop_s_own(tmp_path):
     assert row["view"] == servo["view_limit_resets"] and row["fallback"] == servo["fallback_interventions"] == 0
     assert row["view_heading"] == servo["view_heading_resets"]
     assert row["view_offset"] > 0      # the road centre 2.6 m from the driver: past the 2 m view limit
+    # the loop's own field says which limit each view reset passed; here, the offset's every time
+    events = servo["intervention_events"]
+    assert [e["view_limit"] for e in events if e["kind"] == "view"] == ["offset"] * row["view_offset"]
+    assert all(e["view_limit"] is None for e in events if e["kind"] != "view")
+
+
+def test_the_loop_s_own_view_limit_field_decides_over_the_traced_heading(tmp_path):
+    (tmp_path / "rec.json").write_text(json.dumps([{"offset_m": 0.0, "heading_rad": 0.0}] * 3))
+    events = [{**_event(0, "view", 0.2999, 0.5), "view_limit": "heading"},   # rounded just under the limit
+              {**_event(1, "view", 0.31, 0.5), "view_limit": "offset"},      # yawed, but the offset passed first
+              _event(2, "view", 0.2995, 0.5)]                                 # an older trace: by the heading
+    results = [{"checkpoint": "a", "recording": "rec", "distance_km": 1.0, "run": {"trace_interventions": True},
+                "judges": {"road_centre": {"intervention_events": events}}}]
+    (row,) = causes(results, tmp_path, 0.3)
+    assert (row["view_heading"], row["view_offset"]) == (2, 1)

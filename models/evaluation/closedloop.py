@@ -766,20 +766,24 @@ class ClosedLoop:
                 tally.times.append(tally.elapsed)
                 tally.where.append(k2)
                 tally.view_resets += int(view_lost and not rule)
-                tally.view_heading_resets += int(view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad)
+                heading_reset = view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad
+                tally.view_heading_resets += int(heading_reset)
                 tally.fallback_interventions += int(fell_back and rule)
                 if self.config.trace_interventions:
                     kind = "fallback" if fell_back and rule else "rule" if rule else "view"
-                    tally.events.append(self._event(tally, car, judge, road, k2, d2, kind))
+                    view_limit = None if kind != "view" else "heading" if heading_reset else "offset"
+                    tally.events.append(self._event(tally, car, judge, road, k2, d2, kind, view_limit))
             car.held = self._put_back(car, judge, road, row2, k2, d2, human_wheel, steering)[0]
         elif car.held:
             tally.held_steps += 1
 
     def _event(self, tally: "_Tally", car: "_LoopCar", judge: str, road: RoadTruth | None, k: int,
-               delta_m: float, kind: str) -> dict:
+               delta_m: float, kind: str, view_limit: str | None = None) -> dict:
         """One counted intervention, for a trace: the recorded frame and time; `kind` "rule" (the
         judge's own rule where its truth was known), "fallback" (the driver's 1 m rule where the
-        road was unknown) or "view" (the view could not follow); the steps since the rule last
+        road was unknown) or "view" (the view could not follow), and for a view reset which limit
+        it passed, `view_limit` "heading" (the car yawed beyond the heading limit) or "offset" (its
+        camera too far from every recorded one; None for the other kinds); the steps since the rule last
         switched between the driver's path and the road truth; the car's centre from the driver's
         path and its heading there; and, on a road judge with truth, the judged point's offset from
         the road centre (the centre; on road_departure, the axle farthest out), the same point of
@@ -787,7 +791,8 @@ class ClosedLoop:
         width less half_track_m)."""
         def r(v):
             return None if v is None else round(float(v), 3)
-        ev = {"frame": k, "time_s": r(tally.elapsed), "kind": kind, "steps_since_switch": car.steps_since_switch,
+        ev = {"frame": k, "time_s": r(tally.elapsed), "kind": kind, "view_limit": view_limit,
+              "steps_since_switch": car.steps_since_switch,
               "car_path_offset_m": r(car.e + self.centre_m * math.sin(car.psi)), "car_heading_rad": r(car.psi),
               "car_road_offset_m": None, "driver_road_offset_m": None, "limit_m": self.config.offset_limit_m}
         if self._has_truth(judge, road, k):
@@ -1081,8 +1086,8 @@ def main(argv=None) -> int:
                    help="a road judge where the road truth is unknown: the driver's 1 m rule (default, of record), "
                         "or unjudged (only the view limit resets the car there)")
     p.add_argument("--trace-interventions", action="store_true",
-                   help="in --json, each judge's intervention_events: frame, kind, the car's and the driver's "
-                        "offsets from the road centre, the rule's limit")
+                   help="in --json, each judge's intervention_events: frame, kind (and for a view reset which "
+                        "limit it passed), the car's and the driver's offsets from the road centre, the rule's limit")
     p.add_argument("--max-rows", type=int, default=None, help="drive only the first rows of each recording")
     p.add_argument("--offset-limit-m", type=float, default=OFFSET_LIMIT_M)
     p.add_argument("--heading-limit-rad", type=float, default=HEADING_LIMIT_RAD)
