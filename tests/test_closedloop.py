@@ -201,7 +201,7 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
 
 # --- the Unity car, the server's speed, the road judges ------------------------------------------
 
-from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNKNOWN_ROAD, UNITY_WHEELBASE_M, LoopConfig,  # noqa: E402
+from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNKNOWN_ROAD, UNITY_PREFAB_WHEELBASE_M, LoopConfig,  # noqa: E402
                                RecordingFrames, RoadTruth, _LoopCar, reference_policy, road_servo_policy)
 from models.core.vehicle import SteeringActuator, corrective_steering  # noqa: E402
 
@@ -221,7 +221,7 @@ def loop10():
 
 def test_the_loop_s_car_is_the_unity_car_of_the_simulator_source():
     loop = ClosedLoop()
-    assert loop.wheelbase_m == UNITY_WHEELBASE_M == 2.87
+    assert loop.wheelbase_m == UNITY_PREFAB_WHEELBASE_M == 2.87
     assert loop.camera_m == UNITY_CAMERA_AHEAD_M == 2.6
     builtin = ClosedLoop(config=LoopConfig(car="builtin"))
     assert builtin.wheelbase_m == pytest.approx(2.93, abs=0.01) and builtin.camera_m == 0.0
@@ -335,7 +335,7 @@ def test_the_road_offset_minds_the_lever_arm_from_camera_to_axles(loop10):
     ref = prepare_reference(FIX / "lake_a_40")
     truth = _truth(ref, 0.0, heading_rad=0.05)          # camera on the centre line, yawed right of the road
     rear = loop10.road_offset_m(truth, 0, 0.0, 0.0, 0.0, 0.0)
-    front = loop10.road_offset_m(truth, 0, 0.0, 0.0, 0.0, UNITY_WHEELBASE_M)
+    front = loop10.road_offset_m(truth, 0, 0.0, 0.0, 0.0, UNITY_PREFAB_WHEELBASE_M)
     assert rear == pytest.approx(-2.6 * math.sin(0.05)) and front == pytest.approx(0.27 * math.sin(0.05))
 
 

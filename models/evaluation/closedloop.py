@@ -105,8 +105,10 @@ JUMP_HEADING_RAD = 0.3
 JUMP_GUARD_ROWS = 5
 
 # The Unity car (Assets/1_SelfDrivingCar/Prefabs/Car.prefab): wheels at z +1.27 / -1.60 m over the
-# car's origin, the centre camera at z +1.0 m, track +-1.0 m.
-UNITY_WHEELBASE_M = 2.87
+# car's origin, the centre camera at z +1.0 m, track +-1.0 m. The prefab's axle distance drives the
+# loop's car; models.evaluation.camera.UNITY_WHEELBASE_M is another quantity, the *effective*
+# wheelbase (yaw rate against steering) that models.calibrate measured on recordings (2.93 m).
+UNITY_PREFAB_WHEELBASE_M = 2.87
 UNITY_CAMERA_AHEAD_M = 2.6      # camera ahead of the rear axle
 UNITY_HALF_TRACK_M = 1.0        # a wheel's distance from the car's centre line
 CARS = ("unity", "builtin")
@@ -433,7 +435,7 @@ class ClosedLoop:
         if config.control_period_s is not None and not 0 < config.control_period_s <= 1:
             raise ValueError(f"control period {config.control_period_s} s: must be in (0, 1]")
         unity = config.car == "unity"
-        self.wheelbase_m = config.wheelbase_m or (UNITY_WHEELBASE_M if unity else float(car["wheelbase_m"]))
+        self.wheelbase_m = config.wheelbase_m or (UNITY_PREFAB_WHEELBASE_M if unity else float(car["wheelbase_m"]))
         # points along the car, metres ahead of the rear axle: camera, centre (the 1 m rules), axles
         self.camera_m = UNITY_CAMERA_AHEAD_M if unity else 0.0
         self.centre_m = 0.5 * self.wheelbase_m if unity else 0.0
