@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -41,6 +42,7 @@ from models.evaluation.road import road_net_named  # noqa: E402
 from models.recordings.data import track_of_recording  # noqa: E402
 
 ROAD_BASELINES = ("zero", "bias", "road_servo")
+log = logging.getLogger("heldout_drivers")
 
 
 def markdown(rows: list[dict]) -> str:
@@ -77,15 +79,35 @@ def cached_loop_truth(rec, road_dir: Path, cfg: LoopConfig):
                                      jump_guard=cfg.road_jump_guard)
 
 
-def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) -> tuple[list, float]:
+def estimator_record(args) -> dict:
+    """The options that made (or would make) ROAD_DIR's estimates, as the result JSON and each
+    cached estimate's sidecar keep them."""
+    return {"estimator": args.estimator, "road_net": road_net_named(args), "road_mirror": args.road_mirror,
+            "road_filter": args.road_filter}
+
+
+def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict,
+               record: dict | None = None) -> tuple[list, float]:
     """models.evaluation.road's estimate by `estimator` (estimate_rows' keywords: --road-estimator,
     --road-net, --road-mirror, --road-filter) for one recording's first max_rows rows (all: None), cached as
-    ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache)."""
+    ROAD_DIR/<name>[_firstN].json, and the seconds the estimate took (0 when read from the cache).
+
+    With `record` (estimator_record) a new estimate's options are kept beside it in
+    <name>[_firstN].estimator.json, and a cached estimate whose sidecar names other options is
+    refused (SystemExit) rather than silently judged as if this estimator had made it. A cache
+    without a sidecar (written by hand, or before the sidecars) is read with a warning."""
     from models.recordings.drivelog import read_recording
     from models.evaluation.road import estimate_rows, read_json, write_json
 
     path = road_truth_path(road_dir, rec, max_rows)
+    sidecar = path.with_suffix(".estimator.json")
     if path.exists():
+        if record is not None:
+            if not sidecar.exists():
+                log.warning("%s: no %s, so the options that made it are unknown; read as it is", path, sidecar.name)
+            elif json.loads(sidecar.read_text()) != record:
+                raise SystemExit(f"{path} was estimated with {sidecar.read_text().strip()}, not {json.dumps(record)}: "
+                                 "give another --road-dir (or delete it to estimate again)")
         return read_json(path), 0.0
     rows = read_recording(rec).rows[:max_rows] if max_rows else read_recording(rec).rows
     t0 = time.perf_counter()
@@ -93,6 +115,8 @@ def road_truth(rec: str, road_dir: Path, max_rows: int | None, estimator: dict) 
     seconds = time.perf_counter() - t0
     road_dir.mkdir(parents=True, exist_ok=True)
     write_json(poses, rows, path)
+    if record is not None:
+        sidecar.write_text(json.dumps(record) + "\n")
     return read_json(path), seconds
 
 
@@ -249,7 +273,7 @@ def diagnose_servo(args, estimator: dict) -> int:
            "servo on the estimated offset only (heading 0): road centre / departures |",
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for rec in args.data:
-        poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows, estimator)
+        poses, _ = road_truth(rec, Path(args.road_dir), args.max_rows, estimator, estimator_record(args))
         ref = prepare_reference(rec, cfg.gap_s, cfg.max_rows)
         truth = RoadTruth.from_poses(poses, ref, min_confidence=cfg.road_min_confidence)
         o, h = truth.offset_m, truth.heading_rad
@@ -300,7 +324,7 @@ def road_judges(args, estimator: dict) -> int:
     from models.core.pilot import Pilot
     pilots = {p: Pilot(p, device="cpu", threads=args.threads) for _, p in items}   # loaded (and exported) once
     for rec in args.data:
-        truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows, estimator)
+        truth, est_s = road_truth(rec, Path(args.road_dir), args.max_rows, estimator, estimator_record(args))
         timing[Path(rec).name] = round(est_s, 1)
         name = Path(rec).name
         labels = {**{b: b for b in ROAD_BASELINES}, **{p: label for label, p in items}}
@@ -328,9 +352,7 @@ def road_judges(args, estimator: dict) -> int:
                                                         "road_jump_guard": args.road_jump_guard,
                                                         "road_min_confidence": args.road_min_confidence,
                                                         "road_dir": args.road_dir,
-                                                        "road_estimator": {"estimator": args.estimator, "road_net": road_net_named(args),
-                                                                           "road_mirror": args.road_mirror,
-                                                                           "road_filter": args.road_filter},
+                                                        "road_estimator": estimator_record(args),
                                                         "road_estimate_s": timing,
                                                         "rows": rows}, indent=1, allow_nan=False) + "\n")
         out.with_suffix(".md").write_text(road_markdown(rows, old, args.speed_mph, args.road_jump_guard,

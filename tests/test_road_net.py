@@ -290,6 +290,15 @@ def test_the_held_out_truth_cache_is_made_with_the_reader_and_filter_asked_for(t
     assert any(a["offset_m"] is not None and b["offset_m"] is not None and abs(a["offset_m"] - b["offset_m"]) > 0.01
                for a, b in zip(plain, both))
 
+    # the options that made a cached estimate are kept beside it; another reader's are refused
+    mirrored = {"estimator": "net", "road_net": None, "road_mirror": True, "road_filter": "curves"}
+    first, seconds = road_truth(rec, tmp_path / "kept", None, asked, mirrored)
+    assert seconds > 0 and json.loads((tmp_path / "kept" / "lake_a_40.estimator.json").read_text()) == mirrored
+    again, seconds = road_truth(rec, tmp_path / "kept", None, asked, mirrored)
+    assert seconds == 0.0 and again == first
+    with pytest.raises(SystemExit, match="another --road-dir"):
+        road_truth(rec, tmp_path / "kept", None, asked, {**mirrored, "road_mirror": False})
+
 
 def test_balancing_repeats_the_smaller_tracks_samples():
     from types import SimpleNamespace
