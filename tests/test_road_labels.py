@@ -276,6 +276,8 @@ def test_tiny_training_run_with_road_anchored_labels(tmp_path):
     no_anchor = [a for a in common if a not in ("--label-anchor", "road")]
     assert train_main(no_anchor + ["--view-around", "road", "--out", str(tmp_path / "no.pt")]) == 2
     assert not (tmp_path / "no.pt").exists()       # refused, not trained around the recorded pose
+    assert train_main(no_anchor + ["--road-unknown", "drop", "--out", str(tmp_path / "no.pt")]) == 2
+    assert not (tmp_path / "no.pt").exists()       # refused, not a run that drops nothing
     assert p["road_truth_samples"] == 3 * known and p["train_samples"] == 3 * 40
     assert math.isfinite(p["final_train_loss"])
     out2 = tmp_path / "drop.pt"

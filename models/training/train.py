@@ -362,9 +362,9 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
     if config.augment.view_around == "road" and config.label_anchor != "road":
         raise ValueError("--view-around road needs --label-anchor road: the views are drawn around the road "
                          "centre, which only the road truth places")
-    if config.road_unknown_track and config.label_anchor != "road":
-        raise ValueError("--road-unknown-track needs --label-anchor road: it says what becomes of the frames "
-                         "without road truth, and only road-anchored labels ask that")
+    if (config.road_unknown_track or config.road_unknown != "driver") and config.label_anchor != "road":
+        raise ValueError("--road-unknown and --road-unknown-track need --label-anchor road: they say what becomes "
+                         "of the frames without road truth, and only road-anchored labels ask that")
     unknown_tracks = set(config.road_unknown_track) - set(TRACKS)
     if unknown_tracks:
         raise ValueError(f"--road-unknown-track: no track {sorted(unknown_tracks)} (tracks: {', '.join(TRACKS)})")
