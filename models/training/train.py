@@ -321,9 +321,30 @@ def _data_key(train_ds: SteeringDataset, val_ds: SteeringDataset | None) -> str:
     return h.hexdigest()[:20]
 
 
+def check_labels_config(config: TrainConfig) -> None:
+    """Refuse, before any recording is read, label options that contradict one another: those that
+    only road-anchored labels use, given without --label-anchor road, would silently do nothing."""
+    if config.label_anchor not in LABEL_ANCHORS:
+        raise ValueError(f"label_anchor must be one of {LABEL_ANCHORS}, got {config.label_anchor!r}")
+    if config.aux_pose_weight > 0 and config.label_anchor != "road":
+        raise ValueError("--aux-pose-weight needs --label-anchor road: the pose head learns each view's "
+                         "pose relative to the road centre, which only the road truth gives")
+    if config.augment.view_around == "road" and config.label_anchor != "road":
+        raise ValueError("--view-around road needs --label-anchor road: the views are drawn around the road "
+                         "centre, which only the road truth places")
+    if (config.road_unknown_track or config.road_unknown != "driver") and config.label_anchor != "road":
+        raise ValueError("--road-unknown and --road-unknown-track need --label-anchor road: they say what becomes "
+                         "of the frames without road truth, and only road-anchored labels ask that")
+    unknown_tracks = set(config.road_unknown_track) - set(TRACKS)
+    if unknown_tracks:
+        raise ValueError(f"--road-unknown-track: no track {sorted(unknown_tracks)} (tracks: {', '.join(TRACKS)})")
+
+
 def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> TrainData:
     """Recordings -> split -> labelled samples -> decoded (cached) datasets."""
-    recs = read_recordings(config.data)
+    check_labels_config(config)
+    all_recs = read_recordings(config.data)      # in --data order, as --road-json's files are
+    recs = list(all_recs)
     val_recs = read_recordings(config.val_data) if config.val_data else []
     if config.fold:
         fold_i, fold_k = parse_fold(config.fold, len(recs))
@@ -354,21 +375,7 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
         side_offset, side_distance = UNITY_CAMERA.side_offset_m, config.augment.return_distance_m
     elif config.side_labels != "constant":
         raise ValueError(f"side_labels must be 'constant' or 'geometric', got {config.side_labels!r}")
-    if config.label_anchor not in LABEL_ANCHORS:
-        raise ValueError(f"label_anchor must be one of {LABEL_ANCHORS}, got {config.label_anchor!r}")
-    if config.aux_pose_weight > 0 and config.label_anchor != "road":
-        raise ValueError("--aux-pose-weight needs --label-anchor road: the pose head learns each view's "
-                         "pose relative to the road centre, which only the road truth gives")
-    if config.augment.view_around == "road" and config.label_anchor != "road":
-        raise ValueError("--view-around road needs --label-anchor road: the views are drawn around the road "
-                         "centre, which only the road truth places")
-    if (config.road_unknown_track or config.road_unknown != "driver") and config.label_anchor != "road":
-        raise ValueError("--road-unknown and --road-unknown-track need --label-anchor road: they say what becomes "
-                         "of the frames without road truth, and only road-anchored labels ask that")
-    unknown_tracks = set(config.road_unknown_track) - set(TRACKS)
-    if unknown_tracks:
-        raise ValueError(f"--road-unknown-track: no track {sorted(unknown_tracks)} (tracks: {', '.join(TRACKS)})")
-    road = road_truth(read_recordings(config.data), config.road_json,
+    road = road_truth(all_recs, config.road_json,
                       config.road_min_confidence) if config.label_anchor == "road" else None
     unknown_by_recording = {r.name: config.road_unknown_track[track_of_recording(r.name)]
                             for r in recs if track_of_recording(r.name) in config.road_unknown_track}
