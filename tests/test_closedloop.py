@@ -377,12 +377,14 @@ def test_command_at_10_mph_reports_every_judge(tmp_path):
         assert r["run"]["command"] == "python -m models.closedloop"
         assert r["run"]["speed_mph"] == 10.0 and r["run"]["baselines"] == "zero,human,road_servo"
         assert r["run"]["data"] == [str(FIX / "lake_a_40")] and r["run"]["road_jump_guard"] is False
+        assert r["run"]["view_resets"] == "counted"
     assert results[1]["interventions"] == 0
 
 
 @pytest.mark.parametrize("args, message", [(["--speed-mph", "0"], "must be in (0, 30]"),
                                            (["--car", "builtin", "--speed-mph", "10"], "recorded speed"),
-                                           (["--judges", "lane"], "unknown judge")])
+                                           (["--judges", "lane"], "unknown judge"),
+                                           (["--view-resets", "ignored"], "use one of counted, excused")])
 def test_command_refuses_bad_loop_options_in_one_line(args, message):
     proc = subprocess.run([sys.executable, "-m", "models.closedloop", "--data", str(FIX / "lake_a_40"), *args],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
@@ -530,6 +532,58 @@ def test_road_truth_vanishing_under_the_servo_is_not_an_intervention(loop10):
     truth.offset_m[20:] = np.nan
     r = loop10.drive(road_servo_policy(loop10), ref, "servo", views=False, judge="road_centre", road=truth)
     assert r.interventions == 0 and r.held_steps > 0 and r.fallback_frames >= 15
+
+
+def test_with_view_resets_excused_a_car_nearer_the_road_than_a_yawed_driver_is_not_reset():
+    """--view-resets excused. The driver weaves across the road, up to 0.45 rad from its direction
+    (every 25 m; the road truth is made to agree with the recorded path: the offset is the heading
+    integrated). A quick road-centre servo (3 m) keeps nearer the road's direction, so it is often more
+    than the 0.3 rad view limit from the driver's camera. Counted (of record), those are view resets;
+    excused, most are not counted. The ones still counted are where the car overshot: at least as
+    yawed from the road as the driver. A car steering hard off a road the driver follows is reset and
+    counted, excused or not."""
+    ref = prepare_reference(FIX / "jungle_curve_120")
+    ds = np.array([r.speed_mph * 0.44704 for r in ref.rows]) * ref.dt_s
+    heading = 0.45 * np.sin(2 * np.pi * np.concatenate([[0.0], np.cumsum(ds)[:-1]]) / 25.0)
+    offset = np.concatenate([[0.0], np.cumsum(ds[:-1] * np.sin(heading[:-1]))])
+    weave = RoadTruth(offset - offset.mean(), heading, np.full(len(ref.rows), 8.0))
+
+    def run(mode, policy_of, truth):
+        loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, heading_limit_rad=0.3, view_resets=mode,
+                                            trace_interventions=True))
+        return loop.drive(policy_of(loop), ref, "p", views=False, judge="road_centre", road=truth)
+
+    quick = lambda loop: road_servo_policy(loop, return_distance_m=3.0)  # noqa: E731
+    counted, excused = run("counted", quick, weave), run("excused", quick, weave)
+    assert counted.view_heading_resets > 20 and counted.interventions == counted.view_limit_resets
+    assert counted.excused_view_resets == 0
+    assert excused.excused_view_resets > 50 and excused.interventions < counted.interventions / 2
+    assert excused.judge_summary()["excused_view_resets"] == excused.excused_view_resets
+    for ev in excused.intervention_events:
+        h = float(heading[ev["frame"]])
+        assert ev["kind"] == "view" and abs(h + ev["car_heading_rad"]) >= abs(h) - 2e-3, ev
+    hard = lambda loop: constant_policy(1.0)  # noqa: E731  (25 degrees right: past 0.3 rad within 2 m)
+    for mode in ("counted", "excused"):
+        off = run(mode, hard, _truth(ref, 0.0))
+        assert off.view_heading_resets > 5 and off.excused_view_resets == 0, mode
+    with pytest.raises(ValueError, match="view_resets"):
+        LoopConfig(view_resets="ignored")
+
+
+def test_with_view_resets_excused_a_car_nearer_the_road_centre_is_moved_back_to_the_view_limit():
+    """The driver keeps 2.5 m right of the road centre. The servo heads for the centre; past 2 m from
+    the driver's camera the view cannot follow (no side views). Counted, that is a view reset each
+    time; excused, the car is held at the 2 m view limit, 0.5 m from the centre, inside the 1 m rule."""
+    ref = prepare_reference(FIX / "lake_a_40")
+    far = _truth(ref, 2.5)
+    results = {}
+    for mode in ("counted", "excused"):
+        loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, view_resets=mode))
+        results[mode] = loop.drive(road_servo_policy(loop), ref, "servo", views=False, judge="road_centre", road=far)
+    assert results["counted"].interventions > 0
+    assert results["counted"].interventions == results["counted"].view_limit_resets
+    assert results["excused"].interventions == 0 and results["excused"].excused_view_resets > 0
+    assert results["excused"].mean_abs_road_offset_m == pytest.approx(0.5, abs=0.2)
 
 
 # --- views from the nearest recorded camera (--side-views) ---------------------------------------

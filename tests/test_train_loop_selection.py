@@ -163,3 +163,35 @@ def test_the_selection_loop_takes_the_heading_limit_it_is_given(tmp_path):
     with pytest.raises(ValueError, match="--loop-heading-limit-rad 0.9"):
         run_training(TrainConfig(data=[str(FIX / "lake_a_40")], out=str(tmp_path / "x.pt"), loop_data=[str(LOOP[0])],
                                  loop_speed_mph=10.0, loop_heading_limit_rad=0.9, progress=False))
+
+
+def test_the_selection_loop_can_excuse_the_view_resets_of_a_yawed_driver(tmp_path):
+    """--loop-view-resets excused reaches the loop: the epoch's score is what models.closedloop gives
+    the same file with view_resets "excused" (at a heading limit tight enough to reset the car), the
+    provenance says so, and a wrong value is refused before training."""
+    from models.evaluation.closedloop import LoopConfig, evaluate_closed_loop
+    from models.evaluation.road import read_json
+
+    road = _road_json(tmp_path)
+    out = tmp_path / "exc.pt"
+    config = TrainConfig(data=[str(FIX / "lake_a_40")], arch="laksnet", epochs=1, batch_size=16, out=str(out),
+                         seed=1, val_fraction=0.25, block_rows=5, guard_rows=1, threads=1, progress=False,
+                         plot=False, loop_data=[str(p) for p in LOOP], loop_speed_mph=10.0, loop_road_json=road,
+                         loop_judge="road_centre", loop_heading_limit_rad=0.02, loop_view_resets="excused",
+                         keep_epochs=True)
+    assert run_training(config).finished
+    prov = read_checkpoint_dict(out)["provenance"]
+    assert "view resets excused" in prov["selected_by"] and prov["loop_view_resets"] == "excused"
+    score = prov["history"][0]["closed_loop"]["interventions"]
+
+    def loop_count(mode) -> int:
+        rows = evaluate_closed_loop([tmp_path / "exc_epoch01.pt"], [str(p) for p in LOOP], baselines=(), threads=1,
+                                    config=LoopConfig(speed_mph=10.0, heading_limit_rad=0.02, view_resets=mode),
+                                    road=[read_json(p) for p in road],
+                                    judges=("driver_path", "road_centre", "road_departure"))
+        return sum(r["judges"]["road_centre"]["interventions"] for r in rows)
+
+    assert score == loop_count("excused") < loop_count("counted")
+    with pytest.raises(ValueError, match="--loop-view-resets 'all'"):
+        run_training(TrainConfig(data=[str(FIX / "lake_a_40")], out=str(tmp_path / "x.pt"), loop_data=[str(LOOP[0])],
+                                 loop_speed_mph=10.0, loop_view_resets="all", progress=False))

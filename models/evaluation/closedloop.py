@@ -117,6 +117,10 @@ JUDGES = ("driver_path", "road_centre", "road_departure")
 # Where a road judge has no road truth: judge the car by the driver's 1 m rule (of record), or
 # not at all (the view limit still resets it: docs/closedloop.md, "What the lake's remaining interventions are").
 UNKNOWN_ROAD = ("driver_path", "unjudged")
+# Where the view cannot follow the car: count the reset (of record), or, where the road is known and
+# the car was nearer the road than the recorded driver, move it just inside the view's limits and
+# count nothing (docs/closedloop.md, "Excused view resets").
+VIEW_RESETS = ("counted", "excused")
 
 # A policy sees the synthesized view (160x320x3 uint8 RGB) and the recorded row, and steers.
 Policy = Callable[[np.ndarray, RecordingRow], float]
@@ -141,10 +145,13 @@ class LoopConfig:
     side_views: bool = False              # warp the nearest recorded camera (left, center, right), not always the center
     trace_interventions: bool = False     # each counted intervention's circumstances in LoopResult.intervention_events
     unknown_road: str = "driver_path"     # a road judge without truth: the driver's rule, or "unjudged" (UNKNOWN_ROAD)
+    view_resets: str = "counted"          # "excused": see VIEW_RESETS and ClosedLoop._excused
 
     def __post_init__(self):
         if self.unknown_road not in UNKNOWN_ROAD:
             raise ValueError(f"unknown_road {self.unknown_road!r}: use one of {', '.join(UNKNOWN_ROAD)}")
+        if self.view_resets not in VIEW_RESETS:
+            raise ValueError(f"view_resets {self.view_resets!r}: use one of {', '.join(VIEW_RESETS)}")
 
 
 @dataclass
@@ -346,6 +353,7 @@ class LoopResult:
     held_steps: int = 0                   # steps after a reset that could not bring the car inside the rule
     mean_abs_road_offset_m: float | None = None   # the car's centre from the road centre, where known
     fallback_interventions: int = 0       # road judges: interventions by the driver's-path rule, where the road was unknown
+    excused_view_resets: int = 0          # view_resets "excused": steps the car was moved back into the view, not counted
     intervention_events: list[dict] = field(default_factory=list)   # LoopConfig.trace_interventions: ClosedLoop._event
 
     def to_dict(self) -> dict:
@@ -372,7 +380,7 @@ class LoopResult:
         d = self.to_dict()
         keys = ("interventions", "interventions_per_km", "interventions_per_min", "autonomy_pct",
                 "first_intervention_s", "fallback_frames", "view_limit_resets", "view_heading_resets",
-                "held_steps", "fallback_interventions",
+                "held_steps", "fallback_interventions", "excused_view_resets",
                 "mean_abs_offset_m", "mean_abs_road_offset_m", "intervention_frames", "intervention_events")
         return {k: d[k] for k in keys if k in d}
 
@@ -415,6 +423,7 @@ class _Tally:
     view_heading_resets: int = 0
     held_steps: int = 0
     fallback_interventions: int = 0
+    excused_view_resets: int = 0
     events: list[dict] = field(default_factory=list)      # with LoopConfig.trace_interventions
 
 
@@ -763,6 +772,10 @@ class ClosedLoop:
         car.was_fallback = fell_back
         if car.held and not rule:
             car.held = False
+        if view_lost and not rule and not car.held and self._excused(judge, road, row2, k2, d2, car):
+            self._into_view(car, row2)
+            tally.excused_view_resets += 1
+            return
         if view_lost or (rule and not car.held):
             if not car.held:
                 tally.times.append(tally.elapsed)
@@ -778,6 +791,41 @@ class ClosedLoop:
             car.held = self._put_back(car, judge, road, row2, k2, d2, human_wheel, steering)[0]
         elif car.held:
             tally.held_steps += 1
+
+    def _excused(self, judge: str, road: RoadTruth | None, row: RecordingRow, k: int, delta_m: float,
+                 car: "_LoopCar") -> bool:
+        """With view_resets "excused": whether a view reset (the judge's rule kept) is the recorded
+        driver's, not the car's: the road is known and, for each view limit the car passed, it was
+        nearer the road than the driver: its heading nearer the road's direction (the heading limit),
+        its centre nearer the road centre (the offset limit)."""
+        cfg = self.config
+        if cfg.view_resets != "excused" or not self._has_truth(judge, road, k):
+            return False
+        h = float(road.heading_rad[k])
+        if abs(car.psi) > cfg.heading_limit_rad and not abs(h + car.psi) < abs(h):
+            return False
+        cam = car.e + self.camera_m * math.sin(car.psi)
+        if abs(cam - self.view_source(row, cam)[1]) > cfg.view_limit_m:
+            car_off = self.road_offset_m(road, k, delta_m, car.e, car.psi, self.centre_m)
+            driver_off = self.road_offset_m(road, k, delta_m, 0.0, 0.0, self.centre_m)
+            if not abs(car_off) < abs(driver_off):
+                return False
+        return True
+
+    def _into_view(self, car: "_LoopCar", row: RecordingRow) -> None:
+        """Move the car the least back inside the view's limits: its heading error to the heading
+        limit (its centre kept), then its camera to the view limit of the outermost recorded camera
+        on its side. It moves toward the recorded driver's pose, which is farther from the road,
+        except where the car had crossed past the road's centre or direction to the other side."""
+        cfg = self.config
+        if abs(car.psi) > cfg.heading_limit_rad:
+            centre = car.e + self.centre_m * math.sin(car.psi)
+            car.psi = math.copysign(cfg.heading_limit_rad, car.psi)
+            car.e = centre - self.centre_m * math.sin(car.psi)
+        sources = ([self.source_offsets_m[c] for c in ("left", "right")] if self._side_views_at(row) else [0.0])
+        lo, hi = min(sources + [0.0]) - cfg.view_limit_m, max(sources + [0.0]) + cfg.view_limit_m
+        cam = car.e + self.camera_m * math.sin(car.psi)
+        car.e = max(lo, min(hi, cam)) - self.camera_m * math.sin(car.psi)
 
     def _event(self, tally: "_Tally", car: "_LoopCar", judge: str, road: RoadTruth | None, k: int,
                delta_m: float, kind: str, view_limit: str | None = None) -> dict:
@@ -824,6 +872,7 @@ class ClosedLoop:
             fallback_frames=len(tally.fallback), view_limit_resets=tally.view_resets,
             view_heading_resets=tally.view_heading_resets, held_steps=tally.held_steps,
             fallback_interventions=tally.fallback_interventions, intervention_events=tally.events,
+            excused_view_resets=tally.excused_view_resets,
             mean_abs_road_offset_m=tally.road_sum / tally.road_time if tally.road_time > 0 else None)
 
     def drive_judged(self, policy: Policy, ref: Reference, name: str = "", road: RoadTruth | None = None,
@@ -1087,6 +1136,10 @@ def main(argv=None) -> int:
     p.add_argument("--unknown-road", default="driver_path", choices=UNKNOWN_ROAD,
                    help="a road judge where the road truth is unknown: the driver's 1 m rule (default, of record), "
                         "or unjudged (only the view limit resets the car there)")
+    p.add_argument("--view-resets", default="counted", metavar="{" + ",".join(VIEW_RESETS) + "}",
+                   help="a road judge where the view cannot follow the car: count the reset (default, of record), "
+                        "or excused: where the road is known and the car was nearer the road than the recorded driver, "
+                        "move it just inside the view's limits and count nothing (excused_view_resets)")
     p.add_argument("--trace-interventions", action="store_true",
                    help="in --json, each judge's intervention_events: frame, kind (and for a view reset which "
                         "limit it passed), the car's and the driver's offsets from the road centre, the rule's limit")
@@ -1109,6 +1162,9 @@ def main(argv=None) -> int:
     if bad:
         print(f"closedloop: unknown judge {bad[0]!r} ({', '.join(JUDGES)})", file=sys.stderr)
         return 2
+    if args.view_resets not in VIEW_RESETS:
+        print(f"closedloop: --view-resets {args.view_resets!r}: use one of {', '.join(VIEW_RESETS)}", file=sys.stderr)
+        return 2
     if args.control_hz is not None and args.control_hz <= 0:
         p.error(f"--control-hz {args.control_hz}: must be > 0")
     if not 0 < args.heading_limit_rad <= MAX_HEADING_LIMIT_RAD:
@@ -1119,7 +1175,7 @@ def main(argv=None) -> int:
                      control_period_s=1.0 / args.control_hz if args.control_hz else None, wheelbase_m=args.wheelbase_m,
                      max_rows=args.max_rows, road_min_confidence=args.road_min_confidence, side_views=args.side_views,
                      road_jump_guard=args.road_jump_guard, trace_interventions=args.trace_interventions,
-                     unknown_road=args.unknown_road)
+                     unknown_road=args.unknown_road, view_resets=args.view_resets)
 
     def compute():
         road = load_road(args.data, args.road_json, args.road_estimate)

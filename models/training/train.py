@@ -126,6 +126,8 @@ class TrainConfig:
     loop_side_views: bool = False            # the selection loop warps the nearest recorded camera (--side-views)
     loop_heading_limit_rad: float | None = None   # the selection loop's heading limit (--heading-limit-rad);
                                              # None: the loop's own (0.2 rad)
+    loop_view_resets: str = "counted"        # the selection loop's --view-resets: "excused" counts no view reset
+                                             # where the road is known and the car was nearer it than the driver
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     workers: int = 0
     threads: int | None = None
@@ -1025,7 +1027,8 @@ def _loop_selection(config: TrainConfig) -> str:
     views = ", views from the nearest camera" if config.loop_side_views else ""
     limit = (f", heading limit {config.loop_heading_limit_rad:g} rad"
              if config.loop_heading_limit_rad is not None else "")
-    return f"closed-loop interventions per minute ({config.loop_judge} judge, {speed}{views}{limit})"
+    excused = ", view resets excused where the car was nearer the road" if config.loop_view_resets == "excused" else ""
+    return f"closed-loop interventions per minute ({config.loop_judge} judge, {speed}{views}{limit}{excused})"
 
 
 def _check_loop_options(config: TrainConfig) -> None:
@@ -1045,6 +1048,9 @@ def _check_loop_options(config: TrainConfig) -> None:
     if config.loop_heading_limit_rad is not None and not 0 < config.loop_heading_limit_rad <= MAX_HEADING_LIMIT_RAD:
         raise ValueError(f"--loop-heading-limit-rad {config.loop_heading_limit_rad:g}: must be in "
                          f"(0, {MAX_HEADING_LIMIT_RAD:g}] (the view's made-up border grows with it)")
+    from models.evaluation.closedloop import VIEW_RESETS
+    if config.loop_view_resets not in VIEW_RESETS:
+        raise ValueError(f"--loop-view-resets {config.loop_view_resets!r}: one of {', '.join(VIEW_RESETS)}")
 
 
 def _closed_loop_score(out, model, config, spec, arch_args, provenance, history, epoch, ctx) -> dict:
@@ -1063,7 +1069,8 @@ def _closed_loop_score(out, model, config, spec, arch_args, provenance, history,
         rows = evaluate_closed_loop([path], config.loop_data, baselines=(), threads=config.threads or 1,
                                     config=LoopConfig(speed_mph=config.loop_speed_mph,
                                                       side_views=config.loop_side_views,
-                                                      heading_limit_rad=config.loop_heading_limit_rad or HEADING_LIMIT_RAD),
+                                                      heading_limit_rad=config.loop_heading_limit_rad or HEADING_LIMIT_RAD,
+                                                      view_resets=config.loop_view_resets),
                                     road=road, judges=judges)
         if not config.keep_epochs:
             path.unlink()
@@ -1218,6 +1225,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop-heading-limit-rad", type=float, default=None,
                    help="the selection loop's heading limit (models.closedloop --heading-limit-rad; default the "
                         "loop's 0.2): 0.3 is measured in docs/closedloop.md, \"The view's heading limit, measured\"")
+    p.add_argument("--loop-view-resets", default=d.loop_view_resets, choices=("counted", "excused"),
+                   help="the selection loop's view resets (models.closedloop --view-resets): excused counts none "
+                        "where the road is known and the car was nearer it than the recorded driver")
     p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
     p.add_argument("--view-lateral-m", type=float, default=a.view_lateral_m)
     p.add_argument("--view-yaw-rad", type=float, default=a.view_yaw_rad)
@@ -1310,7 +1320,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         road_min_confidence=args.road_min_confidence, aux_pose_weight=args.aux_pose_weight,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
         loop_judge=args.loop_judge, loop_side_views=args.loop_side_views,
-        loop_heading_limit_rad=args.loop_heading_limit_rad, augment=aug,
+        loop_heading_limit_rad=args.loop_heading_limit_rad, loop_view_resets=args.loop_view_resets, augment=aug,
         workers=args.workers, threads=args.threads, procs=args.procs, cache=not args.no_cache,
         cache_dir=None if args.cache_dir == "memory" else args.cache_dir, fast_step=not args.plain_step,
         progress=not args.no_progress, time_limit_min=args.time_limit_min, time_budget_min=args.time_budget_min,
