@@ -69,6 +69,7 @@ def test_epochs_are_scored_at_10_mph_by_the_road_judge_and_the_best_is_kept(tmp_
     (["--loop-judge", "lane"], "--loop-judge 'lane'"),
     (["--loop-road-json", "a.json"], "1 files for 2 --loop-data recordings"),
     (["--loop-speed-mph", "45"], "--loop-speed-mph 45: must be in (0, 30]"),
+    (["--loop-view-resets", "all"], "--loop-view-resets 'all': one of counted, excused"),
 ])
 def test_loop_options_that_cannot_work_are_one_line_errors(tmp_path, caplog, extra, message):
     argv = ["--data", str(FIX / "lake_a_40"), "--epochs", "1", "--out", str(tmp_path / "x.pt"), "--no-progress",

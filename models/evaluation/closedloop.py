@@ -822,8 +822,9 @@ class ClosedLoop:
             centre = car.e + self.centre_m * math.sin(car.psi)
             car.psi = math.copysign(cfg.heading_limit_rad, car.psi)
             car.e = centre - self.centre_m * math.sin(car.psi)
-        sources = ([self.source_offsets_m[c] for c in ("left", "right")] if self._side_views_at(row) else [0.0])
-        lo, hi = min(sources + [0.0]) - cfg.view_limit_m, max(sources + [0.0]) + cfg.view_limit_m
+        cameras = ("left", "center", "right") if self._side_views_at(row) else ("center",)
+        sources = [self.source_offsets_m[c] for c in cameras]
+        lo, hi = min(sources) - cfg.view_limit_m, max(sources) + cfg.view_limit_m
         cam = car.e + self.camera_m * math.sin(car.psi)
         car.e = max(lo, min(hi, cam)) - self.camera_m * math.sin(car.psi)
 

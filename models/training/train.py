@@ -1225,7 +1225,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop-heading-limit-rad", type=float, default=None,
                    help="the selection loop's heading limit (models.closedloop --heading-limit-rad; default the "
                         "loop's 0.2): 0.3 is measured in docs/closedloop.md, \"The view's heading limit, measured\"")
-    p.add_argument("--loop-view-resets", default=d.loop_view_resets, choices=("counted", "excused"),
+    p.add_argument("--loop-view-resets", default=d.loop_view_resets, metavar="{counted,excused}",
                    help="the selection loop's view resets (models.closedloop --view-resets): excused counts none "
                         "where the road is known and the car was nearer it than the recorded driver")
     p.add_argument("--view-prob", type=float, default=a.view_prob, help="viewpoint synthesis probability")
