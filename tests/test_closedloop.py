@@ -206,7 +206,7 @@ from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNKNOWN_
 from models.core.vehicle import SteeringActuator, corrective_steering  # noqa: E402
 
 JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames",
-              "view_limit_resets", "view_heading_resets"}
+              "view_limit_resets", "view_heading_resets", "excused_view_resets"}
 
 
 def _truth(ref, offset_m, heading_rad=0.0, width_m=8.0):
