@@ -584,6 +584,12 @@ def test_with_view_resets_excused_a_car_nearer_the_road_centre_is_moved_back_to_
     assert results["counted"].interventions == results["counted"].view_limit_resets
     assert results["excused"].interventions == 0 and results["excused"].excused_view_resets > 0
     assert results["excused"].mean_abs_road_offset_m == pytest.approx(0.5, abs=0.2)
+    # with side views the view follows to 2 m beyond the left camera (0.806 m left of the centre one):
+    # a driver 3.5 m right of the centre leaves the excused car held 0.7 m from it
+    loop = ClosedLoop(config=LoopConfig(speed_mph=10.0, side_views=True, view_resets="excused"))
+    side = loop.drive(road_servo_policy(loop), ref, "servo", views=False, judge="road_centre", road=_truth(ref, 3.5))
+    assert side.interventions == 0 and side.excused_view_resets > 0
+    assert side.mean_abs_road_offset_m == pytest.approx(3.5 - 0.806 - 2.0, abs=0.2)
 
 
 # --- views from the nearest recorded camera (--side-views) ---------------------------------------
