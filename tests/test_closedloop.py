@@ -203,7 +203,7 @@ def test_command_refuses_a_missing_recording_in_one_line(tmp_path):
 
 from models.evaluation.closedloop import (JUDGES, UNITY_CAMERA_AHEAD_M, UNKNOWN_ROAD, UNITY_PREFAB_WHEELBASE_M, LoopConfig,  # noqa: E402
                                RecordingFrames, RoadTruth, _LoopCar, reference_policy, road_servo_policy)
-from models.core.vehicle import SteeringActuator, corrective_steering  # noqa: E402
+from models.core.vehicle import MPS_PER_MPH, SteeringActuator, corrective_steering  # noqa: E402
 
 JUDGE_KEYS = {"interventions", "interventions_per_km", "autonomy_pct", "first_intervention_s", "fallback_frames",
               "view_limit_resets", "view_heading_resets", "excused_view_resets"}
@@ -543,7 +543,7 @@ def test_with_view_resets_excused_a_car_nearer_the_road_than_a_yawed_driver_is_n
     yawed from the road as the driver. A car steering hard off a road the driver follows is reset and
     counted, excused or not."""
     ref = prepare_reference(FIX / "jungle_curve_120")
-    ds = np.array([r.speed_mph * 0.44704 for r in ref.rows]) * ref.dt_s
+    ds = np.array([r.speed_mph * MPS_PER_MPH for r in ref.rows]) * ref.dt_s
     heading = 0.45 * np.sin(2 * np.pi * np.concatenate([[0.0], np.cumsum(ds)[:-1]]) / 25.0)
     offset = np.concatenate([[0.0], np.cumsum(ds[:-1] * np.sin(heading[:-1]))])
     weave = RoadTruth(offset - offset.mean(), heading, np.full(len(ref.rows), 8.0))

@@ -602,9 +602,15 @@ class ClosedLoop:
         view limit of the nearest recorded camera (the center one without side_views). Warping an
         earlier frame farther forward instead was measured and is not faithful (docs/closedloop.md,
         "How far forward a frame can be warped")."""
+        return not any(self.view_limits_passed(row, e, psi))
+
+    def view_limits_passed(self, row: RecordingRow, e: float, psi: float) -> tuple[bool, bool]:
+        """(past the heading limit, past the offset limit) for a car at rear-axle error (e, psi): its
+        heading error beyond heading_limit_rad; its camera beyond view_limit_m of the nearest
+        recorded camera (view_follows)."""
         cfg = self.config
         cam = e + self.camera_m * math.sin(psi)
-        return abs(psi) <= cfg.heading_limit_rad and abs(cam - self.view_source(row, cam)[1]) <= cfg.view_limit_m
+        return abs(psi) > cfg.heading_limit_rad, abs(cam - self.view_source(row, cam)[1]) > cfg.view_limit_m
 
     def road_offset_m(self, road: RoadTruth, k: int, delta_m: float, e: float, psi: float, ahead_m: float) -> float:
         """Offset from the road centre of the car's point ahead_m ahead of its rear axle, delta_m of
@@ -781,7 +787,7 @@ class ClosedLoop:
                 tally.times.append(tally.elapsed)
                 tally.where.append(k2)
                 tally.view_resets += int(view_lost and not rule)
-                heading_reset = view_lost and not rule and abs(car.psi) > self.config.heading_limit_rad
+                heading_reset = view_lost and not rule and self.view_limits_passed(row2, car.e, car.psi)[0]
                 tally.view_heading_resets += int(heading_reset)
                 tally.fallback_interventions += int(fell_back and rule)
                 if self.config.trace_interventions:
@@ -801,11 +807,11 @@ class ClosedLoop:
         cfg = self.config
         if cfg.view_resets != "excused" or not self._has_truth(judge, road, k):
             return False
+        heading_passed, offset_passed = self.view_limits_passed(row, car.e, car.psi)
         h = float(road.heading_rad[k])
-        if abs(car.psi) > cfg.heading_limit_rad and not abs(h + car.psi) < abs(h):
+        if heading_passed and not abs(h + car.psi) < abs(h):
             return False
-        cam = car.e + self.camera_m * math.sin(car.psi)
-        if abs(cam - self.view_source(row, cam)[1]) > cfg.view_limit_m:
+        if offset_passed:
             car_off = self.road_offset_m(road, k, delta_m, car.e, car.psi, self.centre_m)
             driver_off = self.road_offset_m(road, k, delta_m, 0.0, 0.0, self.centre_m)
             if not abs(car_off) < abs(driver_off):

@@ -1032,7 +1032,7 @@ def _loop_selection(config: TrainConfig) -> str:
 
 
 def _check_loop_options(config: TrainConfig) -> None:
-    from models.evaluation.closedloop import JUDGES
+    from models.evaluation.closedloop import JUDGES, MAX_HEADING_LIMIT_RAD, VIEW_RESETS
 
     if config.loop_judge not in JUDGES:
         raise ValueError(f"--loop-judge {config.loop_judge!r}: one of {', '.join(JUDGES)}")
@@ -1044,11 +1044,9 @@ def _check_loop_options(config: TrainConfig) -> None:
                          "--loop-data recording, python -m models.road)")
     if config.loop_speed_mph is not None and not 0 < config.loop_speed_mph <= MAX_SPEED_MPH:
         raise ValueError(f"--loop-speed-mph {config.loop_speed_mph:g}: must be in (0, {MAX_SPEED_MPH:g}]")
-    from models.evaluation.closedloop import MAX_HEADING_LIMIT_RAD
     if config.loop_heading_limit_rad is not None and not 0 < config.loop_heading_limit_rad <= MAX_HEADING_LIMIT_RAD:
         raise ValueError(f"--loop-heading-limit-rad {config.loop_heading_limit_rad:g}: must be in "
                          f"(0, {MAX_HEADING_LIMIT_RAD:g}] (the view's made-up border grows with it)")
-    from models.evaluation.closedloop import VIEW_RESETS
     if config.loop_view_resets not in VIEW_RESETS:
         raise ValueError(f"--loop-view-resets {config.loop_view_resets!r}: one of {', '.join(VIEW_RESETS)}")
 
