@@ -458,6 +458,7 @@ class ClosedLoop:
         self.road_pose: tuple[float, float] | None = None   # the rear axle's (offset, heading) from the road centre
         self.put_backs = 0     # times any drive put the car back (a policy with state restarts on a change)
         self.view_warp = (0.0, 0.0, 0.0)  # the last view's (lateral m, forward m, yaw rad) from its recorded camera
+        self.view_camera = "center"       # and that camera
         # the recorded cameras a view may be warped from, lateral m from the center one (+ right)
         self.source_offsets_m = {c: self.camera.camera_offset_m(c) for c in ("left", "center", "right")}
 
@@ -738,6 +739,7 @@ class ClosedLoop:
         lateral, forward, yaw = self.view_pose(car.e, car.psi, self._curvature(row.steering), delta)
         source, source_m = self.view_source(row, lateral)
         self.view_warp = (lateral - source_m, forward, yaw)
+        self.view_camera = source
         rgb = frames.frame(k, source) if frames is not None else read_image(row.camera(source))
         return self.synth.warp(rgb, lateral_m=lateral - source_m, forward_m=forward, yaw_rad=yaw)
 

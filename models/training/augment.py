@@ -227,13 +227,22 @@ def photometric_only(img: np.ndarray, cfg: AugmentConfig, rng: np.random.Generat
 
 def augment_with_pose(img: np.ndarray, steering: float, cfg: AugmentConfig, rng: np.random.Generator,
                       frame_to_model_x: float = 1.0, color_space: str = "rgb", spec=None,
-                      anchor: Anchor | None = None) -> tuple[np.ndarray, float, ViewPose | None]:
+                      anchor: Anchor | None = None, view: tuple[float, float] | None = None
+                      ) -> tuple[np.ndarray, float, ViewPose | None]:
     """augment(), and the returned image's pose relative to the road centre (the anchor's pose
     plus the synthesized view's shift and yaw, mirrored by a flip), or None where it is not known:
     no anchor, or a pixel shift/rotation, whose pose change the ground geometry does not give.
-    The same random draws as augment(), so the image and label are the same."""
+    The same random draws as augment(), so the image and label are the same. `view` (lateral m,
+    yaw rad): this view is synthesized, always, in place of the random one (a pose the closed loop
+    drove the car to, models.training.dagger); the rest of the draw is the same."""
     pose = anchor_pose(anchor)
-    if cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
+    if view is not None:
+        if spec is None:
+            raise ValueError("a fixed view needs the model's PreprocessSpec (spec)")
+        img, steering = viewpoint(img, steering, spec, view[0], view[1], cfg.return_distance_m, anchor=anchor)
+        if pose is not None:
+            pose = ViewPose(pose.lateral_m + view[0], pose.yaw_rad + view[1])
+    elif cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
         lateral_m = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
         yaw_rad = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
         if cfg.view_around == "road" and anchor is not None:     # the drawn pose is the road's, not the warp

@@ -85,6 +85,7 @@ class Sample:
     recording: str
     row_index: int
     anchor: Anchor | None = None     # the image's pose relative to the road centre (road-anchored labels)
+    view: tuple[float, float] | None = None   # a fixed view to synthesize (lateral m, yaw rad; models.training.dagger)
 
 
 @dataclass(frozen=True)
@@ -298,6 +299,7 @@ class SteeringDataset(Dataset):
         self.samples = samples
         self.steering = np.array([s.steering for s in samples], np.float32)
         self.anchors = [s.anchor for s in samples] if any(s.anchor is not None for s in samples) else None
+        self.views = [s.view for s in samples] if any(s.view is not None for s in samples) else None
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -312,10 +314,11 @@ class SteeringDataset(Dataset):
         steering = float(self.steering[i])
         anchor = self.anchors[i] if self.anchors is not None else None
         pose = anchor_pose(anchor)
-        if self.augment_cfg.enabled:
+        view = self.views[i] if self.views is not None else None
+        if self.augment_cfg.enabled or view is not None:
             rng = np.random.default_rng((self.seed, self.epoch, i))
             img, steering, pose = augment_with_pose(img, steering, self.augment_cfg, rng, self.frame_to_model_x,
-                                                    self.spec.color_space, self.spec, anchor)
+                                                    self.spec.color_space, self.spec, anchor, view)
         out = (torch.from_numpy(np.ascontiguousarray(img)), torch.tensor(steering, dtype=torch.float32))
         if not self.with_pose:
             return out

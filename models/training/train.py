@@ -116,6 +116,8 @@ class TrainConfig:
     road_unknown_track: dict[str, str] = field(default_factory=dict)   # per track ("jungle": "drop"),
                                              # overriding road_unknown for that track's recordings
     road_min_confidence: float = 0.0         # road poses less confident than this count as unknown
+    dagger_states: list[str] = field(default_factory=list)   # models.dagger states files: views from where the
+                                             # closed loop drove a model, labelled toward the road (DAgger)
     aux_pose_weight: float = 0.0             # >0: a training-only head also predicts each view's road pose
                                              # (models.training.pose_head), its loss weighted by this
     loop_data: list[str] = field(default_factory=list)   # held-out recordings: select the epoch by the
@@ -156,7 +158,7 @@ RESUME_MAY_CHANGE = ("epochs", "workers", "threads", "cache", "cache_dir", "devi
                      "dist_timeout_min", "keep_epochs")
 
 #: Fields the data key checks instead (the same recordings under another path resume).
-_CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json")
+_CHECKED_BY_DATA_KEY = ("data", "val_data", "road_json", "dagger_states")
 
 
 def resolve_device(name: str, ctx_local_rank: int = 0) -> torch.device:
@@ -319,6 +321,8 @@ def _data_key(train_ds: SteeringDataset, val_ds: SteeringDataset | None) -> str:
         h.update(f"|{len(ds)}|".encode())
         for s, y in zip(ds.samples, ds.steering):
             h.update(f"{s.recording}/{Path(s.path).name}/{s.camera}/{s.anchor}/".encode())
+            if s.view is not None:                # a DAgger view (older runs' keys stay as they were)
+                h.update(f"view{s.view}/".encode())
             h.update(np.float32(y).tobytes())
     return h.hexdigest()[:20]
 
@@ -337,6 +341,9 @@ def check_labels_config(config: TrainConfig) -> None:
     if (config.road_unknown_track or config.road_unknown != "driver") and config.label_anchor != "road":
         raise ValueError("--road-unknown and --road-unknown-track need --label-anchor road: they say what becomes "
                          "of the frames without road truth, and only road-anchored labels ask that")
+    if config.dagger_states and config.label_anchor != "road":
+        raise ValueError("--dagger-states needs --label-anchor road: the loop's views are labelled toward the road "
+                         "centre, which only the road truth places")
     unknown_tracks = set(config.road_unknown_track) - set(TRACKS)
     if unknown_tracks:
         raise ValueError(f"--road-unknown-track: no track {sorted(unknown_tracks)} (tracks: {', '.join(TRACKS)})")
@@ -386,6 +393,13 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
                                  return_distance_m=config.augment.return_distance_m if road is not None
                                  else side_distance, road=road, road_unknown=config.road_unknown,
                                  road_unknown_by_recording=unknown_by_recording)
+    if config.dagger_states:
+        from models.training.dagger import dagger_samples
+        added = dagger_samples(config.dagger_states, train_rows, road, config.augment.return_distance_m,
+                               side_offset, config.side_cameras)
+        if ctx.is_main:
+            log.info("DAgger: %d views from %s", len(added), ", ".join(config.dagger_states))
+        train_samples += added
     if config.balance_tracks:
         train_samples = balanced_tracks(train_samples)
     val_samples = make_samples(val_rows, side_cameras=False)
@@ -1205,6 +1219,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--road-unknown-track", action="append", default=[], metavar="TRACK=POLICY",
                    help="with --label-anchor road: --road-unknown for one track's recordings only "
                         "(e.g. jungle=drop); repeatable")
+    p.add_argument("--dagger-states", nargs="+", default=[], metavar="STATES",
+                   help="with --label-anchor road: add the views a model saw in the closed loop on the training "
+                        "recordings (python -m models.dagger), labelled toward the road centre (DAgger)")
     p.add_argument("--road-min-confidence", type=float, default=d.road_min_confidence,
                    help="with --label-anchor road: road poses below this confidence (0..1) count as unknown")
     p.add_argument("--aux-pose-weight", type=float, default=d.aux_pose_weight,
@@ -1316,6 +1333,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         label_anchor=args.label_anchor, road_json=args.road_json, road_unknown=args.road_unknown,
         road_unknown_track=parse_track_policies(args.road_unknown_track),
         road_min_confidence=args.road_min_confidence, aux_pose_weight=args.aux_pose_weight,
+        dagger_states=args.dagger_states,
         loop_data=args.loop_data, loop_speed_mph=args.loop_speed_mph, loop_road_json=args.loop_road_json,
         loop_judge=args.loop_judge, loop_side_views=args.loop_side_views,
         loop_heading_limit_rad=args.loop_heading_limit_rad, loop_view_resets=args.loop_view_resets, augment=aug,
