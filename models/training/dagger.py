@@ -11,8 +11,9 @@ driver's smoothed steering as feed-forward, corrected back to the road's centre 
 return distance, models.training.augment.anchored_steering), which the road truth gives at any pose.
 
 1. `collect_states` drives CKPT through training recordings in the real-frame closed loop
-   (models.evaluation.closedloop, the judge and settings given; the training loop's selection
-   settings by default) and keeps, for every frame shown, the last view the model saw there: the
+   (models.evaluation.closedloop, with the judge and loop settings given: by default the road-centre
+   judge at the server's 10 mph; add --side-views --heading-limit-rad 0.3 for the selection loop's
+   views and limit) and keeps, for every frame shown, the last view the model saw there: the
    recorded camera it was warped from and the warp's lateral shift and yaw.
 2. `dagger_samples` turns those into training samples, for the training rows with road truth
    only: that camera's frame, warped by that (lateral, yaw) every epoch (the warp's forward part,
