@@ -409,7 +409,7 @@ def read_shifted_views(rgb_320x160: np.ndarray, shifts_m, synthesizer) -> dict:
         out[shift] = moved.offset_m - base.offset_m if moved is not None and moved.known else None
     return out
 
-def _motion(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def motion_per_row(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Speed (m/s), front wheel angle (rad) and time step (s, from the image names; 0.1 s where
     they do not say) of every row."""
     speeds = np.array([max(0.0, r.speed_mph) * MPS_PER_MPH for r in rows])
@@ -430,7 +430,7 @@ def smooth(readings: list[RoadPose], rows, filt: RoadFilter | None = None) -> li
     if len(readings) != len(rows):
         raise ValueError(f"{len(readings)} readings for {len(rows)} rows")
     filt = filt or RoadFilter(wheelbase_m=UNITY_WHEELBASE_M)
-    speeds, steer, dts = _motion(rows)
+    speeds, steer, dts = motion_per_row(rows)
     offs = np.array([np.nan if z.offset_m is None else z.offset_m for z in readings], float)
     hdgs = np.array([0.0 if z.heading_rad is None else z.heading_rad for z in readings], float)
     wts = np.array([z.confidence for z in readings], float)

@@ -236,21 +236,19 @@ def augment_with_pose(img: np.ndarray, steering: float, cfg: AugmentConfig, rng:
     yaw rad): this view is synthesized, always, in place of the random one (a pose the closed loop
     drove the car to, models.training.dagger); the rest of the draw is the same."""
     pose = anchor_pose(anchor)
+    if view is None and cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
+        lateral_m = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
+        yaw_rad = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
+        if cfg.view_around == "road" and anchor is not None:     # the drawn pose is the road's, not the warp
+            lateral_m = float(np.clip(lateral_m - anchor.lateral_m, -cfg.view_max_lateral_m, cfg.view_max_lateral_m))
+            yaw_rad = float(np.clip(yaw_rad - anchor.yaw_rad, -cfg.view_max_yaw_rad, cfg.view_max_yaw_rad))
+        view = (lateral_m, yaw_rad)
     if view is not None:
         if spec is None:
             raise ValueError("a fixed view needs the model's PreprocessSpec (spec)")
         img, steering = viewpoint(img, steering, spec, view[0], view[1], cfg.return_distance_m, anchor=anchor)
         if pose is not None:
             pose = ViewPose(pose.lateral_m + view[0], pose.yaw_rad + view[1])
-    elif cfg.view_prob > 0 and spec is not None and rng.random() < cfg.view_prob:
-        lateral_m = rng.uniform(-cfg.view_lateral_m, cfg.view_lateral_m)
-        yaw_rad = rng.uniform(-cfg.view_yaw_rad, cfg.view_yaw_rad)
-        if cfg.view_around == "road" and anchor is not None:     # the drawn pose is the road's, not the warp
-            lateral_m = float(np.clip(lateral_m - anchor.lateral_m, -cfg.view_max_lateral_m, cfg.view_max_lateral_m))
-            yaw_rad = float(np.clip(yaw_rad - anchor.yaw_rad, -cfg.view_max_yaw_rad, cfg.view_max_yaw_rad))
-        img, steering = viewpoint(img, steering, spec, lateral_m, yaw_rad, cfg.return_distance_m, anchor=anchor)
-        if pose is not None:
-            pose = ViewPose(pose.lateral_m + lateral_m, pose.yaw_rad + yaw_rad)
     dx_frame = rng.uniform(-cfg.shift_px, cfg.shift_px) if cfg.shift_px > 0 else 0.0
     angle_deg = rng.uniform(-cfg.rotation_deg, cfg.rotation_deg) if cfg.rotation_deg > 0 else 0.0
     if dx_frame or angle_deg:

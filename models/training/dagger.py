@@ -43,7 +43,6 @@ from models.training.dataset import RoadPose, Sample
 log = logging.getLogger(__name__)
 
 STATES_FORMAT = "laksnet-dagger-states"
-CAMERA_SHIFT_SIGN = {"left": -1.0, "center": 0.0, "right": 1.0}
 
 
 def collect_states(checkpoint: str | Path, recordings: list[str], road_json: list[str],
@@ -95,13 +94,11 @@ def read_states(path: str | Path) -> dict:
 
 
 def dagger_samples(paths: list[str], train_rows, road: dict[tuple[str, int], RoadPose | None],
-                   return_distance_m: float, side_offset_m: float | None = None,
-                   side_cameras: bool = True) -> list[Sample]:
+                   return_distance_m: float, side_cameras: bool = True) -> list[Sample]:
     """Samples for the states in `paths` at the training rows (already label-smoothed) whose road
-    pose is known: the state's camera frame with its fixed view, labelled toward the road centre."""
-    def shift_m(camera: str) -> float:           # the camera's lateral place, m right of the center one
-        return CAMERA_SHIFT_SIGN[camera] * side_offset_m if side_offset_m is not None else UNITY_CAMERA.camera_offset_m(camera)
-
+    pose is known: the state's camera frame with its fixed view, labelled toward the road centre.
+    The camera's own place is the calibrated one (UNITY_CAMERA.camera_offset_m), the place the
+    loop warped the view from."""
     rows = {(r.recording, r.row_index): r for r in train_rows}
     recordings = {r.recording for r in train_rows}
     out: list[Sample] = []
@@ -125,7 +122,7 @@ def dagger_samples(paths: list[str], train_rows, road: dict[tuple[str, int], Roa
                 image = row.camera(camera)
                 if image is None:
                     continue
-                anchor = Anchor(float(row.steering), pose.offset_m + shift_m(camera), pose.heading_rad)
+                anchor = Anchor(float(row.steering), pose.offset_m + UNITY_CAMERA.camera_offset_m(camera), pose.heading_rad)
                 view = (float(s["lateral_m"]), float(s["yaw_rad"]))
                 out.append(Sample(image, anchored_steering(anchor, view[0], view[1], return_distance_m), camera,
                                   name, row.row_index, anchor, view))

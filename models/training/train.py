@@ -396,7 +396,7 @@ def prepare_data(config: TrainConfig, spec, ctx: DistContext, show: bool) -> Tra
     if config.dagger_states:
         from models.training.dagger import dagger_samples
         added = dagger_samples(config.dagger_states, train_rows, road, config.augment.return_distance_m,
-                               side_offset, config.side_cameras)
+                               config.side_cameras)
         if ctx.is_main:
             log.info("DAgger: %d views from %s", len(added), ", ".join(config.dagger_states))
         train_samples += added
